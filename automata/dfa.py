@@ -1,0 +1,368 @@
+"""The DFA value type: an immutable automaton over named events and named states.
+
+A task automaton (paper, Sec. III) is ``A = (H, Sigma, delta, h0, F)``: states are
+sub-tasks ("find the blue flag"), the alphabet is a set of event propositions
+("Blue", "Switch", "Flag lost", "No event"). Here a DFA is a frozen dataclass with
+explicit tables, so equality, hashing and JSON stay cheap and structural:
+
+* ``events``: the alphabet, a tuple of unique event names (column order of ``table``);
+* ``states``: unique state names (row order of ``table``); a name is a string, an
+  int, or, for product automata, a tuple of component names;
+* ``labels``: the output of each state (the sub-task a robot pursues there);
+  defaults to the state names. Several states may share a label;
+* ``table``: read-only ``(n_states, n_events)`` integer array, ``table[q, e]`` is
+  the successor of state ``q`` on event ``e``; the DFA is always complete;
+* ``initial``: index of the initial state; ``accepting``: frozenset of indices.
+
+Changes make a new value (``dataclasses.replace`` or the algebra in this package).
+
+Examples:
+    >>> d = DFA.from_dict(
+    ...     {"find": {"Blue": "carry"}, "carry": {"Switch": "goal"}, "goal": {}},
+    ...     events=["Blue", "Switch", "No event"],
+    ...     initial="find",
+    ...     accepting=["goal"],
+    ... )
+    >>> d.n_states, d.n_events
+    (3, 3)
+    >>> d.run_labels(["No event", "Blue", "Switch"])
+    ('find', 'find', 'carry', 'goal')
+    >>> d.accepts(["Blue", "Switch"])
+    True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Hashable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from .errors import SpecError
+
+__all__ = ["DFA", "StateName", "Word"]
+
+StateName = Hashable
+Word = tuple[str, ...]
+
+#: Dtype of transition tables: 1e6 states x 8 events fit in 32 MB.
+TABLE_DTYPE = np.int32
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class DFA:
+    """An immutable, complete DFA with named events and named, labelled states.
+
+    Build one with :meth:`from_table` or :meth:`from_dict` (or the spec format in
+    :mod:`teamdfa.automata.spec`); the raw constructor validates its arguments
+    and freezes the table.
+    """
+
+    events: tuple[str, ...]
+    states: tuple[StateName, ...]
+    table: np.ndarray
+    initial: int = 0
+    accepting: frozenset[int] = frozenset()
+    labels: tuple[Hashable, ...] | None = None
+    _hash: list = field(default_factory=list, compare=False)
+
+    def __post_init__(self) -> None:
+        events = tuple(self.events)
+        states = tuple(self.states)
+        table = np.asarray(self.table)
+        if table.dtype != TABLE_DTYPE or not table.flags.c_contiguous:
+            table = np.ascontiguousarray(table, dtype=TABLE_DTYPE)
+        elif table.flags.writeable:
+            table = table.copy()
+        if table.ndim != 2 or table.shape != (len(states), len(events)):
+            raise SpecError(
+                f"transition table has shape {table.shape}, expected "
+                f"(n_states={len(states)}, n_events={len(events)})"
+            )
+        if len(states) == 0:
+            raise SpecError("a DFA needs at least one state")
+        if table.size and (table.min() < 0 or table.max() >= len(states)):
+            bad = np.argwhere((table < 0) | (table >= len(states)))[0]
+            raise SpecError(
+                f"transition from state {states[bad[0]]!r} on event {events[bad[1]]!r} "
+                f"goes to index {int(table[bad[0], bad[1]])}, not a state",
+                item=(states[bad[0]], events[bad[1]]),
+            )
+        _check_unique(events, "event")
+        _check_unique(states, "state")
+        for name in events:
+            if not isinstance(name, str) or not name:
+                raise SpecError(f"event names must be non-empty strings, got {name!r}", item=name)
+        initial = int(self.initial)
+        if not 0 <= initial < len(states):
+            raise SpecError(f"initial state index {initial} is out of range", item=initial)
+        accepting = frozenset(int(q) for q in self.accepting)
+        if any(not 0 <= q < len(states) for q in accepting):
+            raise SpecError("accepting state index out of range", item=sorted(accepting))
+        labels = states if self.labels is None else tuple(self.labels)
+        if len(labels) != len(states):
+            raise SpecError(f"{len(labels)} labels for {len(states)} states")
+        table.setflags(write=False)
+        object.__setattr__(self, "events", events)
+        object.__setattr__(self, "states", states)
+        object.__setattr__(self, "table", table)
+        object.__setattr__(self, "initial", initial)
+        object.__setattr__(self, "accepting", accepting)
+        object.__setattr__(self, "labels", labels)
+
+    # ------------------------------------------------------------------ builders
+    @classmethod
+    def from_table(
+        cls,
+        table: np.ndarray | Sequence[Sequence[int]],
+        events: Sequence[str],
+        *,
+        initial: int = 0,
+        accepting: Iterable[int] = (),
+        states: Sequence[StateName] | None = None,
+        labels: Sequence[Hashable] | None = None,
+    ) -> DFA:
+        """A DFA from a dense ``(n_states, n_events)`` successor table.
+
+        States default to their indices ``0..n-1``.
+
+        Examples:
+            >>> DFA.from_table([[1, 0], [1, 1]], ["a", "b"], accepting=[1]).accepts(["b", "a"])
+            True
+        """
+        table = np.asarray(table, dtype=TABLE_DTYPE)
+        if table.ndim != 2:
+            raise SpecError(f"transition table must be 2-D, got shape {table.shape}")
+        if states is None:
+            states = tuple(range(table.shape[0]))
+        return cls(
+            events=tuple(events),
+            states=tuple(states),
+            table=table,
+            initial=initial,
+            accepting=frozenset(accepting),
+            labels=None if labels is None else tuple(labels),
+        )
+
+    @classmethod
+    def from_dict(
+        cls,
+        transitions: Mapping[StateName, Mapping[str, StateName]],
+        *,
+        events: Sequence[str] | None = None,
+        initial: StateName,
+        accepting: Iterable[StateName] = (),
+        labels: Mapping[StateName, Hashable] | None = None,
+        unlisted: Literal["self-loop", "sink"] = "self-loop",
+        sink: StateName = "sink",
+    ) -> DFA:
+        """A DFA from ``{state: {event: successor}}``, completing what is unlisted.
+
+        ``unlisted="self-loop"`` (the common case for robot tasks: an irrelevant
+        event must not change the sub-task) or ``"sink"`` (a named, rejecting
+        sink state ``sink`` is added and takes every unlisted transition).
+        Events default to those mentioned, in order of first mention. States are
+        ordered as listed, then successors in order of first mention.
+        """
+        if events is None:
+            seen: dict[str, None] = {}
+            for row in transitions.values():
+                seen.update(dict.fromkeys(row))
+            events = tuple(seen)
+        events = tuple(events)
+        event_index = {e: i for i, e in enumerate(events)}
+        if len(event_index) != len(events):
+            _check_unique(events, "event")
+        order: dict[StateName, int] = {}
+        for q in transitions:
+            order.setdefault(q, len(order))
+        for row in transitions.values():
+            for target in row.values():
+                order.setdefault(target, len(order))
+        if initial not in order:
+            raise SpecError(f"initial state {initial!r} is not a state", item=initial)
+        accepting = list(accepting)
+        for q in accepting:
+            if q not in order:
+                raise SpecError(f"accepting state {q!r} is not a state", item=q)
+        needs_sink = unlisted == "sink" and any(
+            len(transitions.get(q, {})) < len(events) for q in order
+        )
+        if unlisted not in ("self-loop", "sink"):
+            raise SpecError(f"unlisted must be 'self-loop' or 'sink', got {unlisted!r}")
+        if needs_sink:
+            if sink in order:
+                raise SpecError(f"sink name {sink!r} is already a state", item=sink)
+            order[sink] = len(order)
+        n = len(order)
+        table = np.empty((n, len(events)), dtype=TABLE_DTYPE)
+        for q, i in order.items():
+            table[i, :] = order[sink] if needs_sink else i
+            for event, target in transitions.get(q, {}).items():
+                if event not in event_index:
+                    raise SpecError(
+                        f"state {q!r}: unknown event {event!r} (alphabet: {list(events)})",
+                        item=event,
+                    )
+                table[i, event_index[event]] = order[target]
+        states = tuple(order)
+        label_tuple = None
+        if labels is not None:
+            for q in labels:
+                if q not in order:
+                    raise SpecError(f"label given for unknown state {q!r}", item=q)
+            label_tuple = tuple(labels.get(q, q) for q in states)
+        return cls(
+            events=events,
+            states=states,
+            table=table,
+            initial=order[initial],
+            accepting=frozenset(order[q] for q in accepting),
+            labels=label_tuple,
+        )
+
+    # ----------------------------------------------------------------- accessors
+    @property
+    def n_states(self) -> int:
+        return self.table.shape[0]
+
+    @property
+    def n_events(self) -> int:
+        return self.table.shape[1]
+
+    @property
+    def initial_name(self) -> StateName:
+        return self.states[self.initial]
+
+    def event_index(self, event: str) -> int:
+        """Column of ``event``; raises :class:`SpecError` naming an unknown one."""
+        index = self._event_lookup().get(event)
+        if index is None:
+            raise SpecError(
+                f"unknown event {event!r} (alphabet: {list(self.events)})", item=event
+            )
+        return index
+
+    def state_index(self, state: StateName) -> int:
+        """Row of the state named ``state``; raises :class:`SpecError` if unknown."""
+        index = self._state_lookup().get(state)
+        if index is None:
+            raise SpecError(f"unknown state {state!r}", item=state)
+        return index
+
+    def encode(self, word: Iterable[str]) -> np.ndarray:
+        """Event names to column indices (int array)."""
+        lookup = self._event_lookup()
+        out = []
+        for event in word:
+            index = lookup.get(event)
+            if index is None:
+                raise SpecError(
+                    f"unknown event {event!r} (alphabet: {list(self.events)})", item=event
+                )
+            out.append(index)
+        return np.asarray(out, dtype=np.int64)
+
+    def accepting_mask(self) -> np.ndarray:
+        """Boolean ``(n_states,)`` array, True at accepting states."""
+        mask = np.zeros(self.n_states, dtype=bool)
+        if self.accepting:
+            mask[np.fromiter(self.accepting, dtype=np.int64)] = True
+        return mask
+
+    # ---------------------------------------------------------------- semantics
+    def run(self, word: Iterable[str], start: int | None = None) -> tuple[int, ...]:
+        """State indices visited on ``word``: ``len(word) + 1`` of them, initial first."""
+        q = self.initial if start is None else int(start)
+        trace = [q]
+        for e in self.encode(word):
+            q = int(self.table[q, e])
+            trace.append(q)
+        return tuple(trace)
+
+    def run_names(self, word: Iterable[str]) -> tuple[StateName, ...]:
+        """State names visited on ``word``, initial first."""
+        return tuple(self.states[q] for q in self.run(word))
+
+    def run_labels(self, word: Iterable[str]) -> tuple[Hashable, ...]:
+        """Labels (sub-tasks) visited on ``word``, initial first."""
+        return tuple(self.labels[q] for q in self.run(word))
+
+    def run_batch(self, words: np.ndarray) -> np.ndarray:
+        """Vectorized runs of encoded words.
+
+        Args:
+            words: ``(batch, length)`` int array of event indices.
+
+        Returns:
+            ``(batch, length + 1)`` state indices, initial state in column 0.
+        """
+        words = np.asarray(words, dtype=np.int64)
+        out = np.empty((words.shape[0], words.shape[1] + 1), dtype=np.int64)
+        out[:, 0] = self.initial
+        for k in range(words.shape[1]):
+            out[:, k + 1] = self.table[out[:, k], words[:, k]]
+        return out
+
+    def accepts(self, word: Iterable[str]) -> bool:
+        """Whether ``word`` ends in an accepting state."""
+        return self.run(word)[-1] in self.accepting
+
+    # ----------------------------------------------------------------- identity
+    def _key(self) -> tuple:
+        return (
+            self.events,
+            self.states,
+            self.labels,
+            self.initial,
+            tuple(sorted(self.accepting)),
+            self.table.shape,
+        )
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, DFA):
+            return NotImplemented
+        return self._key() == other._key() and np.array_equal(self.table, other.table)
+
+    def __hash__(self) -> int:
+        if not self._hash:
+            self._hash.append(hash((self._key(), self.table.tobytes())))
+        return self._hash[0]
+
+    def __repr__(self) -> str:
+        return (
+            f"DFA(n_states={self.n_states}, events={list(self.events)!r}, "
+            f"initial={self.initial_name!r}, accepting={len(self.accepting)})"
+        )
+
+    def replace(self, **changes: object) -> DFA:
+        """``dataclasses.replace`` that resets cached lookups."""
+        changes.setdefault("_hash", [])
+        return dataclasses.replace(self, **changes)
+
+    # ------------------------------------------------------------ cached lookups
+    def _event_lookup(self) -> dict[str, int]:
+        cache = self.__dict__.get("_events_ix")
+        if cache is None:
+            cache = {e: i for i, e in enumerate(self.events)}
+            object.__setattr__(self, "_events_ix", cache)
+        return cache
+
+    def _state_lookup(self) -> dict[StateName, int]:
+        cache = self.__dict__.get("_states_ix")
+        if cache is None:
+            cache = {q: i for i, q in enumerate(self.states)}
+            object.__setattr__(self, "_states_ix", cache)
+        return cache
+
+
+def _check_unique(names: Sequence[Hashable], kind: str) -> None:
+    if len(set(names)) == len(names):
+        return
+    seen: set[Hashable] = set()
+    for name in names:
+        if name in seen:
+            raise SpecError(f"duplicate {kind} name {name!r}", item=name)
+        seen.add(name)

@@ -1,0 +1,39 @@
+"""The installed distribution maps every code folder into the ``teamdfa`` namespace."""
+
+import importlib
+import importlib.metadata
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+SUBPACKAGES = ["automata", "extract", "verify", "policies", "envs"]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("name", SUBPACKAGES)
+def test_subpackage_imports_from_installed_distribution(name):
+    module = importlib.import_module(f"teamdfa.{name}")
+    assert module.__name__ == f"teamdfa.{name}"
+    assert importlib.metadata.version("teamdfa")
+
+
+def test_generic_top_level_names_are_not_installed():
+    for name in SUBPACKAGES:
+        with pytest.raises(ModuleNotFoundError):
+            importlib.import_module(name)
+
+
+def test_wheel_contains_the_namespace(tmp_path):
+    """A built wheel (not only the editable install) ships teamdfa/automata."""
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
+         "-q", "-w", str(tmp_path), str(ROOT)],
+        check=True,
+    )
+    (wheel,) = tmp_path.glob("teamdfa-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "teamdfa/automata/dfa.py" in names
+    assert not any(n.startswith("automata/") for n in names)

@@ -1,0 +1,102 @@
+"""The ``teamdfa`` command line: ``main(argv) -> int``.
+
+Subcommands live in small modules, each exposing ``register(subparsers)`` that
+adds its parsers and sets ``handler=`` to a function ``(args) -> int``. Every
+subcommand takes ``--json`` for machine-readable output on stdout.
+
+Exit codes: 0 success (for ``diff``/``verify``: equivalent / verified),
+1 a negative verdict (not equivalent, not verified), 2 bad input. Bad input
+prints one line, ``teamdfa: error: ...``, on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from teamdfa.automata.errors import SpecError
+
+__all__ = ["CommandError", "emit", "main"]
+
+#: Modules that register subcommands, in help order. Each is imported only when
+#: the CLI starts, and must not import heavy packages (torch, cvxpy) at module top.
+COMMAND_MODULES = (
+    "teamdfa.verify.cli_automata",
+    "teamdfa.verify.cli_demo",
+)
+
+EXIT_OK, EXIT_MISMATCH, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class CommandError(Exception):
+    """Bad input found by a command: printed as one line, exit code 2."""
+
+
+def emit(args: argparse.Namespace, text: str | Callable[[], str], data: Any) -> None:
+    """Print ``data`` as JSON when ``--json`` was given, else the human ``text``."""
+    if getattr(args, "json", False):
+        json.dump(data, sys.stdout, indent=2, default=_json_default)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write((text() if callable(text) else text).rstrip("\n") + "\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="teamdfa",
+        description="Task automata for robot teams: specify, compose, distill, extract, verify.",
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    subparsers.required = True
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as error:
+            if error.name and error.name.startswith("teamdfa."):
+                continue  # a subcommand module not written yet / not shipped
+            raise
+        module.register(subparsers)
+    for action in subparsers.choices.values():
+        if not any(a.dest == "json" for a in action._actions):
+            action.add_argument("--json", action="store_true", help="machine-readable output")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit code (see module docstring)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # argparse already printed its one-line usage error
+        return EXIT_BAD_INPUT if exit_.code not in (0, None) else EXIT_OK
+    try:
+        return int(args.handler(args))
+    except (SpecError, CommandError) as error:
+        print(f"teamdfa: error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except FileNotFoundError as error:
+        print(f"teamdfa: error: no such file: {error.filename}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("teamdfa: interrupted", file=sys.stderr)
+        return 130
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, (set, frozenset, tuple)):
+        return list(value)
+    if hasattr(value, "__dataclass_fields__"):
+        import dataclasses
+
+        return dataclasses.asdict(value)
+    return str(value)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
