@@ -26,6 +26,9 @@ __all__ = ["CommandError", "emit", "main"]
 #: the CLI starts, and must not import heavy packages (torch, cvxpy) at module top.
 COMMAND_MODULES = (
     "teamdfa.verify.cli_automata",
+    "teamdfa.extract.cli",
+    "teamdfa.verify.cli_verify",
+    "teamdfa.policies.cli",
     "teamdfa.verify.cli_demo",
 )
 
@@ -56,8 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as error:
-            if error.name and error.name.startswith("teamdfa."):
-                continue  # a subcommand module not written yet / not shipped
+            if error.name == name:
+                continue  # a subcommand module not written yet
             raise
         module.register(subparsers)
     for action in subparsers.choices.values():
