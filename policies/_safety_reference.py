@@ -1,0 +1,119 @@
+"""Reference safety filter: the same barrier QP written in cvxpy with Parameters (DPP).
+
+Slow and plain on purpose: every pair (or, decentralized, every ordered pair with half the
+budget) and every robot-wall pair gets a row, nothing is pruned or slotted. The problem is
+built once per wall count and re-solved with new parameter values, the way cvxpy's DPP guide
+recommends, so it doubles as the "cvxpy with parameters" peer in ``bench/safety.py``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import cvxpy as cp
+except ImportError as error:  # pragma: no cover - optional extra
+    raise ImportError("the cvxpy reference needs cvxpy: pip install 'teamdfa[sim]'") from error
+
+from ._safety_geometry import check_walls, segment_geometry
+from .safety import SafetyConfig
+
+__all__ = ["CvxpySafetyFilter"]
+
+
+class CvxpySafetyFilter:
+    """cvxpy formulation of :class:`teamdfa.policies.safety.SafetyFilter` (same config).
+
+    Args:
+        n_robots: team size.
+        config: the :class:`SafetyConfig` whose ``mode``, distances, ``gamma`` and ``v_max``
+            are used (pruning, slots and OSQP settings are not: this is the unpruned QP).
+        solver: cvxpy solver name (``"CLARABEL"``: interior point, accurate; ``"OSQP"``).
+    """
+
+    def __init__(self, n_robots: int, config: SafetyConfig, solver: str = "CLARABEL") -> None:
+        self.n_robots = n_robots
+        self.config = config
+        self.solver = solver
+        self.status = "unsolved"
+        """cvxpy status of the latest solve."""
+        self._problems: dict[int, tuple] = {}
+        if config.mode == "centralized":
+            self._first, self._second = np.triu_indices(n_robots, 1)
+        else:
+            first, second = np.nonzero(~np.eye(n_robots, dtype=bool))
+            self._first, self._second = first, second
+
+    def filter(
+        self, positions: np.ndarray, u_nom: np.ndarray, walls: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Filtered commands ``(n_robots, 2)``; a failed solve returns zeros (stop all)."""
+        cfg = self.config
+        positions = np.asarray(positions, dtype=float)
+        walls = None if walls is None else check_walls(walls)
+        n_walls = 0 if walls is None else walls.shape[0]
+        problem, u, parameters = self._problem(n_walls)
+        offsets = positions[self._first] - positions[self._second]
+        share = 1.0 if cfg.mode == "centralized" else 0.5
+        parameters["u_nom"].value = np.asarray(u_nom, dtype=float)
+        parameters["pair_gradient"].value = -2.0 * offsets
+        parameters["pair_budget"].value = share * self._budget(
+            (offsets**2).sum(axis=1), cfg.safe_distance
+        )
+        if n_walls:
+            wall_offsets, distance2 = segment_geometry(positions, walls)
+            parameters["wall_gradient"].value = -2.0 * wall_offsets.reshape(-1, 2)
+            parameters["wall_budget"].value = self._budget(
+                distance2.ravel(), cfg.effective_wall_distance
+            )
+        try:
+            problem.solve(solver=self.solver, warm_start=True)
+        except cp.error.SolverError:
+            self.status = "solver_error"
+            return np.zeros((self.n_robots, 2))
+        self.status = problem.status
+        if problem.status != cp.OPTIMAL or u.value is None:
+            return np.zeros((self.n_robots, 2))
+        return np.array(u.value)
+
+    def _budget(self, distance2: np.ndarray, distance: float) -> np.ndarray:
+        inflated = distance + self.config.margin
+        return self.config.gamma * np.maximum(
+            distance2 - inflated**2, np.minimum(distance2 - distance**2, 0.0)
+        )
+
+    def _problem(self, n_walls: int) -> tuple:
+        if n_walls in self._problems:
+            return self._problems[n_walls]
+        n, cfg = self.n_robots, self.config
+        u = cp.Variable((n, 2))
+        parameters = {
+            "u_nom": cp.Parameter((n, 2)),
+            "pair_gradient": cp.Parameter((len(self._first), 2)),
+            "pair_budget": cp.Parameter(len(self._first)),
+        }
+        if cfg.mode == "centralized":
+            moved = u[self._first] - u[self._second]
+        else:
+            moved = u[self._first]
+        constraints = []
+        if len(self._first):
+            constraints.append(
+                cp.sum(cp.multiply(parameters["pair_gradient"], moved), axis=1)
+                <= parameters["pair_budget"]
+            )
+        if n_walls:
+            robots = np.repeat(np.arange(n), n_walls)
+            parameters["wall_gradient"] = cp.Parameter((n * n_walls, 2))
+            parameters["wall_budget"] = cp.Parameter(n * n_walls)
+            constraints.append(
+                cp.sum(cp.multiply(parameters["wall_gradient"], u[robots]), axis=1)
+                <= parameters["wall_budget"]
+            )
+        if cfg.v_max is not None:
+            constraints += [u <= cfg.v_max, u >= -cfg.v_max]
+        problem = cp.Problem(cp.Minimize(cp.sum_squares(u - parameters["u_nom"])), constraints)
+        if not problem.is_dpp():  # pragma: no cover - guards the formulation
+            raise RuntimeError("the reference safety QP is not DPP: it would be re-canonicalized")
+        self._problems[n_walls] = (problem, u, parameters)
+        return self._problems[n_walls]

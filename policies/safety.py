@@ -1,0 +1,756 @@
+"""Control-barrier-function safety filter for single-integrator robot teams, solved with OSQP.
+
+Each step the filter returns the command closest to the nominal one that keeps every pair of
+robots at least ``safe_distance`` apart and every robot ``wall_distance`` from every wall:
+
+    min_u  sum_i ||u_i - u_nom,i||^2
+    s.t.   -2 (p_i - p_j) . (u_i - u_j) <= gamma h_ij,   h_ij = ||p_i - p_j||^2 - D^2
+           -2 (p_i - c_iw) . u_i        <= gamma h_iw,   h_iw = ||p_i - c_iw||^2 - r^2
+           |u_i|_inf <= v_max
+
+with ``c_iw`` the point of wall segment ``w`` closest to robot ``i``. This is the barrier
+certificate of Wang, Ames and Egerstedt, "Safety barrier certificates for collisions-free
+multirobot systems", IEEE T-RO 2017, in the form the Robotarium uses (Wilson et al. 2020). The
+barriers are convex, so the same inequality is a *discrete-time* barrier: a step ``p += u dt``
+with ``gamma dt <= 1`` gives ``h(p + u dt) >= (1 - gamma dt) h(p) >= 0`` (see
+``_safety_geometry``). ``D`` and ``r`` are the configured distances plus a small ``margin`` that
+absorbs the solver tolerance.
+
+Solving: the OSQP problem is set up once and each step only its matrix entries, bounds and
+linear term are updated, warm-started, and the status checked.
+
+* ``mode="centralized"``: one QP over all ``2 n`` velocities. Rows are kept only for pairs
+  whose constraint can bind for some command in the velocity box (``gamma h <= 2 v_max
+  ||2 d||_1``; the others are redundant, so the pruning is exact). Rows live in a neighbour
+  list: the pattern holds every pair within the largest binding distance plus ``skin`` and is
+  rebuilt only when a bindable pair is missing from it (molecular-dynamics Verlet lists).
+* ``mode="decentralized"``: each robot solves for its own 2 velocities with its
+  ``max_neighbors`` nearest bindable neighbours, taking half of each pair's budget
+  (``-2 d_ij . u_i <= gamma h_ij / 2``), as in the Robotarium's decentralized certificate; the
+  two halves add up to the centralized constraint, so safety is kept. The ``n`` small QPs are
+  independent and are solved as one block-diagonal OSQP problem with a pattern fixed forever
+  (each slot touches only its own robot's columns).
+
+Fallback: a solve that is not ``solved``, or a command that would bring a pair (or a robot and
+a wall) below its distance and closer than now (checked on *all* pairs, after every solve), is
+replaced by a safe stop and reported in the result's ``status``; no exception is raised for a
+bad state, only for malformed input (:class:`SafetyError`). ``fallback="stop_all"`` stops every
+robot (positions unchanged, always safe); ``"stop_component"`` stops the robots of each group
+of interacting robots that contains a violated constraint and keeps the others' commands when
+they pass the check (otherwise all stop).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from ._safety_geometry import (
+    check_walls,
+    max_binding_distance,
+    next_step_violations,
+    pair_redundant,
+    segment_geometry,
+)
+from ._safety_osqp import OSQP_INFINITY, FixedPatternQP
+
+__all__ = [
+    "SafetyConfig",
+    "SafetyError",
+    "SafetyFilter",
+    "SafetyResult",
+    "cvxpy_reference",
+]
+
+Mode = Literal["centralized", "decentralized"]
+Fallback = Literal["stop_all", "stop_component"]
+
+_ROW_TOLERANCE = 1e-4
+"""Slack (in barrier-rate units) under which a constraint counts as satisfied / active."""
+
+
+class SafetyError(ValueError):
+    """Malformed input to the safety filter (bad shapes, non-finite values, bad config)."""
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Settings of :class:`SafetyFilter` (one source of truth; JSON-serialisable)."""
+
+    safe_distance: float = 0.2
+    """Smallest allowed centre-to-centre distance between two robots (2 x robot radius)."""
+    wall_distance: float | None = None
+    """Smallest allowed distance from a robot centre to a wall; ``None`` = ``safe_distance/2``."""
+    gamma: float = 10.0
+    """Barrier gain: ``h`` may shrink at most by the factor ``1 - gamma dt`` per step."""
+    dt: float = 0.05
+    """Control period in seconds; ``gamma * dt <= 1`` is required for discrete-time safety."""
+    v_max: float | None = 0.5
+    """Bound on each velocity component (``|u_i|_inf <= v_max``); ``None`` = unbounded (then
+    no pair is provably redundant and every pair gets a row)."""
+    margin: float = 1e-3
+    """Added to both distances inside the QP, so solver tolerance never eats the real ones."""
+    neighbor_radius: float | None = None
+    """Also drop pairs farther apart than this; ``None`` keeps every pair that can bind (exact).
+    Must be at least ``safe_distance + margin + 2 sqrt(2) v_max dt`` (one step's reach)."""
+    max_neighbors: int = 12
+    """Decentralized mode: pair slots per robot (nearest bindable neighbours first)."""
+    max_walls: int = 4
+    """Wall slots per robot (nearest bindable walls first)."""
+    skin: float = 0.25
+    """Centralized mode: extra radius of the neighbour list, so its pattern (and the OSQP
+    factorisation structure) survives many steps; ``inf`` = all pairs, never rebuilt."""
+    mode: Mode = "centralized"
+    """``"centralized"`` (one joint QP) or ``"decentralized"`` (one small QP per robot)."""
+    eps_abs: float = 1e-4
+    """OSQP absolute tolerance (the 1e-3 ``margin`` absorbs the resulting constraint error)."""
+    eps_rel: float = 1e-4
+    """OSQP relative tolerance."""
+    max_iter: int = 4000
+    """OSQP iteration limit; hitting it is a solver failure (fallback)."""
+    check_termination: int = 10
+    """OSQP checks convergence every this many iterations (25 by default in OSQP; warm-started
+    solves usually converge sooner)."""
+    fallback: Fallback = "stop_all"
+    """What replaces a failed or unsafe solve: ``"stop_all"`` or ``"stop_component"``."""
+
+    def __post_init__(self) -> None:
+        positive = ("safe_distance", "gamma", "dt", "eps_abs", "eps_rel", "skin")
+        for name in positive:
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and value > 0 and not math.isnan(value)):
+                raise SafetyError(f"SafetyConfig.{name} must be a positive number, got {value!r}")
+        for name in ("wall_distance", "v_max", "neighbor_radius"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, int | float) and 0 < value < math.inf):
+                raise SafetyError(
+                    f"SafetyConfig.{name} must be None or a positive finite number, got {value!r}"
+                )
+        if not (isinstance(self.margin, int | float) and 0 <= self.margin < math.inf):
+            raise SafetyError(f"SafetyConfig.margin must be >= 0, got {self.margin!r}")
+        if self.gamma * self.dt > 1.0 + 1e-12:
+            raise SafetyError(
+                f"SafetyConfig.gamma * dt must be <= 1 for discrete-time safety, got "
+                f"{self.gamma} * {self.dt} = {self.gamma * self.dt}"
+            )
+        for name, low in (("max_neighbors", 1), ("max_walls", 0), ("max_iter", 1)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < low:
+                raise SafetyError(f"SafetyConfig.{name} must be an integer >= {low}, got {value!r}")
+        if not isinstance(self.check_termination, int) or self.check_termination < 1:
+            raise SafetyError(
+                f"SafetyConfig.check_termination must be an integer >= 1, "
+                f"got {self.check_termination!r}"
+            )
+        if self.mode not in ("centralized", "decentralized"):
+            raise SafetyError(
+                f"SafetyConfig.mode must be 'centralized' or 'decentralized', got {self.mode!r}"
+            )
+        if self.fallback not in ("stop_all", "stop_component"):
+            raise SafetyError(
+                f"SafetyConfig.fallback must be 'stop_all' or 'stop_component', "
+                f"got {self.fallback!r}"
+            )
+        if self.neighbor_radius is not None and self.v_max is not None:
+            reach = self.safe_distance + self.margin + 2 * math.sqrt(2) * self.v_max * self.dt
+            if self.neighbor_radius < reach:
+                raise SafetyError(
+                    f"SafetyConfig.neighbor_radius={self.neighbor_radius} is below one step's "
+                    f"reach {reach:.6g}: pairs that can collide this step would be dropped"
+                )
+
+    @property
+    def effective_wall_distance(self) -> float:
+        """``wall_distance``, or half of ``safe_distance`` when unset."""
+        return self.safe_distance / 2 if self.wall_distance is None else float(self.wall_distance)
+
+    @property
+    def binding_distance(self) -> float:
+        """Largest centre distance at which a pair constraint can bind (``inf`` if unbounded)."""
+        reach = None if self.v_max is None else 2.0 * self.v_max
+        limit = max_binding_distance(self.gamma, self.safe_distance + self.margin, reach)
+        if self.neighbor_radius is not None:
+            limit = min(limit, float(self.neighbor_radius))
+        return limit
+
+
+@dataclass(frozen=True)
+class SafetyResult:
+    """Filtered command and statistics of one :meth:`SafetyFilter.solve` call."""
+
+    u: np.ndarray
+    """Filtered velocity commands ``(n_robots, 2)``."""
+    status: str
+    """``"solved"``, ``"unconstrained"`` (``u_nom`` clipped to the velocity box already meets
+    every barrier row, so it is the exact optimum and OSQP is not called), or a fallback: ``"fallback_infeasible"`` (the QP is infeasible, e.g.
+    robots already overlapping and boxed in), ``"fallback_solver"`` (iteration limit or other
+    solver failure), ``"fallback_unsafe"`` (the solution failed the next-step distance check)."""
+    solver_status: str
+    """OSQP's own status text (``"skipped"`` when no solve was needed)."""
+    fell_back: bool
+    """Whether the fallback replaced (part of) the solution."""
+    stopped: np.ndarray
+    """``(n_robots,)`` bool: robots whose command the fallback set to zero."""
+    n_constraints: int
+    """Barrier rows with finite bounds in this solve (pairs or pair slots, plus walls)."""
+    n_active: int
+    """Barrier and box rows active at the returned command."""
+    iterations: int
+    """OSQP iterations (0 when skipped)."""
+    solve_time_s: float
+    """Wall time of the whole filter call (geometry, update, solve, check)."""
+    solver_time_s: float
+    """Wall time spent in OSQP's update and solve."""
+    rebuilt: bool
+    """Whether this call had to set the OSQP problem up (first call, or neighbour list
+    outgrown in centralized mode)."""
+    n_dropped: int
+    """Decentralized mode: bindable pairs that found no slot (``max_neighbors`` too small)."""
+
+
+class SafetyFilter:
+    """Minimally invasive CBF filter ``u = argmin ||u - u_nom||^2`` over safe commands.
+
+    Args:
+        n_robots: team size (fixed: the OSQP problem is sized for it).
+        config: settings; defaults to :class:`SafetyConfig`.
+
+    Examples:
+        >>> import numpy as np
+        >>> safety = SafetyFilter(2, SafetyConfig(safe_distance=0.2, v_max=0.5))
+        >>> head_on = np.array([[0.5, 0.0], [-0.5, 0.0]])
+        >>> result = safety.solve(np.array([[0.0, 0.0], [0.3, 0.0]]), head_on)
+        >>> result.status, bool(result.u[0, 0] < 0.5), result.fell_back
+        ('solved', True, False)
+        >>> far = safety.filter(np.array([[0.0, 0.0], [5.0, 0.0]]), head_on)
+        >>> bool(np.allclose(far, head_on))
+        True
+    """
+
+    def __init__(self, n_robots: int, config: SafetyConfig | None = None) -> None:
+        if not isinstance(n_robots, int | np.integer) or n_robots < 1:
+            raise SafetyError(f"n_robots must be a positive integer, got {n_robots!r}")
+        self.n_robots = int(n_robots)
+        self.config = SafetyConfig() if config is None else config
+        cfg = self.config
+        self._distance = cfg.safe_distance + cfg.margin
+        self._wall_distance = cfg.effective_wall_distance + cfg.margin
+        self._pair_reach = None if cfg.v_max is None else 2.0 * cfg.v_max
+        self._upper_i, self._upper_j = np.triu_indices(self.n_robots, 1)
+        self._settings = dict(
+            verbose=False,
+            eps_abs=cfg.eps_abs,
+            eps_rel=cfg.eps_rel,
+            max_iter=cfg.max_iter,
+            check_termination=cfg.check_termination,
+            polishing=False,
+            warm_starting=True,
+        )
+        n_box = 2 * self.n_robots if cfg.v_max is not None else 0
+        self._box_lower = np.full(n_box, -(cfg.v_max or 0.0))
+        self._box_upper = np.full(n_box, cfg.v_max or 0.0)
+        self._box_values = np.ones(n_box)
+        self._no_wall_values = np.zeros(2 * self.n_robots * cfg.max_walls)
+        self._no_wall_upper = np.full(self.n_robots * cfg.max_walls, OSQP_INFINITY)
+        self._slots = min(cfg.max_neighbors, self.n_robots - 1)
+        self._wall_slot_count = self.n_robots * cfg.max_walls
+        self._box_robots = np.repeat(np.arange(self.n_robots), 2)[:n_box]
+        self._qp: FixedPatternQP | None = None
+        self._pattern_row = np.full(len(self._upper_i), -1, dtype=np.intp)
+        self._pattern_pairs = np.zeros(0, dtype=np.intp)
+        self.n_rebuilds = 0
+        """How many times the OSQP problem was set up."""
+        self.last_result: SafetyResult | None = None
+        """The result of the latest :meth:`solve`."""
+        if cfg.mode == "decentralized":
+            self._build_decentralized()
+
+    # ------------------------------------------------------------------ public API
+    def filter(
+        self, positions: np.ndarray, u_nom: np.ndarray, walls: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Safe commands ``(n_robots, 2)`` for ``positions (n_robots, 2)`` and ``u_nom``.
+
+        ``walls``: optional ``(n_walls, 2, 2)`` segment endpoints. See :meth:`solve`.
+        """
+        return self.solve(positions, u_nom, walls).u
+
+    def solve(
+        self, positions: np.ndarray, u_nom: np.ndarray, walls: np.ndarray | None = None
+    ) -> SafetyResult:
+        """Filter ``u_nom`` and return the command with its statistics.
+
+        Args:
+            positions: ``(n_robots, 2)`` robot centres.
+            u_nom: ``(n_robots, 2)`` nominal velocity commands.
+            walls: optional ``(n_walls, 2, 2)`` wall segments (the count may change per call).
+
+        Returns:
+            A :class:`SafetyResult`; never raises for an unsafe or infeasible state.
+
+        Raises:
+            SafetyError: for malformed input (shape, non-finite values).
+        """
+        start = time.perf_counter()
+        positions, u_nom, walls = self._check_input(positions, u_nom, walls)
+        pairs = self._pair_geometry(positions)
+        wall_slots = self._wall_geometry(positions, walls)
+        rows: _Rows | None = None
+        solver_status, iterations, solver_time, rebuilt, n_dropped = "skipped", 0, 0.0, False, 0
+        if not (pairs.bindable.any() or (wall_slots is not None and wall_slots.valid.any())):
+            # Every barrier row is redundant: the QP is separable and its solution is the clip.
+            u, solved = self._clip(u_nom), True
+        else:
+            if self.config.mode == "centralized":
+                rows, rebuilt = self._centralized_rows(pairs, wall_slots)
+            else:
+                rows, n_dropped = self._decentralized_rows(positions, pairs, wall_slots)
+            nominal = self._clip(u_nom)
+            if rows.satisfied_by(nominal):
+                # The box-clipped nominal command minimises the objective over the box and
+                # meets every row: it is the exact optimum, no solve (and no solver error).
+                u, solved = nominal, True
+            else:
+                outcome = self._qp.solve(rows.values, -u_nom.ravel(), self._lower, rows.upper)
+                u = outcome.x.reshape(self.n_robots, 2)
+                solved, solver_status = outcome.solved, outcome.status
+                iterations, solver_time = outcome.iterations, outcome.solver_time_s
+        status = "unconstrained" if solver_status == "skipped" else "solved"
+        if not solved:
+            status = "fallback_infeasible" if "infeasible" in solver_status else "fallback_solver"
+        elif self._unsafe(positions, u, pairs, walls).any():
+            status, solved = "fallback_unsafe", False
+        if solved:
+            stopped = np.zeros(self.n_robots, dtype=bool)
+            n_active = 0 if rows is None else rows.active_count(u)
+            if self._box_values.size:
+                n_active += int(np.count_nonzero(np.abs(u) >= self.config.v_max - _ROW_TOLERANCE))
+        else:
+            infeasible = status == "fallback_infeasible"
+            u, stopped = self._fallback(positions, u, pairs, walls, rows, u_nom, infeasible)
+            n_active = 0
+        result = SafetyResult(
+            u=u,
+            status=status,
+            solver_status=solver_status,
+            fell_back=bool(stopped.any()),
+            stopped=stopped,
+            n_constraints=0 if rows is None else rows.n_finite,
+            n_active=n_active,
+            iterations=iterations,
+            solve_time_s=time.perf_counter() - start,
+            solver_time_s=solver_time,
+            rebuilt=rebuilt,
+            n_dropped=n_dropped,
+        )
+        self.last_result = result
+        return result
+
+    # ------------------------------------------------------------------ helpers
+    def _check_input(
+        self, positions: object, u_nom: object, walls: object
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        arrays = []
+        for name, value in (("positions", positions), ("u_nom", u_nom)):
+            array = np.asarray(value, dtype=float)
+            if array.shape != (self.n_robots, 2):
+                raise SafetyError(f"{name} must have shape ({self.n_robots}, 2), got {array.shape}")
+            # One reduction is cheaper than isfinite().all(); NaN and inf both propagate.
+            if not math.isfinite(float(np.add.reduce(array.ravel()))):
+                finite = np.isfinite(array).all(axis=1)
+                if not finite.all():
+                    robot = int(np.flatnonzero(~finite)[0])
+                    raise SafetyError(f"{name}[{robot}] is not finite: {array[robot].tolist()}")
+            arrays.append(array)
+        if walls is not None:
+            try:
+                walls = check_walls(walls)
+            except ValueError as error:
+                raise SafetyError(str(error)) from None
+            if walls.shape[0] == 0:
+                walls = None
+        return arrays[0], arrays[1], walls
+
+    def _pair_geometry(self, positions: np.ndarray) -> _Pairs:
+        cfg = self.config
+        offsets = positions.take(self._upper_i, axis=0) - positions.take(self._upper_j, axis=0)
+        squares = offsets * offsets
+        distance2 = squares[:, 0] + squares[:, 1]
+        budget = self._budget(distance2, self._distance, cfg.safe_distance)
+        if self._pair_reach is None:
+            bindable = np.ones(budget.shape, dtype=bool)
+        else:
+            absolute = np.abs(offsets)
+            gradient_l1 = 2.0 * (absolute[:, 0] + absolute[:, 1])
+            bindable = ~pair_redundant(budget, gradient_l1, self._pair_reach)
+        if cfg.neighbor_radius is not None:
+            bindable &= distance2 <= cfg.neighbor_radius**2
+        return _Pairs(offsets=offsets, distance2=distance2, budget=budget, bindable=bindable)
+
+    def _budget(self, distance2: np.ndarray, inflated: float, true: float) -> np.ndarray:
+        """Right-hand side ``gamma max(h_inflated, min(h_true, 0))`` of a barrier row.
+
+        Outside the margin band this is the plain ``gamma h``. Inside the band (closer than
+        the inflated distance, not closer than the real one) it is 0: approaching is forbidden
+        but leaving is not demanded, so standing still stays feasible for a jammed robot (a
+        strictly negative bound there would make a squeezed robot infeasible). Below the real
+        distance it is ``gamma h_true < 0``: the robots must separate.
+        """
+        h_true = distance2 - true * true
+        return self.config.gamma * np.maximum(
+            distance2 - inflated * inflated, np.minimum(h_true, 0)
+        )
+
+    def _wall_geometry(self, positions: np.ndarray, walls: np.ndarray | None) -> _WallSlots | None:
+        """Per robot the ``max_walls`` nearest bindable walls, as fixed slots ``(n, W)``."""
+        n, slots = self.n_robots, self.config.max_walls
+        if walls is None or slots == 0:
+            return None
+        offsets = np.zeros((n, slots, 2))
+        budget = np.zeros((n, slots))
+        valid = np.zeros((n, slots), dtype=bool)
+        wall_offsets, distance2 = segment_geometry(positions, walls)
+        wall_budget = self._budget(
+            distance2, self._wall_distance, self.config.effective_wall_distance
+        )
+        bindable = ~pair_redundant(
+            wall_budget, 2.0 * np.abs(wall_offsets).sum(axis=2), self.config.v_max
+        )
+        if bindable.any():
+            keyed = np.where(bindable, distance2, np.inf)
+            take = min(slots, walls.shape[0])
+            order = np.argsort(keyed, axis=1, kind="stable")[:, :take]
+            robots = np.arange(n)[:, None]
+            offsets[:, :take] = wall_offsets[robots, order]
+            budget[:, :take] = wall_budget[robots, order]
+            valid[:, :take] = bindable[robots, order]
+        return _WallSlots(offsets=offsets, budget=budget, valid=valid)
+
+    def _wall_values(self, wall_slots: _WallSlots | None) -> tuple[np.ndarray, np.ndarray]:
+        """Entries and upper bounds of the wall slot rows (unused slots: zero, infinite)."""
+        if wall_slots is None:
+            return self._no_wall_values, self._no_wall_upper
+        upper = np.where(wall_slots.valid, wall_slots.budget, OSQP_INFINITY)
+        return (-2.0 * wall_slots.offsets).ravel(), upper.ravel()
+
+    # ---- centralized
+    def _centralized_rows(self, pairs: _Pairs, wall_slots: _WallSlots | None) -> tuple:
+        bindable = pairs.bindable
+        rebuilt = False
+        if self._qp is None or (self._pattern_row[bindable] < 0).any():
+            self._build_centralized(pairs)
+            rebuilt = True
+        selected = self._pattern_pairs
+        gradient = 2.0 * pairs.offsets.take(selected, axis=0)
+        used = bindable.take(selected)
+        pair_upper = np.where(used, pairs.budget.take(selected), OSQP_INFINITY)
+        wall_values, wall_upper = self._wall_values(wall_slots)
+        rows = _Rows(
+            centralized=True,
+            first=self._upper_i.take(selected),
+            second=self._upper_j.take(selected),
+            pair_offsets=pairs.offsets.take(selected, axis=0),
+            pair_upper=pair_upper,
+            pair_used=used,
+            walls=wall_slots,
+            gamma=self.config.gamma,
+            values=np.concatenate(
+                [
+                    np.concatenate([-gradient, gradient], axis=1).ravel(),
+                    wall_values,
+                    self._box_values,
+                ]
+            ),
+            upper=np.concatenate([pair_upper, wall_upper, self._box_upper]),
+            wall_slot_count=self._wall_slot_count,
+            box_robots=self._box_robots,
+        )
+        if rebuilt:
+            self._qp.warm_start(np.zeros(2 * self.n_robots))
+        return rows, rebuilt
+
+    def _build_centralized(self, pairs: _Pairs) -> None:
+        cfg = self.config
+        radius = cfg.binding_distance + cfg.skin
+        in_list = pairs.bindable | (pairs.distance2 <= radius * radius)
+        selected = np.flatnonzero(in_list)
+        n_pairs = len(selected)
+        i, j = self._upper_i[selected], self._upper_j[selected]
+        pair_rows = np.repeat(np.arange(n_pairs), 4)
+        pair_cols = np.stack([2 * i, 2 * i + 1, 2 * j, 2 * j + 1], axis=1).ravel()
+        self._setup_qp(n_pairs, pair_rows, pair_cols)
+        self._pattern_pairs = selected
+        self._pattern_row[:] = -1
+        self._pattern_row[selected] = np.arange(n_pairs)
+
+    # ---- decentralized
+    def _build_decentralized(self) -> None:
+        n, slots = self.n_robots, self._slots
+        pair_rows = np.repeat(np.arange(n * slots), 2)
+        pair_cols = (2 * np.repeat(np.arange(n), slots)[:, None] + np.arange(2)).ravel()
+        self._setup_qp(n * slots, pair_rows, pair_cols)
+
+    def _decentralized_rows(
+        self, positions: np.ndarray, pairs: _Pairs, wall_slots: _WallSlots | None
+    ) -> tuple:
+        n = self.n_robots
+        partners, valid, n_dropped = self._neighbour_slots(pairs)
+        offsets = positions[:, None, :] - positions[partners]  # (n, slots, 2)
+        distance2 = np.einsum("rsk,rsk->rs", offsets, offsets)
+        budget = self._budget(distance2, self._distance, self.config.safe_distance)
+        pair_upper = np.where(valid, 0.5 * budget, OSQP_INFINITY)
+        wall_values, wall_upper = self._wall_values(wall_slots)
+        rows = _Rows(
+            centralized=False,
+            first=np.broadcast_to(np.arange(n)[:, None], partners.shape),
+            second=partners,
+            pair_offsets=offsets,
+            pair_upper=pair_upper,
+            pair_used=valid,
+            walls=wall_slots,
+            gamma=self.config.gamma,
+            values=np.concatenate([(-2.0 * offsets).ravel(), wall_values, self._box_values]),
+            upper=np.concatenate([pair_upper.ravel(), wall_upper, self._box_upper]),
+            wall_slot_count=self._wall_slot_count,
+            box_robots=self._box_robots,
+        )
+        return rows, n_dropped
+
+    def _neighbour_slots(self, pairs: _Pairs) -> tuple[np.ndarray, np.ndarray, int]:
+        """Mutual nearest bindable neighbours per robot: ``partners (n, slots)``, ``valid``.
+
+        A pair is kept only if each robot has the other among its ``slots`` nearest bindable
+        neighbours, so both halves of its budget are enforced or neither is.
+        """
+        n, slots = self.n_robots, self._slots
+        keyed = np.full((n, n), np.inf)
+        key = np.where(pairs.bindable, pairs.distance2, np.inf)
+        keyed[self._upper_i, self._upper_j] = key
+        keyed[self._upper_j, self._upper_i] = key
+        n_dropped = 0
+        if (np.count_nonzero(np.isfinite(keyed), axis=1) > slots).any():
+            rank = np.argsort(np.argsort(keyed, axis=1, kind="stable"), axis=1, kind="stable")
+            finite = np.isfinite(keyed)
+            keep = finite & (rank < slots) & (rank.T < slots)
+            n_dropped = int(np.count_nonzero(finite & ~keep) // 2)
+            keyed = np.where(keep, keyed, np.inf)
+        partners = np.argsort(keyed, axis=1, kind="stable")[:, :slots]
+        valid = np.isfinite(np.take_along_axis(keyed, partners, axis=1))
+        partners = np.where(valid, partners, np.arange(n)[:, None])
+        return partners, valid, n_dropped
+
+    # ---- shared pieces
+    def _setup_qp(self, n_pair_rows: int, pair_rows: np.ndarray, pair_cols: np.ndarray) -> None:
+        """Set the OSQP problem up: pair rows, then wall slots, then the velocity box."""
+        n, wall_slots = self.n_robots, self.config.max_walls
+        wall_rows = n_pair_rows + np.repeat(np.arange(n * wall_slots), 2)
+        wall_cols = (2 * np.repeat(np.arange(n), wall_slots)[:, None] + np.arange(2)).ravel()
+        n_box = len(self._box_values)
+        box_first = n_pair_rows + n * wall_slots
+        self._qp = FixedPatternQP(
+            2 * n,
+            np.concatenate([pair_rows, wall_rows, box_first + np.arange(n_box)]),
+            np.concatenate([pair_cols, wall_cols, np.arange(n_box)]),
+            box_first + n_box,
+            **self._settings,
+        )
+        self._lower = np.concatenate([np.full(box_first, -OSQP_INFINITY), self._box_lower])
+        self.n_rebuilds += 1
+
+    def _clip(self, u: np.ndarray) -> np.ndarray:
+        v_max = self.config.v_max
+        return u.copy() if v_max is None else np.minimum(np.maximum(u, -v_max), v_max)
+
+    def _unsafe(
+        self, positions: np.ndarray, u: np.ndarray, pairs: _Pairs, walls: np.ndarray | None
+    ) -> np.ndarray:
+        cfg = self.config
+        return next_step_violations(
+            positions,
+            u,
+            cfg.dt,
+            cfg.safe_distance,
+            self._upper_i,
+            self._upper_j,
+            pairs.offsets,
+            pairs.distance2,
+            walls,
+            cfg.effective_wall_distance,
+        )
+
+    def _fallback(
+        self,
+        positions: np.ndarray,
+        u: np.ndarray,
+        pairs: _Pairs,
+        walls: np.ndarray | None,
+        rows: _Rows | None,
+        u_nom: np.ndarray,
+        infeasible: bool,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Stop everyone, or (``stop_component``) stop the groups in trouble and re-solve."""
+        n = self.n_robots
+        stop_all = (np.zeros((n, 2)), np.ones(n, dtype=bool))
+        if self.config.fallback == "stop_all" or rows is None or not self._box_values.size:
+            return stop_all
+        if infeasible:
+            # Rows that OSQP's infeasibility certificate uses: the contradicting constraints.
+            certificate = np.abs(self._qp.infeasibility_certificate())
+            culprits = rows.robots_of_rows(certificate > 1e-6 * max(certificate.max(), 1e-300))
+        else:
+            clipped = self._clip(u) if np.all(np.isfinite(u)) else np.zeros((n, 2))
+            culprits = rows.violating_robots(clipped) | self._unsafe(
+                positions, clipped, pairs, walls
+            )
+        if not culprits.any():
+            return stop_all
+        stopped = _components_touching(n, rows.interaction_edges(), culprits)
+        # Same pattern: pin the stopped robots' velocities to zero and free their rows.
+        upper = rows.without_robots(stopped)
+        fixed = np.repeat(stopped, 2)
+        box_count = len(self._box_values)
+        upper[-box_count:] = np.where(fixed, 0.0, self._box_upper)
+        lower = self._lower.copy()
+        lower[-box_count:] = np.where(fixed, 0.0, self._box_lower)
+        outcome = self._qp.solve(rows.values, -u_nom.ravel(), lower, upper)
+        if not outcome.solved:
+            return stop_all
+        kept = outcome.x.reshape(n, 2).copy()
+        kept[stopped] = 0.0
+        if self._unsafe(positions, kept, pairs, walls).any():
+            return stop_all
+        return kept, stopped
+
+
+def cvxpy_reference(n_robots: int, config: SafetyConfig | None = None, **options: object):
+    """The same QP written in cvxpy with Parameters (DPP): a slow, plain reference.
+
+    Builds ``teamdfa.policies._safety_reference.CvxpySafetyFilter`` (needs ``cvxpy``); every
+    pair and every wall gets a row, nothing is pruned. ``options`` go to its constructor
+    (``n_walls``, ``solver``).
+    """
+    from ._safety_reference import CvxpySafetyFilter
+
+    return CvxpySafetyFilter(n_robots, SafetyConfig() if config is None else config, **options)
+
+
+# ---------------------------------------------------------------------- private data
+@dataclass(frozen=True)
+class _Pairs:
+    """Geometry of all unordered pairs ``i < j`` (upper-triangle order)."""
+
+    offsets: np.ndarray  # (n_pairs, 2) p_i - p_j
+    distance2: np.ndarray  # (n_pairs,)
+    budget: np.ndarray  # (n_pairs,) right-hand side gamma h of the row (see _budget)
+    bindable: np.ndarray  # (n_pairs,) bool: the row can bind
+
+
+@dataclass(frozen=True)
+class _WallSlots:
+    """Wall rows per robot: ``offsets (n, W, 2)`` = p - closest point, ``budget``, ``valid``."""
+
+    offsets: np.ndarray
+    budget: np.ndarray
+    valid: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """The barrier rows of one solve: OSQP data, and enough to check a command against them.
+
+    Pair rows (shape ``S``: ``(m,)`` centralized, ``(n, slots)`` decentralized) read
+    ``-2 offset . (u[first] - u[second]) <= upper`` centralized and ``-2 offset . u[first] <=
+    upper`` decentralized; ``pair_used`` is False for rows left unbounded this step.
+    """
+
+    centralized: bool
+    first: np.ndarray  # S, robot of each pair row
+    second: np.ndarray  # S, its partner
+    pair_offsets: np.ndarray  # S + (2,), p_first - p_second
+    pair_upper: np.ndarray  # S
+    pair_used: np.ndarray  # S, bool
+    walls: _WallSlots | None
+    gamma: float
+    values: np.ndarray  # entries of A in pattern order
+    upper: np.ndarray  # all row upper bounds
+    wall_slot_count: int  # wall rows in the pattern (n * max_walls), used or not
+    box_robots: np.ndarray  # robot of each velocity-box row
+
+    @property
+    def n_finite(self) -> int:
+        walls = 0 if self.walls is None else np.count_nonzero(self.walls.valid)
+        return int(np.count_nonzero(self.pair_used) + walls)
+
+    def slacks(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Upper bound minus left-hand side of used pair rows and wall rows (< 0: violated)."""
+        relative = u[self.first] - u[self.second] if self.centralized else u[self.first]
+        pair_lhs = -2.0 * np.einsum("...k,...k->...", self.pair_offsets, relative)
+        pair_slack = np.where(self.pair_used, self.pair_upper - pair_lhs, np.inf)
+        if self.walls is None:
+            return pair_slack, np.zeros((0, 0))
+        wall_lhs = -2.0 * np.einsum("rsk,rk->rs", self.walls.offsets, u)
+        wall_slack = np.where(self.walls.valid, self.walls.budget - wall_lhs, np.inf)
+        return pair_slack, wall_slack
+
+    def violating_robots(self, u: np.ndarray) -> np.ndarray:
+        """``(n,)`` bool: robots in a row that ``u`` violates by more than the tolerance."""
+        pair_slack, wall_slack = self.slacks(u)
+        bad = np.zeros(u.shape[0], dtype=bool)
+        if wall_slack.size:
+            bad |= (wall_slack < -_ROW_TOLERANCE).any(axis=1)
+        violated = pair_slack < -_ROW_TOLERANCE
+        bad[self.first[violated]] = True
+        bad[self.second[violated]] = True
+        return bad
+
+    def satisfied_by(self, u: np.ndarray) -> bool:
+        """Whether ``u`` meets every used row exactly (no tolerance)."""
+        pair_slack, wall_slack = self.slacks(u)
+        return bool((pair_slack >= 0).all() and (wall_slack >= 0).all())
+
+    def active_count(self, u: np.ndarray) -> int:
+        pair_slack, wall_slack = self.slacks(u)
+        return int(
+            np.count_nonzero(pair_slack <= _ROW_TOLERANCE)
+            + np.count_nonzero(wall_slack <= _ROW_TOLERANCE)
+        )
+
+    def robots_of_rows(self, selected: np.ndarray) -> np.ndarray:
+        """``(n,)`` bool: robots touched by the selected rows (pair, wall, box order)."""
+        n_pairs, n_walls = self.pair_used.size, self.wall_slot_count
+        bad = np.zeros(self.box_robots.size // 2, dtype=bool)
+        pair_rows = selected[:n_pairs].reshape(self.pair_used.shape)
+        bad[self.first[pair_rows]] = True
+        bad[self.second[pair_rows]] = True
+        if n_walls:
+            bad |= selected[n_pairs : n_pairs + n_walls].reshape(bad.size, -1).any(axis=1)
+        bad[self.box_robots[selected[n_pairs + n_walls :]]] = True
+        return bad
+
+    def without_robots(self, stopped: np.ndarray) -> np.ndarray:
+        """Upper bounds with every barrier row of the ``stopped`` robots made infinite."""
+        upper = self.upper.copy()
+        n_pairs = self.pair_used.size
+        pair_rows = (stopped[self.first] | stopped[self.second]).ravel()
+        upper[:n_pairs][pair_rows] = OSQP_INFINITY
+        wall_rows = np.repeat(stopped, self.wall_slot_count // stopped.size)
+        upper[n_pairs : n_pairs + self.wall_slot_count][wall_rows] = OSQP_INFINITY
+        return upper
+
+    def interaction_edges(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.first[self.pair_used], self.second[self.pair_used]
+
+
+def _components_touching(n: int, edges: tuple[np.ndarray, np.ndarray], seeds: np.ndarray):
+    """Robots in a connected component (of the interaction graph) holding a seed robot."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    first, second = edges
+    graph = coo_matrix((np.ones(len(first)), (first, second)), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    return np.isin(labels, np.unique(labels[seeds]))

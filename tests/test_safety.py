@@ -1,0 +1,304 @@
+"""CBF safety filter: safety by simulation, minimality, agreement with cvxpy, fallbacks.
+
+Every test runs real OSQP solves (and real cvxpy/Clarabel solves for the reference).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from teamdfa.policies._safety_geometry import segment_geometry
+from teamdfa.policies.safety import (
+    SafetyConfig,
+    SafetyError,
+    SafetyFilter,
+    SafetyResult,
+    cvxpy_reference,
+)
+
+RADIUS = 0.1
+CONFIG = SafetyConfig(safe_distance=2 * RADIUS, gamma=10.0, dt=0.05, v_max=0.5)
+MODES = ("centralized", "decentralized")
+ARENA = 1.2  # half side of the walled square used by the dense scenes
+
+
+def _box_walls(half: float) -> np.ndarray:
+    corners = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+    return np.stack([corners, np.roll(corners, -1, axis=0)], axis=1)
+
+
+def _min_pair_distance(positions: np.ndarray) -> float:
+    i, j = np.triu_indices(len(positions), 1)
+    if not len(i):
+        return np.inf
+    return float(np.sqrt(((positions[i] - positions[j]) ** 2).sum(axis=1)).min())
+
+
+@st.composite
+def dense_scenes(draw, min_robots=2, max_robots=12, spread=ARENA - 0.15):
+    """Random non-overlapping positions in a square: ``(positions (n, 2), seed)``.
+
+    Draws the team size first and places robots by rejection on a fine grid, so scenes
+    shrink to few robots.
+    """
+    n = draw(st.integers(min_robots, max_robots))
+    seed = draw(st.integers(0, 2**31 - 1))
+    rng = np.random.default_rng(seed)
+    positions: list[np.ndarray] = []
+    spacing = 2 * RADIUS + 0.01
+    while len(positions) < n:
+        candidate = rng.uniform(-spread, spread, size=2)
+        if all(np.linalg.norm(candidate - other) >= spacing for other in positions):
+            positions.append(candidate)
+    return np.array(positions), seed
+
+
+def _adversarial_command(kind: str, positions: np.ndarray, rng: np.random.Generator, step: int):
+    """Nominal commands that push robots into each other or into the walls (at 2 v_max)."""
+    n = len(positions)
+    if kind == "center":
+        target = np.zeros((n, 2))
+    elif kind == "swap":
+        target = -positions[::-1]
+    elif kind == "wall":
+        target = np.tile([[3.0, 0.4]], (n, 1))
+    else:  # random targets that change every 10 steps
+        target = np.random.default_rng(step // 10 + int(rng.integers(1 << 30))).uniform(
+            -2, 2, (n, 2)
+        )
+    direction = target - positions
+    norm = np.linalg.norm(direction, axis=1, keepdims=True)
+    return 1.0 * direction / np.maximum(norm, 1e-9)
+
+
+# ---------------------------------------------------------------------- safety property
+@settings(max_examples=16, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    scene=dense_scenes(),
+    kind=st.sampled_from(["center", "swap", "wall", "random"]),
+    mode=st.sampled_from(MODES),
+    with_walls=st.booleans(),
+)
+def test_no_collision_ever_in_dense_scenes(scene, kind, mode, with_walls):
+    positions, seed = scene
+    rng = np.random.default_rng(seed)
+    walls = _box_walls(ARENA) if with_walls else None
+    config = dataclasses.replace(CONFIG, mode=mode)
+    safety = SafetyFilter(len(positions), config)
+    for step in range(50):
+        u_nom = _adversarial_command(kind, positions, rng, step)
+        result = safety.solve(positions, u_nom, walls)
+        assert result.u.shape == positions.shape
+        positions = positions + result.u * config.dt
+        assert _min_pair_distance(positions) >= 2 * RADIUS - 1e-6, (step, result.status)
+        if walls is not None:
+            _, wall2 = segment_geometry(positions, walls)
+            assert np.sqrt(wall2.min()) >= RADIUS - 1e-6, (step, result.status)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_head_on_pair_slows_down_and_never_touches(mode):
+    safety = SafetyFilter(2, dataclasses.replace(CONFIG, mode=mode))
+    positions = np.array([[-0.5, 0.0], [0.5, 0.0]])
+    u_nom = np.array([[0.5, 0.0], [-0.5, 0.0]])
+    statuses = set()
+    for _ in range(100):
+        result = safety.solve(positions, u_nom)
+        statuses.add(result.status)
+        positions = positions + result.u * CONFIG.dt
+    gap = np.linalg.norm(positions[0] - positions[1])
+    assert 2 * RADIUS <= gap < 2 * RADIUS + 0.01  # they close in, but stop at the margin
+    assert "solved" in statuses and not any(s.startswith("fallback") for s in statuses)
+
+
+# ---------------------------------------------------------------------- minimality
+@settings(max_examples=20, deadline=None)
+@given(
+    n=st.integers(1, 10),
+    seed=st.integers(0, 2**31 - 1),
+    mode=st.sampled_from(MODES),
+)
+def test_safe_nominal_command_is_returned_unchanged(n, seed, mode):
+    rng = np.random.default_rng(seed)
+    positions = np.stack([np.arange(n) * 3.0, rng.uniform(-1, 1, n)], axis=1)
+    u_nom = rng.uniform(-CONFIG.v_max, CONFIG.v_max, (n, 2))
+    walls = np.array([[[-5.0, -20.0], [-5.0, 20.0]]])
+    result = SafetyFilter(n, dataclasses.replace(CONFIG, mode=mode)).solve(positions, u_nom, walls)
+    np.testing.assert_allclose(result.u, u_nom, atol=1e-6)
+    assert result.status == "unconstrained" and not result.fell_back
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_close_but_diverging_robots_keep_their_command(mode):
+    # Close enough for the rows to bind, but the nominal command already satisfies them.
+    positions = np.array([[0.0, 0.0], [0.25, 0.0]])
+    u_nom = np.array([[-0.2, 0.1], [0.3, 0.0]])
+    result = SafetyFilter(2, dataclasses.replace(CONFIG, mode=mode)).solve(positions, u_nom)
+    assert result.status == "unconstrained" and result.n_constraints >= 1
+    np.testing.assert_allclose(result.u, u_nom, atol=1e-6)
+
+
+# ---------------------------------------------------------------------- cvxpy reference
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    scene=dense_scenes(max_robots=9, spread=0.8),
+    mode=st.sampled_from(MODES),
+    with_walls=st.booleans(),
+)
+def test_osqp_agrees_with_cvxpy_reference(scene, mode, with_walls):
+    positions, seed = scene
+    rng = np.random.default_rng(seed)
+    n = len(positions)
+    config = dataclasses.replace(CONFIG, mode=mode, eps_abs=1e-7, eps_rel=1e-7, max_neighbors=11)
+    walls = _box_walls(0.9) if with_walls else None
+    u_nom = rng.uniform(-2 * config.v_max, 2 * config.v_max, (n, 2))
+    result = SafetyFilter(n, config).solve(positions, u_nom, walls)
+    reference = cvxpy_reference(n, config)
+    expected = reference.filter(positions, u_nom, walls)
+    assert reference.status == "optimal"
+    assert result.status in ("solved", "unconstrained") and result.n_dropped == 0
+    np.testing.assert_allclose(result.u, expected, atol=1e-3)
+
+
+def test_reference_agrees_along_a_trajectory_with_rebuilds():
+    """Warm starts and neighbour-list rebuilds do not change the solution."""
+    n = 8
+    rng = np.random.default_rng(3)
+    positions = np.stack([np.linspace(-1.5, 1.5, n), rng.uniform(-0.05, 0.05, n)], axis=1)
+    config = dataclasses.replace(CONFIG, eps_abs=1e-7, eps_rel=1e-7, skin=0.05)
+    safety = SafetyFilter(n, config)
+    reference = cvxpy_reference(n, config)
+    for _ in range(40):
+        u_nom = -positions + rng.normal(0, 0.1, (n, 2))
+        u = safety.filter(positions, u_nom)
+        np.testing.assert_allclose(u, reference.filter(positions, u_nom), atol=1e-3)
+        positions = positions + u * config.dt
+    assert safety.n_rebuilds >= 2
+
+
+def test_public_osqp_wrapper_path_gives_the_same_answer():
+    positions = np.array([[0.0, 0.0], [0.25, 0.0], [0.1, 0.22]])
+    u_nom = np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, -0.5]])
+    config = dataclasses.replace(CONFIG, eps_abs=1e-7, eps_rel=1e-7)
+    fast = SafetyFilter(3, config)
+    slow = SafetyFilter(3, config)
+    slow.solve(positions, u_nom)
+    slow._qp.use_public_api()
+    assert fast._qp is None or fast._qp.fast_path
+    np.testing.assert_allclose(
+        fast.filter(positions, u_nom), slow.filter(positions, u_nom), atol=1e-5
+    )
+
+
+# ---------------------------------------------------------------------- fallbacks
+@pytest.mark.parametrize("mode", MODES)
+def test_squeezed_overlapping_robots_fall_back_to_a_stop(mode):
+    # Two overlapping robots in a corridor narrower than their diameter: no command separates
+    # them, so the QP is infeasible.
+    positions = np.array([[0.0, 0.0], [0.0, 0.05]])
+    walls = np.array([[[-1.0, -0.1], [1.0, -0.1]], [[-1.0, 0.15], [1.0, 0.15]]])
+    config = dataclasses.replace(CONFIG, mode=mode, wall_distance=0.05)
+    result = SafetyFilter(2, config).solve(positions, np.ones((2, 2)), walls)
+    assert isinstance(result, SafetyResult)
+    assert result.status.startswith("fallback") and result.fell_back
+    assert result.stopped.all()
+    np.testing.assert_array_equal(result.u, 0.0)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_coincident_robots_fall_back(mode):
+    positions = np.array([[0.0, 0.0], [0.0, 0.0], [2.0, 0.0]])
+    result = SafetyFilter(3, dataclasses.replace(CONFIG, mode=mode)).solve(
+        positions, np.ones((3, 2)) * 0.1
+    )
+    assert result.status == "fallback_infeasible", result.solver_status
+    np.testing.assert_array_equal(result.u, 0.0)
+
+
+def test_stop_component_keeps_robots_that_are_not_involved():
+    positions = np.array([[0.0, 0.0], [0.0, 0.0], [3.0, 0.0], [3.3, 0.0]])
+    u_nom = np.array([[0.1, 0.0], [0.1, 0.0], [0.0, 0.2], [-0.2, 0.0]])
+    config = dataclasses.replace(CONFIG, fallback="stop_component")
+    result = SafetyFilter(4, config).solve(positions, u_nom)
+    assert result.status == "fallback_infeasible"
+    np.testing.assert_array_equal(result.stopped, [True, True, False, False])
+    np.testing.assert_array_equal(result.u[:2], 0.0)
+    # the other pair still gets a safe, filtered command
+    after = positions[2:] + result.u[2:] * config.dt
+    assert np.linalg.norm(after[0] - after[1]) >= config.safe_distance
+
+
+def test_iteration_limit_is_a_solver_fallback_not_an_exception():
+    positions = np.array([[0.0, 0.0], [0.21, 0.0], [0.1, 0.19]])
+    config = dataclasses.replace(CONFIG, max_iter=1, check_termination=1)
+    result = SafetyFilter(3, config).solve(positions, np.array([[1.0, 0], [-1, 0], [0, -1]]))
+    assert result.status == "fallback_solver" and result.solver_status != "solved"
+    np.testing.assert_array_equal(result.u, 0.0)
+
+
+def test_unsafe_solution_is_caught_by_the_next_step_check():
+    # A neighbour radius that drops a fast pair is rejected by the config ...
+    with pytest.raises(SafetyError, match="neighbor_radius"):
+        dataclasses.replace(CONFIG, neighbor_radius=0.25)
+    # ... and with no margin and a loose tolerance the post-solve check is the last guard:
+    # whatever the solver returns, the step never brings a pair below the safe distance.
+    config = dataclasses.replace(CONFIG, margin=0.0, eps_abs=1e-2, eps_rel=1e-2)
+    safety = SafetyFilter(2, config)
+    positions = np.array([[0.0, 0.0], [0.2 + 1e-7, 0.0]])
+    for _ in range(20):
+        result = safety.solve(positions, np.array([[0.5, 0.0], [-0.5, 0.0]]))
+        assert result.status in ("solved", "fallback_unsafe")
+        positions = positions + result.u * config.dt
+        assert np.linalg.norm(positions[0] - positions[1]) >= 0.2 - 1e-9
+
+
+def test_walls_stop_a_robot_at_the_wall_distance():
+    walls = np.array([[[1.0, -1.0], [1.0, 1.0]]])
+    safety = SafetyFilter(1, CONFIG)
+    position = np.array([[0.0, 0.0]])
+    for _ in range(100):
+        position = position + safety.filter(position, np.array([[0.5, 0.0]]), walls) * CONFIG.dt
+    assert RADIUS <= 1.0 - position[0, 0] < RADIUS + 0.01
+
+
+# ---------------------------------------------------------------------- input errors
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("gamma", 30.0, "gamma \\* dt"),
+        ("safe_distance", -1.0, "safe_distance"),
+        ("mode", "swarm", "mode"),
+        ("fallback", "explode", "fallback"),
+        ("max_neighbors", 0, "max_neighbors"),
+        ("v_max", float("inf"), "v_max"),
+    ],
+)
+def test_bad_config_names_the_field(field, value, match):
+    with pytest.raises(SafetyError, match=match):
+        dataclasses.replace(CONFIG, **{field: value})
+
+
+def test_bad_input_names_the_problem():
+    safety = SafetyFilter(2, CONFIG)
+    good = np.zeros((2, 2))
+    with pytest.raises(SafetyError, match=r"positions must have shape \(2, 2\)"):
+        safety.solve(np.zeros((3, 2)), good)
+    with pytest.raises(SafetyError, match=r"u_nom\[1\] is not finite"):
+        safety.solve(good, np.array([[0.0, 0.0], [np.nan, 0.0]]))
+    with pytest.raises(SafetyError, match="walls must have shape"):
+        safety.solve(good, good, walls=np.zeros((2, 3)))
+    with pytest.raises(SafetyError, match="n_robots"):
+        SafetyFilter(0, CONFIG)
+
+
+def test_config_is_frozen_and_json_friendly():
+    import json
+
+    config = SafetyConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.gamma = 1.0  # type: ignore[misc]
+    assert SafetyConfig(**json.loads(json.dumps(dataclasses.asdict(config)))) == config
