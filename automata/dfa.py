@@ -33,8 +33,10 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-from collections.abc import Hashable, Iterable, Mapping, Sequence
+import gc
+from collections.abc import Hashable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -240,9 +242,7 @@ class DFA:
         """Column of ``event``; raises :class:`SpecError` naming an unknown one."""
         index = self._event_lookup().get(event)
         if index is None:
-            raise SpecError(
-                f"unknown event {event!r} (alphabet: {list(self.events)})", item=event
-            )
+            raise SpecError(f"unknown event {event!r} (alphabet: {list(self.events)})", item=event)
         return index
 
     def state_index(self, state: StateName) -> int:
@@ -337,6 +337,66 @@ class DFA:
             f"initial={self.initial_name!r}, accepting={len(self.accepting)})"
         )
 
+    # ----------------------------------------------------------------- algebra
+    def __and__(self, other: DFA) -> DFA:
+        """Intersection: the reachable product accepting where both accept."""
+        from .product import product
+
+        return product(self, other, accept="and") if isinstance(other, DFA) else NotImplemented
+
+    def __or__(self, other: DFA) -> DFA:
+        """Union: the reachable product accepting where either accepts."""
+        from .product import product
+
+        return product(self, other, accept="or") if isinstance(other, DFA) else NotImplemented
+
+    def __xor__(self, other: DFA) -> DFA:
+        """Symmetric difference: accepting where exactly one accepts."""
+        from .product import product
+
+        return product(self, other, accept="xor") if isinstance(other, DFA) else NotImplemented
+
+    def __sub__(self, other: DFA) -> DFA:
+        """Difference: accepting where ``self`` accepts and ``other`` does not."""
+        from .product import product
+
+        return product(self, other, accept="diff") if isinstance(other, DFA) else NotImplemented
+
+    def __invert__(self) -> DFA:
+        """Complement (same states, accepting set flipped)."""
+        from .ops import complement
+
+        return complement(self)
+
+    @classmethod
+    def _unchecked(
+        cls,
+        events: tuple[str, ...],
+        states: tuple[StateName, ...],
+        table: np.ndarray,
+        initial: int,
+        accepting: frozenset[int],
+        labels: tuple[Hashable, ...] | None = None,
+    ) -> DFA:
+        """A DFA built by this package's algorithms, whose parts are valid by construction.
+
+        Skips the validation of the public constructor (uniqueness of a million
+        tuple names costs more than the algorithm that made them); the table is
+        still frozen.
+        """
+        table = np.ascontiguousarray(table, dtype=TABLE_DTYPE)
+        if table.flags.writeable:
+            table.setflags(write=False)
+        self = object.__new__(cls)
+        object.__setattr__(self, "events", tuple(events))
+        object.__setattr__(self, "states", tuple(states))
+        object.__setattr__(self, "table", table)
+        object.__setattr__(self, "initial", int(initial))
+        object.__setattr__(self, "accepting", frozenset(accepting))
+        object.__setattr__(self, "labels", self.states if labels is None else tuple(labels))
+        object.__setattr__(self, "_hash", [])
+        return self
+
     def replace(self, **changes: object) -> DFA:
         """``dataclasses.replace`` that resets cached lookups."""
         changes.setdefault("_hash", [])
@@ -356,6 +416,22 @@ class DFA:
             cache = {q: i for i, q in enumerate(self.states)}
             object.__setattr__(self, "_states_ix", cache)
         return cache
+
+
+@contextlib.contextmanager
+def gc_paused() -> Iterator[None]:
+    """Pause the cyclic garbage collector while building millions of small tuples.
+
+    Tuples are GC-tracked, so building a million state names would otherwise
+    trigger a few hundred collections (4x the cost of building them).
+    """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def _check_unique(names: Sequence[Hashable], kind: str) -> None:

@@ -2,6 +2,7 @@
 
 import importlib
 import importlib.metadata
+import importlib.util
 import subprocess
 import sys
 import zipfile
@@ -20,10 +21,12 @@ def test_subpackage_imports_from_installed_distribution(name):
     assert importlib.metadata.version("teamdfa")
 
 
-def test_generic_top_level_names_are_not_installed():
+def test_generic_top_level_names_are_not_ours():
+    """``automata`` may well be another library (automata-lib is one); it must not be us."""
     for name in SUBPACKAGES:
-        with pytest.raises(ModuleNotFoundError):
-            importlib.import_module(name)
+        spec = importlib.util.find_spec(name)
+        if spec is not None and spec.origin:
+            assert Path(spec.origin).resolve().parent != ROOT / name, spec.origin
 
 
 def test_wheel_contains_the_namespace(tmp_path):
