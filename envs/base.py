@@ -1,0 +1,590 @@
+"""The batched scenario core shared by every teamdfa environment.
+
+A :class:`Scenario` simulates ``n_envs`` copies of one scenario at once (one pymunk
+space, see :mod:`teamdfa.envs.physics`) and keeps every quantity as a numpy array
+with the copy axis first and the robot axis second. The PettingZoo environment
+(:mod:`teamdfa.envs.parallel`) is a ``n_envs=1`` view of it, and the batched runner
+(:mod:`teamdfa.envs.batched`) uses it directly.
+
+Each step produces, per copy and robot:
+
+* ``obs``: ``(n_envs, n_agents, obs_dim)`` float32, laid out as
+  :attr:`Scenario.observation_layout` says (own position and velocity first, then
+  the relative position of *every* candidate target a sub-task may need; the
+  policy picks its target from its task automaton's state);
+* ``events``: ``(n_envs, n_agents, n_events)`` bool, columns named by
+  :attr:`Scenario.event_names`; the last column is ``"No event"``, set exactly
+  when no other event fired for that robot in that step;
+* ``adjacency``: ``(n_envs, n_agents, n_agents)`` bool, the communication graph
+  ``G_k``: robots closer than ``comm_radius`` (no self-loops), rebuilt every step.
+
+Sub-task rewards. :attr:`Scenario.subtasks` is the sub-task vocabulary (for example
+``("find Red", ..., "go to switch", "go to goal")``). After each step
+:meth:`Scenario.subtask_rewards` is ``(n_envs, n_agents, n_subtasks)``: for every
+robot the dense, shaped reward it *would* get if it pursued each sub-task,
+
+    ``shaping_scale * (phi_prev - phi) + reach_bonus * reached - step_penalty``,
+
+with ``phi`` the (geodesic, around walls) distance still to go for that sub-task
+and ``reached`` true in the step the robot completes it. :meth:`Scenario.rewards_for`
+gathers one sub-task per robot, vectorized; :meth:`Scenario.set_subtasks` stores
+an assignment (used for the per-robot reward in :class:`StepResult` and for
+rendering). The team-level task reward is the change in the number of task
+milestones achieved (gates opened, flags delivered, targets rescued, robots at
+their goals); ``success`` is the whole task done.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from .physics import PhysicsBatch
+
+__all__ = ["ArenaConfig", "EnvConfigError", "Scenario", "StepResult"]
+
+
+class EnvConfigError(ValueError):
+    """An environment configuration or argument is invalid; the message names it."""
+
+
+@dataclass(frozen=True)
+class ArenaConfig:
+    """Settings shared by every scenario (each scenario's config extends this)."""
+
+    n_robots: int = 3
+    """Number of robots in the team."""
+    robot_radius: float = 0.1
+    """Robot radius in metres."""
+    max_speed: float = 0.5
+    """Speed of a unit velocity command in m/s (actions are clipped to norm 1)."""
+    dt: float = 0.1
+    """Duration of one environment step in seconds."""
+    substeps: int = 1
+    """Equal physics substeps per environment step."""
+    velocity_gain: float = 1.0
+    """Fraction of the velocity error the force controller removes per substep."""
+    comm_radius: float = 1.5
+    """Communication radius in metres: the edges of the graph ``G_k``."""
+    max_steps: int = 400
+    """Steps after which an episode is truncated."""
+    wall_radius: float = 0.02
+    """Half thickness of wall and gate segments in metres."""
+    collision_slop: float = 0.002
+    """Overlap (metres) the contact solver tolerates; keep it small in metre units."""
+    solver_iterations: int = 4
+    """Impulse solver iterations per substep."""
+    cell_size: float = 0.3
+    """Pitch in metres of the grid of start and object cells (distinct cells never overlap)."""
+    reward: str = "task"
+    """Per-robot reward the PettingZoo ``step`` returns: ``"task"`` (the team reward) or
+    ``"subtask"`` (each robot's reward for its assigned sub-task)."""
+    shaping_scale: float = 1.0
+    """Sub-task reward per metre of progress towards the sub-task's target."""
+    reach_bonus: float = 1.0
+    """Sub-task reward in the step the sub-task is completed."""
+    step_penalty: float = 0.0
+    """Constant subtracted from every sub-task reward each step."""
+    terminate_on_success: bool = True
+    """End the episode (terminated) when the whole task is done."""
+    layout_seed: int | None = None
+    """None: objects (switches, flags, goals, targets, bays) move to random cells at every
+    reset; an int: one fixed object layout drawn from this seed (robot starts stay random)."""
+    render_scale: int = 80
+    """Pixels per metre in ``rgb_array`` frames."""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`EnvConfigError` naming the first invalid field."""
+        _check_int(self, "n_robots", minimum=1)
+        for name in ("robot_radius", "max_speed", "dt", "comm_radius", "cell_size"):
+            _check_positive(self, name)
+        for name in ("wall_radius", "collision_slop", "shaping_scale", "reach_bonus"):
+            _check_positive(self, name, allow_zero=True)
+        _check_int(self, "substeps", minimum=1)
+        _check_int(self, "max_steps", minimum=1)
+        _check_int(self, "solver_iterations", minimum=1)
+        _check_int(self, "render_scale", minimum=1)
+        if not 0.0 < self.velocity_gain <= 1.0:
+            raise EnvConfigError(f"velocity_gain must be in (0, 1], got {self.velocity_gain!r}")
+        if self.reward not in ("task", "subtask"):
+            raise EnvConfigError(f"reward must be 'task' or 'subtask', got {self.reward!r}")
+        if not isinstance(self.step_penalty, int | float) or math.isnan(self.step_penalty):
+            raise EnvConfigError(f"step_penalty must be a number, got {self.step_penalty!r}")
+        # A robot moving further than half its radius per substep can tunnel through
+        # another robot or a thin wall before a contact exists to stop it.
+        travel = self.max_speed * self.dt / self.substeps
+        if travel > 0.5 * self.robot_radius + 1e-12:
+            raise EnvConfigError(
+                f"max_speed * dt / substeps = {travel:.3g} m exceeds half the robot_radius "
+                f"({0.5 * self.robot_radius:.3g} m): robots could tunnel; raise substeps"
+            )
+        if self.cell_size < 2.2 * self.robot_radius:
+            raise EnvConfigError(
+                f"cell_size {self.cell_size} is below 2.2 * robot_radius: robots in "
+                "neighbouring start cells would overlap"
+            )
+        if self.layout_seed is not None and not isinstance(self.layout_seed, int):
+            raise EnvConfigError(f"layout_seed must be an int or None, got {self.layout_seed!r}")
+
+
+@dataclass
+class StepResult:
+    """What one batched step returns (arrays are fresh copies).
+
+    With auto-reset, a copy whose episode ended in this step is reset at once:
+    ``obs`` and ``adjacency`` are then its new episode's first ones, while
+    ``final_obs`` holds the last observation of the ended episode (``None`` when no
+    copy ended). Events and rewards always belong to the step just taken.
+    """
+
+    obs: np.ndarray
+    """``(n_envs, n_agents, obs_dim)`` float32 observations."""
+    events: np.ndarray
+    """``(n_envs, n_agents, n_events)`` bool event propositions that fired."""
+    adjacency: np.ndarray
+    """``(n_envs, n_agents, n_agents)`` bool communication graph."""
+    task_reward: np.ndarray
+    """``(n_envs,)`` float32 team task reward."""
+    subtask_reward: np.ndarray
+    """``(n_envs, n_agents)`` float32 reward of each robot's assigned sub-task."""
+    terminated: np.ndarray
+    """``(n_envs,)`` bool: task completed (with ``terminate_on_success``)."""
+    truncated: np.ndarray
+    """``(n_envs,)`` bool: ``max_steps`` reached."""
+    success: np.ndarray
+    """``(n_envs,)`` bool: the whole task is done in this step."""
+    final_obs: np.ndarray | None = None
+    """``(n_envs, n_agents, obs_dim)`` last observations of ended episodes, or None."""
+
+
+class Scenario:
+    """Base class: ``n_envs`` copies of a scenario, stepped together.
+
+    Subclasses set :attr:`name` and :attr:`config_class` and implement the hooks
+    ``_build``, ``_reset_copies``, ``_update``, ``_observe``, ``_potential``,
+    ``_reached``, ``_progress``, ``_success`` and ``_draw``.
+
+    Args:
+        config: the scenario's config dataclass.
+        n_envs: number of copies.
+        seed: seed of the copies' random generator (placements, random disruptions).
+    """
+
+    name: ClassVar[str] = ""
+    config_class: ClassVar[type[ArenaConfig]] = ArenaConfig
+    #: Observation fields, in order and contiguous, holding ``points - own position``:
+    #: the scenario keeps ``self.points`` ``(n_envs, n_points, 2)`` up to date.
+    points_fields: ClassVar[tuple[str, ...]] = ()
+    #: Whether ``_update`` needs the positions before the physics step.
+    _needs_previous_pos: ClassVar[bool] = False
+
+    def __init__(self, config: ArenaConfig, n_envs: int = 1, seed: int | None = None) -> None:
+        if not isinstance(config, self.config_class):
+            raise EnvConfigError(
+                f"{self.name} needs a {self.config_class.__name__}, got {type(config).__name__}"
+            )
+        if not isinstance(n_envs, int | np.integer) or n_envs < 1:
+            raise EnvConfigError(f"n_envs must be a positive int, got {n_envs!r}")
+        self.config = config
+        self.n_envs = int(n_envs)
+        self.n_agents = config.n_robots
+        self.rng = np.random.default_rng(seed)
+        self.agents: tuple[str, ...] = self._agent_names()
+        self.event_names: tuple[str, ...] = (*self._event_names(), "No event")
+        self.subtasks: tuple[str, ...] = tuple(self._subtask_names())
+        self.arena, walls, gates = self._build()
+        self.walls = np.asarray(walls, dtype=np.float64).reshape(-1, 4)
+        self.gates = np.asarray(gates, dtype=np.float64).reshape(-1, 4)
+        layout: dict[str, slice] = {}
+        start = 0
+        for field_name, size in (("position", 2), ("velocity", 2), *self._observation_fields()):
+            layout[field_name] = slice(start, start + size)
+            start += size
+        self.observation_layout: dict[str, slice] = layout
+        self.obs_dim = start
+        E, N = self.n_envs, self.n_agents
+        self.physics = PhysicsBatch(
+            E,
+            N,
+            radius=config.robot_radius,
+            walls=self.walls,
+            gates=self.gates,
+            arena=self.arena,
+            dt=config.dt,
+            substeps=config.substeps,
+            wall_radius=config.wall_radius,
+            collision_slop=config.collision_slop,
+            iterations=config.solver_iterations,
+            velocity_gain=config.velocity_gain,
+        )
+        self.gate_open = np.zeros((E, len(self.gates)), dtype=bool)
+        self.obs = np.zeros((E, N, self.obs_dim), dtype=np.float32)
+        self.events = np.zeros((E, N, len(self.event_names)), dtype=bool)
+        self.adjacency = np.zeros((E, N, N), dtype=bool)
+        self.step_count = np.zeros(E, dtype=np.int64)
+        self.subtask_index = np.zeros((E, N), dtype=np.int64)
+        self._subtask_rewards = np.zeros((E, N, len(self.subtasks)), dtype=np.float32)
+        self._phi = np.zeros((E, N, len(self.subtasks)))
+        self._reward_buffer = np.zeros((E, N, len(self.subtasks)))
+        self._flat_rows = np.arange(E * N)
+        self._points = self._points_slice()
+        n_points = (self._points.stop - self._points.start) // 2
+        self._tile = np.tile(np.arange(2), n_points)
+        self._rel = np.zeros((E, N, 2 * n_points))
+        #: ``(n_envs, n_agents, n_points)`` robot-landmark distances, this step.
+        self.point_dist = np.zeros((E, N, n_points))
+        self._progress_value = np.zeros(E)
+        self._not_self = ~np.eye(N, dtype=bool)
+        self._event_column = {name: i for i, name in enumerate(self.event_names)}
+        self._subtask_column = {name: i for i, name in enumerate(self.subtasks)}
+        self.reset(seed=None)
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def pos(self) -> np.ndarray:
+        """``(n_envs, n_agents, 2)`` robot positions in each copy's frame (metres)."""
+        return self.physics.pos
+
+    @property
+    def vel(self) -> np.ndarray:
+        """``(n_envs, n_agents, 2)`` robot velocities (m/s)."""
+        return self.physics.vel
+
+    def reset(
+        self,
+        seed: int | None = None,
+        env_ids: Sequence[int] | np.ndarray | None = None,
+        subtasks: Any = None,
+    ) -> np.ndarray:
+        """Start new episodes; returns ``(n_envs, n_agents, obs_dim)`` observations.
+
+        Args:
+            seed: reseed the generator; with ``env_ids=None`` the physics space is
+                rebuilt too, so the same seed gives the same trajectory bit for bit.
+            env_ids: copies to reset (all when None).
+            subtasks: optional sub-task assignment, as in :meth:`set_subtasks`, or
+                ``"random"`` for a uniformly random sub-task per robot.
+        """
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+            if env_ids is None:
+                self.physics.rebuild()
+                self.gate_open[...] = False
+        ids = np.arange(self.n_envs) if env_ids is None else np.asarray(env_ids, dtype=np.int64)
+        self._reset_envs(ids)
+        if subtasks is not None:
+            self.set_subtasks(subtasks, env_ids=ids)
+        return self.obs.copy()
+
+    def step(self, actions: np.ndarray, autoreset: bool = True) -> StepResult:
+        """Apply velocity commands to every robot of every copy and advance one step.
+
+        Args:
+            actions: ``(n_envs, n_agents, 2)`` commands; a command of norm 1 means
+                ``max_speed`` (longer ones are scaled down to norm 1).
+            autoreset: reset copies whose episode ended (see :class:`StepResult`).
+        """
+        cfg = self.config
+        E, N = self.n_envs, self.n_agents
+        command = np.asarray(actions, dtype=np.float64)
+        if command.shape != (E, N, 2):
+            command = command.reshape(E, N, 2)
+        scale = command[..., 0] ** 2
+        scale += command[..., 1] ** 2
+        np.maximum(scale, 1.0, out=scale)
+        np.sqrt(scale, out=scale)
+        np.divide(cfg.max_speed, scale, out=scale)
+        command = command * scale[..., None]
+        previous = self.physics.pos.copy() if self._needs_previous_pos else None
+        self.physics.step(command)
+        self.step_count += 1
+        self.events[...] = False
+        self._move_points(previous)
+        self._sense()
+        self._update(previous)
+        np.logical_not(self.events[..., :-1].any(axis=-1), out=self.events[..., -1])
+        self.physics.set_gates(self.gate_open)
+        self._refresh(sense=False)
+        phi = self._potential()
+        reward = np.subtract(self._phi, phi, out=self._reward_buffer)
+        if cfg.shaping_scale != 1.0:
+            reward *= cfg.shaping_scale
+        if cfg.reach_bonus:
+            reward += self._reached() * cfg.reach_bonus
+        if cfg.step_penalty:
+            reward -= cfg.step_penalty
+        self._subtask_rewards[...] = reward
+        self._phi = phi
+        progress = self._progress()
+        task_reward = (progress - self._progress_value).astype(np.float32)
+        self._progress_value = progress
+        success = self._success()
+        terminated = success & cfg.terminate_on_success
+        truncated = (self.step_count >= cfg.max_steps) & ~terminated
+        result = StepResult(
+            obs=self.obs.copy(),
+            events=self.events.copy(),
+            adjacency=self.adjacency.copy(),
+            task_reward=task_reward,
+            subtask_reward=self.rewards_for(self.subtask_index),
+            terminated=terminated,
+            truncated=truncated,
+            success=success,
+        )
+        if autoreset:
+            done = terminated | truncated
+            if done.any():
+                ids = np.flatnonzero(done)
+                result.final_obs = result.obs.copy()
+                self._reset_envs(ids)
+                result.obs[ids] = self.obs[ids]
+                result.adjacency[ids] = self.adjacency[ids]
+        return result
+
+    def subtask_rewards(self) -> np.ndarray:
+        """``(n_envs, n_agents, n_subtasks)`` float32 rewards of every sub-task, last step."""
+        return self._subtask_rewards.copy()
+
+    def rewards_for(self, subtask_index: np.ndarray) -> np.ndarray:
+        """Gather each robot's reward for one sub-task each.
+
+        Args:
+            subtask_index: ``(n_envs, n_agents)`` (or broadcastable, e.g.
+                ``(n_agents,)``) integer indices into :attr:`subtasks`.
+
+        Returns:
+            ``(n_envs, n_agents)`` float32 rewards of the last step.
+        """
+        index = np.broadcast_to(np.asarray(subtask_index), (self.n_envs, self.n_agents))
+        if index.dtype.kind not in "iu":
+            raise EnvConfigError(f"sub-task indices must be integers, got dtype {index.dtype}")
+        if index.size and (index.min() < 0 or index.max() >= len(self.subtasks)):
+            raise EnvConfigError(
+                f"sub-task index out of range 0..{len(self.subtasks) - 1}: {index.max()}"
+            )
+        flat = self._subtask_rewards.reshape(-1, len(self.subtasks))
+        return flat[self._flat_rows, index.reshape(-1)].reshape(self.n_envs, self.n_agents)
+
+    def set_subtasks(self, subtasks: Any, env_ids: np.ndarray | None = None) -> None:
+        """Assign a sub-task to every robot (by index or name; broadcast to the copies).
+
+        ``"random"`` draws one uniformly per robot from the copies' generator.
+        """
+        ids = np.arange(self.n_envs) if env_ids is None else np.asarray(env_ids, dtype=np.int64)
+        if isinstance(subtasks, str) and subtasks == "random":
+            index = self.rng.integers(0, len(self.subtasks), size=(len(ids), self.n_agents))
+        else:
+            index = self._subtask_indices(subtasks)
+        self.subtask_index[ids] = np.broadcast_to(index, (len(ids), self.n_agents))
+
+    def event_index(self, name: str) -> int:
+        """Column of event ``name`` in ``events``."""
+        try:
+            return self._event_column[name]
+        except KeyError:
+            raise EnvConfigError(f"unknown event {name!r}; known: {self.event_names}") from None
+
+    def close(self) -> None:
+        """Release nothing (in-process); present for interface parity with workers."""
+
+    def render(self, env_index: int = 0, subtask_colours: Any = None) -> np.ndarray:
+        """An ``(H, W, 3)`` uint8 top-down frame of copy ``env_index``.
+
+        Robots are filled with the colour of their current sub-task (from
+        :meth:`set_subtasks`, or ``subtask_colours``: per-robot indices or RGB tuples).
+        """
+        from .render import render_scenario
+
+        return render_scenario(self, env_index, subtask_colours)
+
+    # ------------------------------------------------------------- shared helpers
+    def _reset_envs(self, ids: np.ndarray) -> None:
+        if len(ids) == 0:
+            return
+        self.step_count[ids] = 0
+        self.gate_open[ids] = False
+        positions = self._reset_copies(ids)
+        self.physics.set_state(ids, positions)
+        self.physics.set_gates(self.gate_open)
+        self.events[ids] = False
+        self.events[ids, :, -1] = True
+        self._refresh()
+        self._phi[ids] = self._potential()[ids]
+        self._progress_value[ids] = self._progress()[ids]
+        self._subtask_rewards[ids] = 0.0
+
+    def _sense(self) -> None:
+        """Relative landmark positions into ``obs`` and their distances into ``point_dist``."""
+        # Broadcasting over a size-2 innermost axis is slow in numpy: tile the
+        # positions to (E, N, 2K) and subtract the flat (E, 1, 2K) landmarks instead.
+        E, _N = self.n_envs, self.n_agents
+        rel = np.subtract(
+            self.points.reshape(E, 1, -1), self.physics.pos[..., self._tile], out=self._rel
+        )
+        self.obs[..., self._points] = rel
+        np.multiply(rel, rel, out=rel)
+        np.add(rel[..., 0::2], rel[..., 1::2], out=self.point_dist)
+        np.sqrt(self.point_dist, out=self.point_dist)
+        self._measure()
+
+    def _refresh(self, sense: bool = True) -> None:
+        """Rebuild the communication graph and the observations from the state."""
+        if sense:
+            self._sense()
+        pos = self.physics.pos
+        x, y = pos[..., 0], pos[..., 1]
+        dx = x[:, :, None] - x[:, None, :]
+        dy = y[:, :, None] - y[:, None, :]
+        dx *= dx
+        dy *= dy
+        dx += dy
+        np.less(dx, self.config.comm_radius**2, out=self.adjacency)
+        self.adjacency &= self._not_self
+        self.obs[..., 0:2] = pos
+        self.obs[..., 2:4] = self.physics.vel
+        self._observe()
+
+    def _subtask_indices(self, subtasks: Any) -> np.ndarray:
+        array = np.asarray(subtasks)
+        if array.dtype.kind in "US":
+            lookup = np.vectorize(self._subtask_lookup, otypes=[np.int64])
+            return lookup(array)
+        if array.dtype.kind not in "iu":
+            raise EnvConfigError(f"sub-tasks must be indices or names, got {subtasks!r}")
+        if array.size and (array.min() < 0 or array.max() >= len(self.subtasks)):
+            raise EnvConfigError(f"sub-task index out of range 0..{len(self.subtasks) - 1}")
+        return array.astype(np.int64)
+
+    def _subtask_lookup(self, name: str) -> int:
+        try:
+            return self._subtask_column[str(name)]
+        except KeyError:
+            raise EnvConfigError(f"unknown sub-task {name!r}; known: {self.subtasks}") from None
+
+    def _cells_in(self, x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
+        """``(n_cells, 2)`` centres of the start/object grid inside a rectangle."""
+        cfg = self.config
+        margin = cfg.robot_radius + cfg.wall_radius + 0.05
+        axes = []
+        for lo, hi in ((x0, x1), (y0, y1)):
+            usable = hi - lo - 2 * margin
+            if usable < 0:
+                return np.zeros((0, 2))
+            count = math.floor(usable / cfg.cell_size + 1e-9) + 1
+            first = lo + margin + (usable - (count - 1) * cfg.cell_size) / 2
+            axes.append(first + cfg.cell_size * np.arange(count))
+        xs, ys = np.meshgrid(axes[0], axes[1], indexing="ij")
+        return np.stack([xs.ravel(), ys.ravel()], axis=1)
+
+    def _draw_cells(self, k: int, n_cells: int, n_objects: int, n_robots: int):
+        """Distinct cell indices: ``(k, n_objects)`` for objects, ``(k, n_robots)`` for robots.
+
+        With ``layout_seed`` the object cells are the same in every copy and episode.
+        """
+        keys = self.rng.random((k, n_cells))
+        if self.config.layout_seed is not None:
+            fixed = np.random.default_rng(self.config.layout_seed).permutation(n_cells)[:n_objects]
+            objects = np.broadcast_to(fixed, (k, n_objects))
+            keys[:, fixed] = 2.0  # never drawn for robots
+            robots = np.argsort(keys, axis=1, kind="stable")[:, :n_robots]
+            return objects, robots
+        order = np.argsort(keys, axis=1, kind="stable")
+        return order[:, :n_objects], order[:, n_objects : n_objects + n_robots]
+
+    def _points_slice(self) -> slice:
+        """The contiguous observation fields named in ``points_fields``."""
+        layout = self.observation_layout
+        slices = [layout[name] for name in self.points_fields]
+        for before, after in itertools.pairwise(slices):
+            if before.stop != after.start:
+                raise RuntimeError(f"{self.name}: points_fields must be contiguous")
+        return slice(slices[0].start, slices[-1].stop)
+
+    # ------------------------------------------------------------ subclass hooks
+    def _agent_names(self) -> tuple[str, ...]:
+        return tuple(f"robot_{i}" for i in range(self.n_agents))
+
+    def _event_names(self) -> Sequence[str]:
+        raise NotImplementedError
+
+    def _subtask_names(self) -> Sequence[str]:
+        raise NotImplementedError
+
+    def _observation_fields(self) -> Sequence[tuple[str, int]]:
+        raise NotImplementedError
+
+    def _build(self):
+        """Return ``((width, height), walls (n, 4), gates (m, 4))``."""
+        raise NotImplementedError
+
+    def _reset_copies(self, ids: np.ndarray) -> np.ndarray:
+        """Reset scenario state of copies ``ids``; return ``(k, n_agents, 2)`` starts."""
+        raise NotImplementedError
+
+    def _move_points(self, previous_pos: np.ndarray | None) -> None:
+        """After physics, before ``_sense``: move landmarks that move (carried objects)."""
+
+    def _measure(self) -> None:
+        """After ``_sense`` (at reset too): per-robot measurements beyond ``points``."""
+
+    def _update(self, previous_pos: np.ndarray) -> None:
+        """After physics and ``_sense``: update the state, fill ``events``, set ``gate_open``."""
+        raise NotImplementedError
+
+    def _observe(self) -> None:
+        """Fill ``obs`` beyond position and velocity."""
+        raise NotImplementedError
+
+    def _potential(self) -> np.ndarray:
+        """``(n_envs, n_agents, n_subtasks)`` distance still to go per sub-task."""
+        raise NotImplementedError
+
+    def _reached(self) -> np.ndarray:
+        """``(n_envs, n_agents, n_subtasks)`` bool: sub-task completed in this step."""
+        raise NotImplementedError
+
+    def _progress(self) -> np.ndarray:
+        """``(n_envs,)`` float number of task milestones achieved."""
+        raise NotImplementedError
+
+    def _success(self) -> np.ndarray:
+        """``(n_envs,)`` bool: the whole task is done."""
+        raise NotImplementedError
+
+    def _draw(self, canvas, e: int) -> None:
+        """Draw the scenario's objects of copy ``e`` on a :class:`render.Canvas`."""
+
+
+def _check_int(config: Any, name: str, minimum: int) -> None:
+    value = getattr(config, name)
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise EnvConfigError(f"{name} must be an int >= {minimum}, got {value!r}")
+
+
+def _check_positive(config: Any, name: str, allow_zero: bool = False) -> None:
+    value = getattr(config, name)
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or value < 0 or (value == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise EnvConfigError(f"{name} must be a finite number {bound}, got {value!r}")
+
+
+def config_fields(config_class: type) -> tuple[str, ...]:
+    """Names of a config dataclass's fields."""
+    return tuple(f.name for f in dataclasses.fields(config_class))
+
+
+def norm(vectors: np.ndarray) -> np.ndarray:
+    """Euclidean norm over a last axis of size 2 (faster than ``np.linalg.norm``)."""
+    out = vectors[..., 0] ** 2
+    out += vectors[..., 1] ** 2
+    return np.sqrt(out, out=out)

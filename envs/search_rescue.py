@@ -1,0 +1,271 @@
+"""The search-and-rescue scenario (paper, Sec. V-C, Table I).
+
+A heterogeneous team (by default 2 scouts and 2 carriers; robots ``0..n_scouts-1``
+are the scouts) must discover targets hidden in an open arena and carry each to its
+assigned bay. A target is *found* for good once a scout comes within
+``sensing_radius``; until then no robot observes it. A carrier within
+``attach_radius`` of a found target is attached to it (to its nearest one only); a
+target is *lifted* while ``carriers_to_lift`` carriers are attached together, and
+then moves with the mean displacement of its attached carriers. A lifted target
+within ``bay_radius`` of its bay is *rescued* and stays there.
+
+Events: ``"Target i found"`` (a scout entering sensing range of target i),
+``"Target i lifted"`` (a carrier that becomes part of a lift of target i),
+``"Target i rescued"`` (every robot within sensing range of target i when it is
+rescued), ``"No event"``. Sub-tasks: ``"find target i"``, ``"lift target i"``,
+``"carry target i to bay"``. Shaped rewards use the true target positions (a
+reward may be privileged; observations are not).
+
+Examples:
+    >>> import numpy as np
+    >>> env = SearchRescue(SearchRescueConfig(), seed=0)
+    >>> env.agents
+    ('scout_0', 'scout_1', 'carrier_0', 'carrier_1')
+    >>> env.event_names[:3]
+    ('Target 1 found', 'Target 2 found', 'Target 1 lifted')
+    >>> env.step(np.zeros((1, 4, 2))).obs.shape
+    (1, 4, 21)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .base import ArenaConfig, EnvConfigError, Scenario, _check_int, _check_positive, norm
+from .render import COLOURS
+
+__all__ = ["SearchRescue", "SearchRescueConfig"]
+
+_TARGET_COLOURS = ("Orange", "Magenta", "Cyan", "Brown")
+
+
+@dataclass(frozen=True)
+class SearchRescueConfig(ArenaConfig):
+    """Search-and-rescue settings (plus the shared :class:`ArenaConfig` fields)."""
+
+    n_robots: int = 4
+    """Number of robots: ``n_scouts`` scouts, the others carriers."""
+    n_scouts: int | None = None
+    """Number of scouts (robots ``0..n_scouts-1``); None means ``n_robots // 2``."""
+    n_targets: int = 2
+    """Number of targets (and of bays, one assigned to each target)."""
+    width: float = 6.0
+    """Arena width in metres."""
+    height: float = 6.0
+    """Arena height in metres."""
+    sensing_radius: float = 0.8
+    """A scout this close to a target finds it; robots this close see a rescue."""
+    attach_radius: float = 0.3
+    """A carrier this close to a found target is attached to it (metres)."""
+    carriers_to_lift: int = 2
+    """Carriers that must be attached together for a target to move."""
+    bay_radius: float = 0.3
+    """A lifted target this close to its bay is rescued (metres)."""
+    max_steps: int = 800
+    """Steps after which an episode is truncated."""
+
+    def validate(self) -> None:
+        """Raise :class:`EnvConfigError` naming the first invalid field."""
+        super().validate()
+        _check_int(self, "n_targets", minimum=1)
+        _check_int(self, "carriers_to_lift", minimum=1)
+        for name in ("width", "height", "sensing_radius", "attach_radius", "bay_radius"):
+            _check_positive(self, name)
+        if self.n_targets > len(_TARGET_COLOURS):
+            raise EnvConfigError(
+                f"n_targets must be at most {len(_TARGET_COLOURS)}, got {self.n_targets}"
+            )
+        scouts = self.scouts
+        if isinstance(scouts, bool) or not isinstance(scouts, int) or scouts < 1:
+            raise EnvConfigError(f"n_scouts must be an int >= 1, got {self.n_scouts!r}")
+        if self.n_robots - scouts < self.carriers_to_lift:
+            raise EnvConfigError(
+                f"n_robots {self.n_robots} with {scouts} scouts leaves fewer carriers than "
+                f"carriers_to_lift={self.carriers_to_lift}"
+            )
+        if self.attach_radius <= self.robot_radius:
+            raise EnvConfigError(
+                f"attach_radius {self.attach_radius} must exceed robot_radius {self.robot_radius}"
+            )
+
+    @property
+    def scouts(self) -> int:
+        """The number of scouts (``n_scouts`` resolved)."""
+        return self.n_robots // 2 if self.n_scouts is None else self.n_scouts
+
+
+class SearchRescue(Scenario):
+    """Batched search-and-rescue scenario; see the module docstring."""
+
+    name = "search_rescue"
+    config_class = SearchRescueConfig
+    points_fields = ("targets", "bays")
+    _needs_previous_pos = True
+
+    def _agent_names(self):
+        s = self.config.scouts
+        return (
+            *(f"scout_{i}" for i in range(s)),
+            *(f"carrier_{i}" for i in range(self.n_agents - s)),
+        )
+
+    def _event_names(self):
+        T = range(1, self.config.n_targets + 1)
+        return (
+            *(f"Target {i} found" for i in T),
+            *(f"Target {i} lifted" for i in T),
+            *(f"Target {i} rescued" for i in T),
+        )
+
+    def _subtask_names(self):
+        T = range(1, self.config.n_targets + 1)
+        return (
+            *(f"find target {i}" for i in T),
+            *(f"lift target {i}" for i in T),
+            *(f"carry target {i} to bay" for i in T),
+        )
+
+    def _observation_fields(self):
+        T = self.config.n_targets
+        return (
+            ("targets", 2 * T),
+            ("bays", 2 * T),
+            ("is_scout", 1),
+            ("found", T),
+            ("lifted", T),
+            ("rescued", T),
+            ("attached", T),
+        )
+
+    def _build(self):
+        cfg = self.config
+        W, H = cfg.width, cfg.height
+        walls = [(0, 0, W, 0), (W, 0, W, H), (W, H, 0, H), (0, H, 0, 0)]
+        self.cells = self._cells_in(0, W, 0, H)
+        T, N, E = cfg.n_targets, cfg.n_robots, self.n_envs
+        if 2 * T + N > len(self.cells):
+            raise EnvConfigError(
+                f"n_robots {N} plus {2 * T} targets and bays exceed the {len(self.cells)} start "
+                f"cells (cell_size={cfg.cell_size})"
+            )
+        self.is_scout = np.arange(N) < cfg.scouts
+        self.target_pos = np.zeros((E, T, 2))
+        self.bay_pos = np.zeros((E, T, 2))
+        self.found = np.zeros((E, T), dtype=bool)
+        self.lifted = np.zeros((E, T), dtype=bool)
+        self.rescued = np.zeros((E, T), dtype=bool)
+        self.attached = np.zeros((E, N, T), dtype=bool)
+        self._in_sense = np.zeros((E, N, T), dtype=bool)
+        self._lifting = np.zeros((E, N, T), dtype=bool)
+        self._entered = np.zeros((E, N, T), dtype=bool)
+        self.points = np.zeros((E, 2 * T, 2))
+        self._low = np.full(2, cfg.robot_radius)
+        self._high = np.array([W, H]) - cfg.robot_radius
+        return (W, H), np.array(walls, dtype=float), np.zeros((0, 4))
+
+    def _reset_copies(self, ids):
+        T = self.config.n_targets
+        objects, robots = self._draw_cells(len(ids), len(self.cells), 2 * T, self.n_agents)
+        self.target_pos[ids] = self.cells[objects[:, :T]]
+        self.bay_pos[ids] = self.cells[objects[:, T:]]
+        for array in (
+            self.found,
+            self.lifted,
+            self.rescued,
+            self.attached,
+            self._in_sense,
+            self._lifting,
+        ):
+            array[ids] = False
+        self.points[ids, :T] = self.target_pos[ids]
+        self.points[ids, T:] = self.bay_pos[ids]
+        return self.cells[robots]
+
+    def _move_points(self, previous_pos):
+        # Lifted targets follow their carriers (attachment as of the previous step).
+        if self.lifted.any():
+            weight = (self.attached & self.lifted[:, None, :]).astype(np.float64)
+            moved = np.einsum("ent,enc->etc", weight, self.physics.pos - previous_pos)
+            count = np.maximum(weight.sum(axis=1), 1.0)[..., None]
+            np.clip(self.target_pos + moved / count, self._low, self._high, out=self.target_pos)
+            self.points[:, : self.config.n_targets] = self.target_pos
+
+    def _measure(self):
+        # Hidden (not yet found) targets are not observed: zero their relative position.
+        targets = self.observation_layout["targets"]
+        self.obs[..., targets] *= np.repeat(self.found, 2, axis=1)[:, None, :]
+
+    def _update(self, previous_pos):
+        cfg = self.config
+        T = cfg.n_targets
+        events = self.events
+        distance = self.point_dist[..., :T]  # (E, N, T)
+        sense = distance < cfg.sensing_radius
+        self._entered = sense & ~self._in_sense
+        events[..., :T] = self._entered & self.is_scout[None, :, None]
+        self._in_sense = sense
+        newly_found = (sense & self.is_scout[None, :, None]).any(axis=1) & ~self.found
+        self.found |= newly_found
+        attached = (distance < cfg.attach_radius) & ~self.is_scout[None, :, None]
+        attached &= (self.found & ~self.rescued)[:, None, :]
+        if T > 1:
+            attached &= distance <= distance.min(axis=2, keepdims=True)
+        lifted = attached.sum(axis=1) >= cfg.carriers_to_lift
+        lifting = attached & lifted[:, None, :]
+        events[..., T : 2 * T] = lifting & ~self._lifting
+        self._lifting = lifting
+        at_bay = norm(self.target_pos - self.bay_pos) < cfg.bay_radius
+        rescued_now = lifted & at_bay
+        if rescued_now.any():
+            self.rescued |= rescued_now
+            events[..., 2 * T : 3 * T] = sense & rescued_now[:, None, :]
+            lifted &= ~rescued_now
+            attached &= ~rescued_now[:, None, :]
+        self.lifted = lifted
+        self.attached = attached
+        if newly_found.any():  # reveal the found targets in this step's observation
+            self._sense()
+
+    def _observe(self):
+        layout = self.observation_layout
+        obs = self.obs
+        obs[..., layout["is_scout"]] = self.is_scout[None, :, None]
+        obs[..., layout["found"]] = self.found[:, None, :]
+        obs[..., layout["lifted"]] = self.lifted[:, None, :]
+        obs[..., layout["rescued"]] = self.rescued[:, None, :]
+        obs[..., layout["attached"]] = self.attached
+
+    def _potential(self):
+        T = self.config.n_targets
+        to_target = self.point_dist[..., :T]  # (E, N, T), true positions (privileged)
+        to_bay = norm(self.target_pos - self.bay_pos)[:, None, :]
+        return np.concatenate([to_target, to_target, to_target + to_bay], axis=-1)
+
+    def _reached(self):
+        T = self.config.n_targets
+        return np.concatenate([self._entered, self.events[..., T : 3 * T]], axis=-1)
+
+    def _progress(self):
+        milestones = self.found.sum(1) + (self.lifted | self.rescued).sum(1) + self.rescued.sum(1)
+        return milestones.astype(np.float64)
+
+    def _success(self):
+        return self.rescued.all(axis=1)
+
+    def _draw(self, canvas, e):
+        cfg = self.config
+        for t in range(cfg.n_targets):
+            colour = COLOURS[_TARGET_COLOURS[t]]
+            canvas.square(self.bay_pos[e, t], cfg.bay_radius, colour, filled=False)
+            if self.found[e, t]:
+                canvas.cross(self.target_pos[e, t], 0.12, colour, width=3)
+            else:
+                canvas.cross(self.target_pos[e, t], 0.08, (215, 215, 215), width=1)
+            canvas.circle(self.target_pos[e, t], cfg.attach_radius, (230, 230, 230), filled=False)
+        for r in range(self.n_agents):
+            if self.is_scout[r]:
+                canvas.circle(
+                    self.physics.pos[e, r], cfg.sensing_radius, (225, 235, 250), filled=False
+                )

@@ -1,0 +1,529 @@
+"""Tests of the teamdfa.envs scenarios: API, determinism, physics, events, rewards, rendering."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+from teamdfa.envs import (
+    SCENARIOS,
+    EnvConfigError,
+    RenderError,
+    make,
+    make_batched,
+    make_config,
+    make_scenario,
+    record_episode,
+    save_episode,
+)
+from teamdfa.envs.render import ffmpeg_available
+from teamdfa.envs.retrieve_flag import FLAG_AT_HOME, FLAG_CARRIED, FLAG_DELIVERED
+
+EVENT_NAMES = {
+    "multi_room": ("Yellow switch", "Orange switch", "Violet switch", "Goal", "No event"),
+    "retrieve_flag": ("Red", "Green", "Blue", "Purple", "Switch", "Flag lost", "Goal", "No event"),
+    "search_rescue": (
+        "Target 1 found",
+        "Target 2 found",
+        "Target 1 lifted",
+        "Target 2 lifted",
+        "Target 1 rescued",
+        "Target 2 rescued",
+        "No event",
+    ),
+}
+
+
+def _random_rollout(env, seed: int, steps: int):
+    """Seeded random actions through the PettingZoo API; returns every output."""
+    rng = np.random.default_rng(seed)
+    observations, infos = env.reset(seed=seed)
+    trace = [observations, infos]
+    for _ in range(steps):
+        if not env.agents:
+            break
+        actions = {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.agents}
+        trace.append(env.step(actions))
+    return trace
+
+
+def _assert_same(a, b):
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for key in a:
+            _assert_same(a[key], b[key])
+    elif isinstance(a, tuple | list):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            _assert_same(x, y)
+    elif isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    else:
+        assert a == b
+
+
+# ----------------------------------------------------------------- API and registry
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_parallel_api_and_seed_test(name):
+    parallel_api_test(make(name), num_cycles=60)
+    parallel_seed_test(lambda: make(name))
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_event_names_and_subtasks(name):
+    env = make(name)
+    assert env.event_names == EVENT_NAMES[name]
+    assert len(env.subtasks) == len(set(env.subtasks)) > 0
+    observations, infos = env.reset(seed=0)
+    for agent in env.agents:
+        assert infos[agent]["event_names"] == ("No event",)
+        assert infos[agent]["events"].shape == (len(env.event_names),)
+        assert observations[agent].shape == (env.core.obs_dim,)
+    layout = env.observation_layout
+    assert layout["position"] == slice(0, 2) and layout["velocity"] == slice(2, 4)
+    assert max(s.stop for s in layout.values()) == env.core.obs_dim
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_same_seed_same_trajectory_bit_for_bit(name):
+    first = _random_rollout(make(name), seed=7, steps=150)
+    second = _random_rollout(make(name), seed=7, steps=150)
+    _assert_same(first, second)
+    # The same env object reset with the same seed replays it too (no stale contacts).
+    env = make(name)
+    _random_rollout(env, seed=3, steps=40)
+    _assert_same(_random_rollout(env, seed=7, steps=150), first)
+    other = _random_rollout(make(name), seed=8, steps=5)
+    assert not np.array_equal(other[0][env.possible_agents[0]], first[0][env.possible_agents[0]])
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_batched_runner_is_deterministic(name):
+    def rollout():
+        batch = make_batched(name, n_envs=6, seed=1, n_robots=4)
+        rng = np.random.default_rng(0)
+        out = [batch.reset(seed=5, subtasks="random")]
+        for _ in range(60):
+            result = batch.step(rng.uniform(-1, 1, (6, 4, 2)))
+            out += [result.obs, result.events, result.subtask_reward, result.task_reward]
+        return out
+
+    for a, b in zip(rollout(), rollout(), strict=True):
+        assert np.array_equal(a, b)
+
+
+def test_unknown_scenario_key_and_values_are_named():
+    with pytest.raises(EnvConfigError, match="unknown scenario 'nope'"):
+        make("nope")
+    with pytest.raises(EnvConfigError, match=r"unknown multi_room config key\(s\) \['colour'\]"):
+        make("multi_room", colour="red")
+    with pytest.raises(EnvConfigError, match="comm_radius"):
+        make("search_rescue", comm_radius=-1.0)
+    with pytest.raises(EnvConfigError, match="robot_radius"):
+        make("retrieve_flag", robot_radius=-0.1)
+    with pytest.raises(EnvConfigError, match="start cells in room 1"):
+        make("multi_room", n_robots=36, start="room1")
+    with pytest.raises(EnvConfigError, match="start cells of the open area"):
+        make("retrieve_flag", n_robots=300)
+    with pytest.raises(EnvConfigError, match="tunnel"):
+        make("multi_room", max_speed=5.0)
+    with pytest.raises(EnvConfigError, match="unknown start 'room9'"):
+        make("multi_room", start="room9")
+    with pytest.raises(EnvConfigError, match="task flag 'Pink'"):
+        make("retrieve_flag", task_flags=("Pink",))
+    with pytest.raises(EnvConfigError, match="carriers_to_lift"):
+        make("search_rescue", n_robots=3, n_scouts=2)
+    assert issubclass(EnvConfigError, ValueError)
+
+
+@given(
+    name=st.sampled_from(SCENARIOS),
+    field=st.sampled_from(["robot_radius", "comm_radius", "dt", "max_speed", "cell_size"]),
+    value=st.one_of(st.floats(max_value=0.0), st.just(float("nan")), st.just(float("inf"))),
+)
+@settings(max_examples=25, deadline=None)
+def test_any_non_positive_size_is_rejected_by_name(name, field, value):
+    with pytest.raises(EnvConfigError, match=field):
+        make_config(name, **{field: value})
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_team_size_is_one_argument_and_obs_dim_is_fixed(name):
+    dims = set()
+    for n in (3, 6, 9, 12):
+        n_robots = max(n, 4) if name == "search_rescue" else n
+        env = make(name, n_robots=n_robots)
+        env.reset(seed=0)
+        assert len(env.agents) == n_robots
+        dims.add(env.core.obs_dim)
+    assert len(dims) == 1  # a policy trained with 3 robots runs with 12
+
+
+# ------------------------------------------------------------------- physics
+def _rooms_and_gates(core):
+    w = core.config.room_width
+    return np.floor(core.pos[..., 0] / w).astype(int), core.gate_open.copy()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_robots_never_cross_walls_or_each_other(seed):
+    """Random velocity commands: no robot leaves its room except through an open door."""
+    core = make_scenario("multi_room", n_envs=8, seed=seed, n_robots=6, start="random")
+    cfg = core.config
+    r = cfg.robot_radius
+    low, high = (cfg.room_height - cfg.door_width) / 2, (cfg.room_height + cfg.door_width) / 2
+    rng = np.random.default_rng(seed)
+    room, gates = _rooms_and_gates(core)
+    command = rng.uniform(-1, 1, (8, 6, 2))
+    for step in range(300):
+        if step % 10 == 0:  # persistent pushes, so robots really lean on walls and on each other
+            command = rng.uniform(-1, 1, (8, 6, 2)) * 3
+        core.step(command, autoreset=False)
+        new_room, new_gates = _rooms_and_gates(core)
+        x, y = core.pos[..., 0], core.pos[..., 1]
+        assert (x > 0).all() and (x < cfg.n_rooms * cfg.room_width).all()
+        assert (y > 0).all() and (y < cfg.room_height).all()
+        moved = np.argwhere(new_room != room)
+        for e, i in moved:
+            door = min(room[e, i], new_room[e, i])
+            assert abs(int(new_room[e, i]) - int(room[e, i])) == 1
+            assert gates[e, door] or new_gates[e, door], "crossed a closed gate"
+            assert low - r <= y[e, i] <= high + r, "crossed a wall outside the door"
+        diff = core.pos[:, :, None] - core.pos[:, None]
+        distance = np.sqrt((diff**2).sum(-1)) + np.eye(6) * 10
+        # One step moves a robot at most r/2 before contacts exist (config check), so
+        # two robots overlap by at most about r: centres stay well apart.
+        assert distance.min() > 0.75 * r, "two robots passed into each other"
+        room, gates = new_room, new_gates
+
+
+@given(
+    commands=st.lists(st.tuples(st.floats(-1, 1), st.floats(-1, 1)), min_size=2, max_size=2),
+    steps=st.integers(10, 60),
+)
+@settings(max_examples=15, deadline=None)
+def test_head_on_robots_do_not_tunnel(commands, steps):
+    """Two robots in a closed room pushed with any constant commands stay apart and inside."""
+    core = make_scenario("multi_room", n_envs=1, seed=0, n_robots=2, start="room1")
+    core.physics.set_state(np.array([0]), np.array([[[0.7, 1.0], [1.3, 1.0]]]))
+    action = np.array(commands)[None] * 3
+    for _ in range(steps):
+        core.step(action, autoreset=False)
+        gap = np.linalg.norm(core.pos[0, 0] - core.pos[0, 1])
+        assert gap > 0.75 * core.config.robot_radius
+        assert (core.pos[0, :, 0] < core.config.room_width).all() or core.gate_open[0, 0]
+
+
+def test_velocity_command_is_tracked_in_free_space():
+    core = make_scenario("search_rescue", n_envs=1, seed=0)
+    core.physics.set_state(np.array([0]), np.array([[[1, 1], [1, 3], [3, 1], [3, 3]]], float))
+    core.step(np.tile([0.6, -0.8], (1, 4, 1)), autoreset=False)
+    np.testing.assert_allclose(core.vel[0], np.tile([0.3, -0.4], (4, 1)), atol=1e-9)
+    core.step(np.tile([3.0, 4.0], (1, 4, 1)), autoreset=False)  # clipped to norm 1
+    np.testing.assert_allclose(np.linalg.norm(core.vel[0], axis=1), core.config.max_speed)
+
+
+# ------------------------------------------------------------ scripted episodes
+def _toward(rel, gain=4.0):
+    return np.clip(rel * gain, -1, 1)
+
+
+def _multi_room_policy(core):
+    cfg, layout = core.config, core.observation_layout
+    n = cfg.n_rooms - 1
+    obs = core.obs
+    stage = int(obs[0, 0, layout["gates_open"]].sum())
+    actions = np.zeros((core.n_envs, core.n_agents, 2))
+    for i in range(core.n_agents):
+        o = obs[0, i]
+        room = int(o[0] // cfg.room_width)
+        target_room = stage if stage < n else n
+        if stage < n:
+            target = o[layout["switches"]].reshape(n, 2)[stage]
+        else:
+            target = o[layout["goal"]]
+        if room != target_room:
+            door = o[layout["doors"]].reshape(n, 2)[room if room < target_room else room - 1]
+            target = door + np.array([0.4 if room < target_room else -0.4, 0.0])
+        actions[0, i] = _toward(target)
+    return actions
+
+
+def test_multi_room_scripted_team_opens_every_room_and_reaches_goals():
+    env = make("multi_room", n_robots=3, start="room1")
+    env.reset(seed=2)
+    core = env.core
+    seen = set()
+    for _ in range(core.config.max_steps):
+        _, _rewards, terminations, _, infos = env.step(
+            dict(zip(env.possible_agents, _multi_room_policy(core)[0], strict=True))
+        )
+        for info in infos.values():
+            seen.update(info["event_names"])
+        if any(terminations.values()):
+            break
+    assert core.gate_open[0].all()
+    assert {"Yellow switch", "Orange switch", "Violet switch", "Goal"} <= seen
+    assert any(terminations.values()) and not env.agents
+    assert infos["robot_0"]["success"]
+
+
+def test_multi_room_geodesic_potential_matches_reference():
+    core = make_scenario("multi_room", n_envs=4, seed=3, n_robots=5)
+    cfg = core.config
+    w = cfg.room_width
+    doors = core.doors
+    phi = core._potential()
+    for e in range(4):
+        for i in range(5):
+            p = core.pos[e, i]
+            room = int(np.clip(p[0] // w, 0, cfg.n_rooms - 1))
+            targets = [*core.switch_pos[e], core.goal_pos[e, i]]
+            for s, (target, target_room) in enumerate(zip(targets, [0, 1, 2, 3], strict=True)):
+                path = [p]
+                step = 1 if target_room > room else -1
+                for r in range(room, target_room, step):
+                    path.append(doors[r if step > 0 else r - 1])
+                path.append(target)
+                expected = sum(np.linalg.norm(b - a) for a, b in itertools.pairwise(path))
+                assert phi[e, i, s] == pytest.approx(expected, abs=1e-9)
+
+
+def test_retrieve_flag_pick_lose_deliver_and_goal():
+    env = make("retrieve_flag", n_robots=3, task_flags=("Purple",), flag_lost_steps=(30,))
+    env.reset(seed=4)
+    core = env.core
+    layout = core.observation_layout
+    purple = core.config.flags.index("Purple")
+    seen: list[set] = []
+    lost_seen = False
+    for _ in range(core.config.max_steps):
+        obs = core.obs[0]
+        actions = {}
+        for i, agent in enumerate(env.possible_agents):
+            o = obs[i]
+            if not core.flag_state[0, purple] >= FLAG_CARRIED:
+                target = o[layout["flags"]].reshape(-1, 2)[purple]
+            elif core.flag_state[0, purple] == FLAG_CARRIED:
+                target = o[layout["switch"]]
+            elif o[0] < core.wall_x:
+                target = o[layout["door"]] + (0.4, 0.0)
+            else:
+                target = o[layout["goal"]]
+            actions[agent] = _toward(target)
+        _, _, terminations, _, infos = env.step(actions)
+        seen.append(set().union(*(info["event_names"] for info in infos.values())))
+        if "Flag lost" in seen[-1]:
+            lost_seen = True
+            assert core.flag_state[0, purple] == FLAG_AT_HOME
+            np.testing.assert_allclose(core.flag_positions()[0, purple], core.flag_home[0, purple])
+        if any(terminations.values()):
+            break
+    assert lost_seen and len(seen) > 30 and "Flag lost" in seen[29]
+    assert core.flag_state[0, purple] == FLAG_DELIVERED and core.gate_open[0, 0]
+    order = [
+        next(k for k, s in enumerate(seen) if name in s) for name in ("Purple", "Switch", "Goal")
+    ]
+    assert order == sorted(order)
+    assert sum("Purple" in s for s in seen) >= 2  # found again after the loss
+    assert infos["robot_0"]["success"]
+
+
+def test_retrieve_flag_injected_loss_and_sequence_variant():
+    core = make_scenario("retrieve_flag", n_envs=3, seed=0, task_flags=("Blue", "Green"))
+    blue, green = core.config.flags.index("Blue"), core.config.flags.index("Green")
+    core.flag_state[:, blue] = FLAG_CARRIED
+    core.flag_carrier[:, blue] = 1
+    core.inject_flag_lost([1])
+    result = core.step(np.zeros((3, 3, 2)), autoreset=False)
+    lost = core.event_index("Flag lost")
+    assert result.events[1, :, lost].all() and not result.events[[0, 2], :, lost].any()
+    assert core.flag_state[1, blue] == FLAG_AT_HOME and core.flag_state[0, blue] == FLAG_CARRIED
+    core.flag_state[0, blue] = FLAG_DELIVERED
+    core.step(np.zeros((3, 3, 2)), autoreset=False)
+    assert not core.gate_open[0, 0]  # green still missing
+    core.flag_state[0, green] = FLAG_DELIVERED
+    core.step(np.zeros((3, 3, 2)), autoreset=False)
+    assert core.gate_open[0, 0]
+
+
+def test_search_rescue_hidden_targets_lift_and_rescue():
+    core = make_scenario("search_rescue", n_envs=1, seed=5, layout_seed=1)
+    layout = core.observation_layout
+    assert not core.obs[0, :, layout["targets"]].any()  # hidden at the start
+    seen = set()
+    for _ in range(core.config.max_steps):
+        actions = np.zeros((1, 4, 2))
+        pending = [t for t in range(2) if not core.rescued[0, t]]
+        if not pending:
+            break
+        t = pending[0]
+        for i in range(4):
+            if core.is_scout[i]:
+                goal = core.target_pos[0, t] if not core.found[0, t] else core.pos[0, i]
+            elif not core.lifted[0, t]:
+                goal = core.target_pos[0, t] + (0.12 if i == 2 else -0.12, 0.0)
+            else:
+                goal = core.pos[0, i] + core.bay_pos[0, t] - core.target_pos[0, t]
+            actions[0, i] = _toward(goal - core.pos[0, i])
+        result = core.step(actions, autoreset=False)
+        seen.update(n for n, f in zip(core.event_names, result.events[0].any(0), strict=True) if f)
+        if core.found[0, t]:
+            rel = core.obs[0, 0, layout["targets"]].reshape(2, 2)[t]
+            np.testing.assert_allclose(rel, core.target_pos[0, t] - core.pos[0, 0], atol=1e-5)
+        assert not (core.lifted[0] & ~core.found[0]).any()
+    assert core.rescued[0].all() and result.success[0]
+    assert set(EVENT_NAMES["search_rescue"][:-1]) <= seen
+
+
+# ------------------------------------------------------------------ rewards
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_subtask_rewards_vectorized_and_shaped(name):
+    core = make_scenario(name, n_envs=5, seed=0)
+    S = len(core.subtasks)
+    result = core.step(np.zeros((5, core.n_agents, 2)))
+    all_rewards = core.subtask_rewards()
+    assert all_rewards.shape == (5, core.n_agents, S) and all_rewards.dtype == np.float32
+    index = np.random.default_rng(0).integers(0, S, (5, core.n_agents))
+    np.testing.assert_array_equal(
+        core.rewards_for(index), np.take_along_axis(all_rewards, index[..., None], -1)[..., 0]
+    )
+    assert result.subtask_reward.shape == (5, core.n_agents)
+    # Moving straight at a sub-task's landmark is rewarded for that sub-task.
+    s = 0  # first sub-task: a switch / flag / target
+    straight = np.isclose(core._potential()[..., s], core.point_dist[..., s])  # no wall between
+    assert straight.any()
+    target = core.points[:, None, s] if name != "search_rescue" else core.target_pos[:, None, 0]
+    for _ in range(2):  # a command moves the robot from the next step on (velocity state)
+        core.step(_toward(target - core.pos, gain=100.0), autoreset=False)
+    gained = core.rewards_for(np.full((5, core.n_agents), s))
+    assert (gained[straight] > 0).mean() > 0.8
+    with pytest.raises(EnvConfigError, match="out of range"):
+        core.rewards_for(np.full((5, core.n_agents), S))
+    with pytest.raises(EnvConfigError, match="unknown sub-task"):
+        core.set_subtasks(["nope"] * core.n_agents)
+
+
+def test_pettingzoo_subtask_reward_mode_and_infos():
+    env = make("retrieve_flag", reward="subtask")
+    env.reset(seed=0, options={"subtasks": ["find Blue", "go to switch", "go to goal"]})
+    _, rewards, _, _, infos = env.step({a: np.array([0.5, 0.0], np.float32) for a in env.agents})
+    assert infos["robot_1"]["subtask"] == "go to switch"
+    for i, agent in enumerate(env.possible_agents):
+        name = infos[agent]["subtask"]
+        assert rewards[agent] == pytest.approx(infos[agent]["subtask_rewards"][name])
+        assert rewards[agent] == pytest.approx(env.rewards_for([0, 4, 5])[i])
+    adjacency = env.adjacency
+    assert (adjacency == adjacency.T).all() and not adjacency.diagonal().any()
+    for i, agent in enumerate(env.possible_agents):
+        expected = tuple(env.possible_agents[j] for j in np.flatnonzero(adjacency[i]))
+        assert infos[agent]["neighbours"] == expected
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_no_event_fires_exactly_when_nothing_else_does(name):
+    core = (
+        make_scenario(name, n_envs=16, seed=1, flag_lost_prob=0.05)
+        if name == "retrieve_flag"
+        else (make_scenario(name, n_envs=16, seed=1))
+    )
+    rng = np.random.default_rng(1)
+    fired_any = False
+    for _ in range(120):
+        result = core.step(rng.uniform(-1, 1, (16, core.n_agents, 2)))
+        others = result.events[..., :-1].any(-1)
+        np.testing.assert_array_equal(result.events[..., -1], ~others)
+        fired_any |= others.any()
+    assert fired_any
+
+
+def test_autoreset_returns_final_obs_and_fresh_episode():
+    core = make_scenario("multi_room", n_envs=3, seed=0, max_steps=5)
+    for _ in range(4):
+        result = core.step(np.ones((3, 3, 2)))
+        assert result.final_obs is None
+    result = core.step(np.ones((3, 3, 2)))
+    assert result.truncated.all() and result.final_obs is not None
+    assert (core.step_count == 0).all()
+    np.testing.assert_array_equal(result.obs, core.obs)
+    assert not np.array_equal(result.final_obs, result.obs)
+
+
+# ------------------------------------------------------------------ batched runner
+def test_subprocess_runner_matches_interface_and_is_reproducible():
+    with make_batched("search_rescue", n_envs=6, n_workers=2, seed=0) as batch:
+        rng = np.random.default_rng(0)
+        actions = rng.uniform(-1, 1, (20, 6, 4, 2))
+        runs = []
+        for _ in range(2):
+            out = [batch.reset(seed=11, subtasks="random")]
+            for k in range(20):
+                result = batch.step(actions[k])
+                out += [result.obs, result.events, result.adjacency, result.subtask_reward]
+            runs.append(out)
+        for a, b in zip(*runs, strict=True):
+            assert np.array_equal(a, b)
+        assert result.obs.shape == (6, 4, batch.obs_dim)
+        assert batch.subtask_rewards().shape == (6, 4, len(batch.subtasks))
+        np.testing.assert_array_equal(batch.rewards_for(batch.subtask_index), result.subtask_reward)
+
+
+# ------------------------------------------------------------------ rendering
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_render_draws_robots_in_subtask_colours(name, tmp_path):
+    env = make(name, render_mode="rgb_array", render_scale=40)
+    env.reset(seed=0)
+    red = (255, 0, 0)
+    frame = env.core.render(0, subtask_colours=np.tile(red, (env.core.n_agents, 1)))
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    assert (frame == red).all(-1).sum() > env.core.n_agents * 5
+    rng = np.random.default_rng(0)
+    frames = record_episode(
+        env, lambda obs: rng.uniform(-1, 1, (len(obs), 2)), tmp_path / "e.gif", seed=0, max_steps=4
+    )
+    assert len(frames) == 5
+    import imageio
+
+    # Pillow merges identical consecutive frames (adding up their durations).
+    assert 2 <= imageio.v3.imread(tmp_path / "e.gif", index=None).shape[0] <= 5
+    if ffmpeg_available():
+        save_episode(frames, tmp_path / "e.mp4")
+        assert (tmp_path / "e.mp4").stat().st_size > 0
+    else:
+        with pytest.raises(RenderError, match="ffmpeg"):
+            save_episode(frames, tmp_path / "e.mp4")
+    with pytest.raises(RenderError, match="unknown episode format"):
+        save_episode(frames, tmp_path / "e.avi")
+
+
+def test_config_dataclasses_are_frozen_and_documented():
+    import ast
+    import inspect
+
+    from teamdfa.envs import base, multi_room, retrieve_flag, search_rescue
+
+    for _module, cls in (
+        (base, base.ArenaConfig),
+        (multi_room, multi_room.MultiRoomConfig),
+        (retrieve_flag, retrieve_flag.RetrieveFlagConfig),
+        (search_rescue, search_rescue.SearchRescueConfig),
+    ):
+        assert cls.__dataclass_params__.frozen
+        tree = ast.parse(inspect.getsource(cls))
+        body = tree.body[0].body
+        documented = {
+            node.target.id
+            for node, after in itertools.pairwise(body)
+            if isinstance(node, ast.AnnAssign)
+            and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant)
+        }
+        own = {f.name for f in dataclasses.fields(cls)} & {
+            n.target.id for n in body if isinstance(n, ast.AnnAssign)
+        }
+        assert own <= documented, own - documented
