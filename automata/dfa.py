@@ -36,6 +36,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import gc
+import operator
 from collections.abc import Hashable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -267,10 +268,13 @@ class DFA:
 
     def accepting_mask(self) -> np.ndarray:
         """Boolean ``(n_states,)`` array, True at accepting states."""
-        mask = np.zeros(self.n_states, dtype=bool)
-        if self.accepting:
-            mask[np.fromiter(self.accepting, dtype=np.int64)] = True
-        return mask
+        cache = self.__dict__.get("_accepting_mask")
+        if cache is None:
+            cache = np.zeros(self.n_states, dtype=bool)
+            if self.accepting:
+                cache[np.fromiter(self.accepting, dtype=np.int64, count=len(self.accepting))] = True
+            object.__setattr__(self, "_accepting_mask", cache)
+        return cache.copy()
 
     # ---------------------------------------------------------------- semantics
     def run(self, word: Iterable[str], start: int | None = None) -> tuple[int, ...]:
@@ -416,6 +420,16 @@ class DFA:
             cache = {q: i for i, q in enumerate(self.states)}
             object.__setattr__(self, "_states_ix", cache)
         return cache
+
+
+def pick(values: Sequence, index: np.ndarray | Sequence[int]) -> tuple:
+    """``tuple(values[i] for i in index)`` at C speed (names of a million states)."""
+    index = index.tolist() if isinstance(index, np.ndarray) else list(index)
+    if not index:
+        return ()
+    if len(index) == 1:
+        return (values[index[0]],)
+    return operator.itemgetter(*index)(values)
 
 
 @contextlib.contextmanager

@@ -41,7 +41,7 @@ from typing import Literal
 
 import numpy as np
 
-from .dfa import DFA
+from .dfa import DFA, pick
 from .errors import SpecError
 from .ops import canonical
 
@@ -76,20 +76,23 @@ def minimize(d: DFA, by: By = "language") -> DFA:
     """
     c = canonical(d)
     blocks = partition(c, by=by, canonical_input=True)
-    _, first = np.unique(blocks, return_index=True)
-    representatives = np.sort(first)
-    rank = np.empty(blocks.max() + 1, dtype=np.int64)
-    rank[blocks[representatives]] = np.arange(representatives.size)
-    new_block = rank[blocks]
-    if representatives.size == c.n_states:
+    count = int(blocks.max()) + 1
+    if count == c.n_states:
         return c
+    # Least member of each block: scatter indices in reverse, the last write wins.
+    first = np.empty(count, dtype=np.int64)
+    first[blocks[::-1]] = np.arange(c.n_states - 1, -1, -1)
+    if not np.array_equal(blocks[first], np.arange(count)):  # pragma: no cover - numpy contract
+        _, first = np.unique(blocks, return_index=True)
+    representatives = np.sort(first)
+    rank = np.empty(count, dtype=np.int64)
+    rank[blocks[representatives]] = np.arange(count)
+    new_block = rank[blocks]
     table = new_block[c.table[representatives]]
-    accepting = np.unique(
-        new_block[np.fromiter(c.accepting, dtype=np.int64, count=len(c.accepting))]
-    )
+    accepting = np.flatnonzero(c.accepting_mask()[representatives])
     index = representatives.tolist()
-    states = tuple(c.states[q] for q in index)
-    labels = states if c.labels is c.states else tuple(c.labels[q] for q in index)
+    states = pick(c.states, index)
+    labels = states if c.labels is c.states else pick(c.labels, index)
     return DFA._unchecked(
         events=c.events,
         states=states,
@@ -161,7 +164,7 @@ def _refine(
     while True:
         if count == n or n_events == 0:
             return blocks
-        refined, refined_count = _moore_round(blocks, successors)
+        refined, refined_count = _moore_round(blocks, successors, count)
         growth = refined_count - count
         if growth == 0:
             return blocks
@@ -179,30 +182,59 @@ def _refine(
         blocks, count = refined, refined_count
 
 
-def _moore_round(blocks: np.ndarray, successors: list[np.ndarray]) -> tuple[np.ndarray, int]:
-    """One Moore round: group states by (block, block of each successor)."""
+def _moore_round(
+    blocks: np.ndarray, successors: list[np.ndarray], count: int | None = None
+) -> tuple[np.ndarray, int]:
+    """One Moore round: group states by (block, block of each successor).
+
+    While the signature fits 63 bits it is packed exactly; beyond, it is hashed
+    to 64 bits and the grouping is checked against the true signatures (only
+    states sharing a group can be victims of a collision), with an exact
+    fallback if the check fails.
+    """
     n = blocks.shape[0]
+    if count is None:
+        count = int(blocks.max()) + 1
     successor_blocks = [blocks[s] for s in successors]
-    multipliers = _MULTIPLIERS[: len(successors) + 1]
-    with np.errstate(over="ignore"):
-        signature = blocks.astype(np.uint64) * multipliers[0]
-        for column, multiplier in zip(successor_blocks, multipliers[1:], strict=True):
-            signature += column.astype(np.uint64) * multiplier
+    bits = max(1, (count - 1).bit_length())
+    packed = bits * (len(successors) + 1) <= 63
+    if packed:
+        signature = blocks.astype(np.int64)
+        for column in successor_blocks:
+            signature <<= bits
+            signature |= column
+        if bits * (len(successors) + 1) <= 22:
+            # Few possible signatures: group by counting instead of sorting.
+            present = np.bincount(signature, minlength=1 << (bits * (len(successors) + 1))) > 0
+            ids = np.cumsum(present) - 1
+            refined = ids[signature].astype(np.int32)
+            return refined, int(ids[-1]) + 1
+    else:
+        multipliers = _MULTIPLIERS[: len(successors) + 1]
+        with np.errstate(over="ignore"):
+            signature = blocks.astype(np.uint64) * multipliers[0]
+            for column, multiplier in zip(successor_blocks, multipliers[1:], strict=True):
+                signature += column.astype(np.uint64) * multiplier
     order = np.argsort(signature)
     ordered = signature[order]
     boundary = np.empty(n, dtype=bool)
     boundary[0] = True
     np.not_equal(ordered[1:], ordered[:-1], out=boundary[1:])
     ids_sorted = np.cumsum(boundary) - 1
-    refined = np.empty(n, dtype=np.int64)
+    refined = np.empty(n, dtype=np.int32 if n < 1 << 31 else np.int64)
     refined[order] = ids_sorted
-    count = int(ids_sorted[-1]) + 1
-    representative = order[np.flatnonzero(boundary)][refined]
-    exact = np.array_equal(blocks[representative], blocks) and all(
-        np.array_equal(column[representative], column) for column in successor_blocks
+    new_count = int(ids_sorted[-1]) + 1
+    if packed:
+        return refined, new_count
+    starts = np.flatnonzero(boundary)
+    sizes = np.diff(np.append(starts, n))
+    shared = order[np.repeat(sizes, sizes) > 1]  # states not alone in their group
+    representative = order[starts][refined[shared]]
+    exact = np.array_equal(blocks[representative], blocks[shared]) and all(
+        np.array_equal(column[representative], column[shared]) for column in successor_blocks
     )
     if exact:
-        return refined, count
+        return refined, new_count
     return _moore_round_exact(blocks, successor_blocks)
 
 
@@ -268,11 +300,12 @@ def _hopcroft(
             base = e * stride
             touched = []
             for q in members:
-                lo = offsets_v[base + q]
-                hi = offsets_v[base + q + 1]
-                for p in sources_v[lo:hi].tolist():
+                for j in range(offsets_v[base + q], offsets_v[base + q + 1]):
+                    p = sources_v[j]
                     b = block_v[p]
                     m = middle_v[b]
+                    if end_v[b] - first_v[b] == 1:
+                        continue  # a singleton never splits
                     i = location_v[p]
                     if i >= m:
                         if m == first_v[b]:

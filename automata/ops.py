@@ -24,7 +24,7 @@ from collections.abc import Callable, Hashable, Iterable, Mapping
 
 import numpy as np
 
-from .dfa import DFA, StateName
+from .dfa import DFA, StateName, pick
 from .errors import SpecError
 from .product import explore
 
@@ -106,11 +106,11 @@ def coreachable(d: DFA, *, sink: StateName = "sink") -> DFA:
     table[remap[survivor]] = remap[survivor]
     return DFA._unchecked(
         events=d.events,
-        states=tuple(d.states[q] for q in kept.tolist()),
+        states=pick(d.states, kept),
         table=table,
         initial=int(remap[d.initial]),
         accepting=frozenset(int(remap[q]) for q in d.accepting),
-        labels=tuple(d.labels[q] for q in kept.tolist()),
+        labels=pick(d.labels, kept),
     )
 
 
@@ -256,18 +256,16 @@ def _renumbered(d: DFA, order: np.ndarray, table: np.ndarray) -> DFA:
     """``d`` restricted to ``order`` (old indices), with ``table`` already in new indices."""
     position = np.full(d.n_states, -1, dtype=np.int64)
     position[order] = np.arange(order.size)
-    accepting = position[np.fromiter(d.accepting, dtype=np.int64, count=len(d.accepting))]
+    accepting = np.flatnonzero(d.accepting_mask()[order])
     index = order.tolist()
-    states = d.states
-    labels = d.labels
-    new_states = tuple(states[q] for q in index)
-    new_labels = new_states if labels is states else tuple(labels[q] for q in index)
+    new_states = pick(d.states, index)
+    new_labels = new_states if d.labels is d.states else pick(d.labels, index)
     return DFA._unchecked(
         events=d.events,
         states=new_states,
         table=table,
         initial=int(position[d.initial]),
-        accepting=frozenset(accepting[accepting >= 0].tolist()),
+        accepting=frozenset(accepting.tolist()),
         labels=new_labels,
     )
 

@@ -2,12 +2,12 @@
 
 Algorithm: breadth-first exploration of the synchronous product from the tuple of
 initial states, layer by layer. A product state ``(q_1, ..., q_k)`` is encoded
-as one mixed-radix ``int64`` code ``sum(q_i * stride_i)``; a layer's successor
+as one mixed-radix integer code ``sum(q_i * stride_i)``; a layer's successor
 codes are computed for all events at once with numpy, looked up in a visited map
-(a dense array when the code space is small, a dict otherwise) and the new ones
-are numbered in order of first appearance. Frontiers of a few states (long
-chains) are handled by a scalar loop, so deep products do not pay numpy's
-per-call overhead once per layer. The numbering is exactly the one of a FIFO
+(a dense array when the code space is small, else an open-addressing hash table
+probed in numpy) and the new ones are numbered in order of first appearance.
+Frontiers of a few states (long chains) are handled by a scalar loop, so deep
+products do not pay numpy's per-call overhead once per layer. The numbering is exactly the one of a FIFO
 breadth-first search that tries events in alphabet order, so product state ``i``
 is the ``i``-th state in shortlex order of its least access word: the same
 exploration gives :mod:`.search` its shortest, lexicographically least
@@ -42,7 +42,7 @@ import numpy as np
 from .dfa import DFA, gc_paused
 from .errors import SpecError
 
-__all__ = ["Accept", "compose", "product"]
+__all__ = ["Accept", "Exploration", "align", "compose", "explore", "product"]
 
 Accept = Literal["and", "or", "xor", "diff"] | Callable[[tuple[bool, ...]], bool]
 
@@ -242,25 +242,31 @@ class _Search:
     """The state of one exploration: growable arrays plus a visited map."""
 
     def __init__(self, tables, strides, sizes, n_events, universe, stop, build_table):
-        self.tables = [np.ascontiguousarray(t, dtype=np.int64) for t in tables]
-        self.flat = [memoryview(t.reshape(-1)) for t in self.tables]
+        # Successor tables pre-multiplied by their stride, so a successor code is a
+        # sum of gathers; int32 when the codes fit (half the memory traffic).
+        code_dtype = np.int32 if universe < 1 << 31 else np.int64
+        self.scaled = [
+            np.ascontiguousarray(t, dtype=code_dtype) * code_dtype(s)
+            if s != 1
+            else np.ascontiguousarray(t, dtype=code_dtype)
+            for t, s in zip(tables, strides, strict=True)
+        ]
+        self.flat = [
+            memoryview(np.ascontiguousarray(t, dtype=code_dtype).reshape(-1)) for t in tables
+        ]
         self.strides = strides
         self.sizes = sizes
         self.n_events = n_events
         self.stop = stop
         self.build_table = build_table
-        self.dense = universe <= _DENSE_LIMIT
-        if self.dense:
-            self.visited = np.full(universe, -1, dtype=np.int32)
-            self.visited_view = memoryview(self.visited)
-        else:
-            self.visited_map: dict[int, int] = {}
+        self.visited = _DenseMap(universe) if universe <= _DENSE_LIMIT else _HashMap()
         capacity = 1024
         self.codes = np.empty(capacity, dtype=np.int64)
         self.parent = np.empty(capacity, dtype=np.int64)
         self.parent_event = np.empty(capacity, dtype=np.int64)
         self.table = np.empty((capacity if build_table else 0, n_events), dtype=np.int32)
         self.count = 0
+        self.scalar_ranges: list[tuple[int, int]] = []
         self.checked = 0  # states [0, checked) have been tested against ``stop``
         self.hit = -1
 
@@ -313,7 +319,10 @@ class _Search:
                 if self.hit >= 0 or self._check_stop(self.count):
                     break
         n = self.count
-        table = self.table[:n].copy() if self.build_table else None
+        table = None
+        if self.build_table:
+            self._fill_rows(n)
+            table = self.table[:n].copy()
         return Exploration(
             codes=self.codes[:n],
             strides=self.strides,
@@ -324,58 +333,30 @@ class _Search:
         )
 
     def _visit_set(self, code: int, index: int) -> None:
-        if self.dense:
-            self.visited_view[code] = index
-        else:
-            self.visited_map[code] = index
+        self.visited.set(code, index)
 
     def _layer(self, lo: int, hi: int) -> int:
         """Expand states ``[lo, hi)`` with numpy; returns ``hi``."""
         n_events = self.n_events
         frontier = self.codes[lo:hi]
-        succ = np.zeros((hi - lo, n_events), dtype=np.int64)
-        for table, stride, size in zip(self.tables, self.strides, self.sizes, strict=True):
-            component = frontier // stride % size if stride != 1 else frontier % size
-            if stride == 1:
-                succ += table[component]
-            else:
-                succ += table[component] * stride
-        flat = succ.reshape(-1)
-        if self.dense:
-            ids = self.visited[flat].astype(np.int64)
-        else:
-            get = self.visited_map.get
-            ids = np.fromiter((get(c, -1) for c in flat.tolist()), dtype=np.int64, count=flat.size)
+        flat = self._successor_codes(frontier).reshape(-1)
+        visited = self.visited
+        ids = visited.lookup(flat)
         new_positions = np.flatnonzero(ids < 0)
         if new_positions.size:
             new_codes = flat[new_positions]
             start = self.count
-            if self.dense:
-                # Number new codes by first appearance without sorting: scatter the
-                # (negative-coded) positions in reverse so the first occurrence is
-                # written last, then keep the occurrences that won.
-                marker = -2 - new_positions
-                self.visited[new_codes[::-1]] = marker[::-1]
-                winners = self.visited[new_codes] == marker
-                found_codes = new_codes[winners]
-                found_positions = new_positions[winners]
-                m = found_codes.size
-                self.visited[found_codes] = np.arange(start, start + m, dtype=np.int32)
-                ids[new_positions] = self.visited[new_codes]
-            else:
-                unique, first, inverse = np.unique(
-                    new_codes, return_index=True, return_inverse=True
-                )
-                order = np.argsort(first, kind="stable")
-                rank = np.empty(order.size, dtype=np.int64)
-                rank[order] = np.arange(order.size)
-                ids[new_positions] = start + rank[inverse.reshape(-1)]
-                found_codes = unique[order]
-                found_positions = new_positions[first[order]]
-                m = found_codes.size
-                self.visited_map.update(
-                    zip(found_codes.tolist(), range(start, start + m), strict=True)
-                )
+            # Number new codes by first appearance without sorting: write the
+            # (negative-coded) positions in reverse so the first occurrence is
+            # written last, then keep the occurrences that won.
+            marker = -2 - new_positions
+            visited.assign(new_codes[::-1], marker[::-1])
+            winners = visited.lookup(new_codes) == marker
+            found_codes = new_codes[winners]
+            found_positions = new_positions[winners]
+            m = found_codes.size
+            visited.assign(found_codes, np.arange(start, start + m, dtype=np.int64))
+            ids[new_positions] = visited.lookup(new_codes)
             self._reserve(start + m)
             self.codes[start : start + m] = found_codes
             self.parent[start : start + m] = lo + found_positions // n_events
@@ -386,49 +367,62 @@ class _Search:
         return hi
 
     def _scalar(self, lo: int) -> int:
-        """Expand states one by one while the queue stays short; returns the new ``done``."""
+        """Expand states one by one while the queue stays short; returns the new ``done``.
+
+        Only discovery happens here; the table rows of these states are filled in
+        by one vectorized pass at the end (:meth:`_fill_rows`).
+        """
         n_events = self.n_events
         flat, strides, sizes = self.flat, self.strides, self.sizes
-        single = len(flat) == 1
-        codes, parents, events, rows = [], [], [], []
+        single = flat[0] if len(flat) == 1 else None
+        codes, parents, events = [], [], []
         queue = self.codes[lo : self.count].tolist()
         head = 0
         count = self.count
         index = lo
-        visited_get = None if self.dense else self.visited_map.get
-        visited_view = self.visited_view if self.dense else None
-        visited_map = None if self.dense else self.visited_map
+        visited_get, visited_set = self.visited.scalar()
         limit = _SCALAR_FRONTIER // max(n_events, 1) + 1
-        while head < len(queue) and len(queue) - head <= limit:
+        batch = _STOP_BATCH if self.stop is not None else 1 << 62
+        dense = self.visited.view if isinstance(self.visited, _DenseMap) else None
+        if single is not None and dense is not None:
+            # The common case (canonical form, emptiness): plain subscripts only.
+            while head < len(queue) and len(queue) - head <= limit:
+                base = queue[head] * n_events
+                head += 1
+                for e in range(n_events):
+                    succ = single[base + e]
+                    if dense[succ] < 0:
+                        dense[succ] = count
+                        count += 1
+                        queue.append(succ)
+                        codes.append(succ)
+                        parents.append(index)
+                        events.append(e)
+                index += 1
+                if len(codes) >= batch:
+                    break
+        while dense is None or single is None:
+            if head >= len(queue) or len(queue) - head > limit:
+                break
             code = queue[head]
             head += 1
-            if single:
-                base = code * n_events
-                successors = flat[0][base : base + n_events].tolist()
-            else:
-                successors = [0] * n_events
-                for view, stride, size in zip(flat, strides, sizes, strict=True):
-                    base = (code // stride % size) * n_events
-                    for e, q in enumerate(view[base : base + n_events].tolist()):
-                        successors[e] += q * stride
-            row = []
-            for e, succ in enumerate(successors):
-                found = visited_view[succ] if visited_view is not None else visited_get(succ, -1)
-                if found < 0:
-                    found = count
+            bases = [
+                (code // stride % size) * n_events
+                for stride, size in zip(strides, sizes, strict=True)
+            ]
+            for e in range(n_events):
+                succ = 0
+                for view, base, stride in zip(flat, bases, strides, strict=True):
+                    succ += view[base + e] * stride
+                if visited_get(succ) < 0:
+                    visited_set(succ, count)
                     count += 1
-                    if visited_view is not None:
-                        visited_view[succ] = found
-                    else:
-                        visited_map[succ] = found
                     queue.append(succ)
                     codes.append(succ)
                     parents.append(index)
                     events.append(e)
-                row.append(found)
-            rows.append(row)
             index += 1
-            if len(codes) >= _STOP_BATCH and self.stop is not None:
+            if len(codes) >= batch:
                 break
         start = self.count
         m = len(codes)
@@ -437,11 +431,166 @@ class _Search:
             self.codes[start : start + m] = codes
             self.parent[start : start + m] = parents
             self.parent_event[start : start + m] = events
-        if self.build_table and rows:
-            self.table[lo:index] = np.asarray(rows, dtype=np.int32).reshape(-1, n_events)
+        if index > lo:
+            self.scalar_ranges.append((lo, index))
         self.count = count
         self._check_stop(count)
         return index
+
+    def _successor_codes(self, frontier: np.ndarray) -> np.ndarray:
+        """``(len(frontier), n_events)`` codes of the successors of the coded states."""
+        if len(self.scaled) == 1:
+            return self.scaled[0][frontier]
+        succ = None
+        for scaled, stride, size in zip(self.scaled, self.strides, self.sizes, strict=True):
+            component = frontier % size if stride == 1 else frontier // stride % size
+            if succ is None:
+                succ = scaled[component]
+            else:
+                succ += scaled[component]
+        return succ
+
+    def _fill_rows(self, n: int) -> None:
+        """Table rows of the states the scalar loop expanded, in one vectorized pass."""
+        if not self.scalar_ranges:
+            return
+        marks = np.zeros(n + 1, dtype=np.int64)
+        for lo, hi in self.scalar_ranges:
+            marks[lo] += 1
+            marks[hi] -= 1
+        rows = np.flatnonzero(np.cumsum(marks[:n]) > 0)
+        for chunk in range(0, rows.size, 1 << 20):
+            index = rows[chunk : chunk + (1 << 20)]
+            succ = self._successor_codes(self.codes[index])
+            ids = self.visited.lookup(succ.reshape(-1))
+            self.table[index] = ids.reshape(index.size, self.n_events)
+
+
+class _DenseMap:
+    """Visited map over a small code space: one ``int32`` slot per code (-1: unseen)."""
+
+    def __init__(self, universe: int) -> None:
+        self.values = np.full(universe, -1, dtype=np.int32)
+        self.view = memoryview(self.values)
+
+    def lookup(self, codes: np.ndarray) -> np.ndarray:
+        return self.values[codes]
+
+    def assign(self, codes: np.ndarray, values: np.ndarray) -> None:
+        self.values[codes] = values  # repeated codes: the last value wins
+
+    def set(self, code: int, value: int) -> None:
+        self.view[code] = value
+
+    def scalar(self):
+        view = self.view
+        return view.__getitem__, view.__setitem__
+
+
+class _HashMap:
+    """Visited map over a large code space: open addressing with linear probing, in numpy.
+
+    Batches are probed in lock step (one vectorized pass per probe distance), so
+    a lookup of ``m`` codes costs a few passes over ``m``; the load stays below 1/2.
+    """
+
+    _MULTIPLIER = 0x9E3779B97F4A7C15  # Fibonacci hashing
+
+    def __init__(self, bits: int = 12) -> None:
+        self._allocate(bits)
+        self.count = 0
+
+    def _allocate(self, bits: int) -> None:
+        self.bits = bits
+        self.mask = (1 << bits) - 1
+        self.keys = np.full(1 << bits, -1, dtype=np.int64)
+        self.values = np.full(1 << bits, -1, dtype=np.int64)
+        self.key_view = memoryview(self.keys)
+        self.value_view = memoryview(self.values)
+
+    def _slots(self, codes: np.ndarray) -> np.ndarray:
+        with np.errstate(over="ignore"):
+            hashed = codes.astype(np.uint64) * np.uint64(self._MULTIPLIER)
+        return (hashed >> np.uint64(64 - self.bits)).astype(np.int64)
+
+    def _slot(self, code: int) -> int:
+        return ((code * self._MULTIPLIER) & 0xFFFFFFFFFFFFFFFF) >> (64 - self.bits)
+
+    def lookup(self, codes: np.ndarray) -> np.ndarray:
+        out = np.full(codes.shape[0], -1, dtype=np.int64)
+        pending = np.arange(codes.shape[0])
+        slots = self._slots(codes)
+        wanted = codes
+        while pending.size:
+            keys = self.keys[slots]
+            hit = keys == wanted
+            out[pending[hit]] = self.values[slots[hit]]
+            more = ~hit & (keys != -1)
+            pending, wanted = pending[more], wanted[more]
+            slots = (slots[more] + 1) & self.mask
+        return out
+
+    def assign(self, codes: np.ndarray, values: np.ndarray) -> None:
+        """Insert or overwrite; among repeated codes the last value wins."""
+        if (self.count + codes.shape[0]) * 2 > self.mask + 1:
+            self._grow(self.count + codes.shape[0])
+        slots = self._slots(codes)
+        while codes.size:
+            keys = self.keys[slots]
+            empty = keys == -1
+            self.keys[slots[empty]] = codes[empty]  # claim; equal codes claim together
+            keys = self.keys[slots]
+            placed = keys == codes
+            self.count += int(np.count_nonzero(empty & placed))
+            self.values[slots[placed]] = values[placed]
+            more = ~placed
+            codes, values = codes[more], values[more]
+            slots = (slots[more] + 1) & self.mask
+
+    def _grow(self, needed: int) -> None:
+        keys, values = self.keys, self.values
+        used = keys != -1
+        bits = self.bits
+        while (1 << bits) < 2 * needed + 2:
+            bits += 1
+        self._allocate(bits)
+        self.count = 0
+        self.assign(keys[used], values[used])
+
+    def set(self, code: int, value: int) -> None:
+        self.assign(np.array([code], dtype=np.int64), np.array([value], dtype=np.int64))
+
+    def scalar(self):
+        """Scalar ``get(code) -> value or -1`` and ``set(code, value)`` for the queue loop."""
+
+        def get(code: int) -> int:
+            keys, mask = self.key_view, self.mask
+            slot = self._slot(code)
+            while True:
+                key = keys[slot]
+                if key == code:
+                    return self.value_view[slot]
+                if key == -1:
+                    return -1
+                slot = (slot + 1) & mask
+
+        def set_(code: int, value: int) -> None:
+            if (self.count + 1) * 2 > self.mask + 1:
+                self._grow(self.count + 1)
+            keys, mask = self.key_view, self.mask
+            slot = self._slot(code)
+            while True:
+                key = keys[slot]
+                if key == -1:
+                    keys[slot] = code
+                    self.count += 1
+                    break
+                if key == code:
+                    break
+                slot = (slot + 1) & mask
+            self.value_view[slot] = value
+
+        return get, set_
 
 
 def _decode(codes: np.ndarray, strides: Sequence[int], sizes: Sequence[int]) -> list[np.ndarray]:

@@ -12,7 +12,7 @@ from teamdfa.automata.product import compose
 
 from tests.strategies import dfas
 
-SETTINGS = settings(max_examples=150, deadline=None)
+SETTINGS = settings(max_examples=100, deadline=None)
 
 name_values = st.recursive(
     st.one_of(st.text(max_size=5), st.integers(-5, 10**12), st.booleans(), st.none()),

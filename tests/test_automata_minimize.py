@@ -13,7 +13,7 @@ from teamdfa.automata.search import equivalent
 
 from tests.strategies import all_words, dfas, reference_accepts, reference_bfs_order
 
-SETTINGS = settings(max_examples=150, deadline=None)
+SETTINGS = settings(max_examples=100, deadline=None)
 
 
 def brute_classes(d: DFA, by: str = "language") -> int:

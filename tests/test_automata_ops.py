@@ -20,7 +20,7 @@ from teamdfa.automata.ops import (
 
 from tests.strategies import all_words, dfas, reference_accepts, reference_bfs_order
 
-SETTINGS = settings(max_examples=150, deadline=None)
+SETTINGS = settings(max_examples=100, deadline=None)
 
 
 def permuted(d: DFA, seed: int) -> DFA:

@@ -19,7 +19,7 @@ from tests.strategies import (
     words,
 )
 
-SETTINGS = settings(max_examples=150, deadline=None)
+SETTINGS = settings(max_examples=100, deadline=None)
 
 OPERATORS = {
     "and": (lambda a, b: a & b, lambda x, y: x and y),

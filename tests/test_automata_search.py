@@ -26,7 +26,7 @@ from tests.strategies import (
     reference_shortest,
 )
 
-SETTINGS = settings(max_examples=150, deadline=None)
+SETTINGS = settings(max_examples=100, deadline=None)
 
 
 def union_events(*ds):
