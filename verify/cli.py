@@ -28,6 +28,7 @@ __all__ = ["CommandError", "emit", "main"]
 COMMAND_MODULES = (
     "teamdfa.verify.cli_automata",
     "teamdfa.extract.cli",
+    "teamdfa.extract.cli_extract",
     "teamdfa.verify.cli_verify",
     "teamdfa.policies.cli",
     "teamdfa.verify.cli_demo",

@@ -1,0 +1,320 @@
+"""CLI: ``teamdfa dataset build``, ``teamdfa distill``, ``teamdfa distill-eval``.
+
+Heavy imports (torch, sentence-transformers) happen inside the handlers, so ``teamdfa
+--help`` stays fast. Progress bars go to stderr; ``--json`` output to stdout.
+
+Examples:
+    >>> import argparse
+    >>> parser = argparse.ArgumentParser(prog="teamdfa")
+    >>> register(parser.add_subparsers(dest="command"))
+    >>> args = parser.parse_args(["distill", "data/", "-o", "model/", "--hidden", "64"])
+    >>> args.hidden, args.resume
+    (64, False)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from typing import Any
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``dataset``, ``distill`` and ``distill-eval`` to the ``teamdfa`` CLI."""
+    dataset = subparsers.add_parser("dataset", help="build the distillation dataset D")
+    dataset_sub = dataset.add_subparsers(dest="dataset_command", metavar="ACTION")
+    dataset_sub.required = True
+    build = dataset_sub.add_parser("build", help="random walks + embeddings for a task library")
+    build.add_argument(
+        "--library", default="builtin", help="'builtin' or 'procedural:N' (default: builtin)"
+    )
+    build.add_argument("-o", "--output", default="runs/dataset", help="output folder")
+    build.add_argument("--embedder", default="minilm", choices=["minilm", "hashing"])
+    build.add_argument(
+        "--cache", default=".teamdfa-cache/embeddings", help="embedding cache folder ('' = none)"
+    )
+    build.add_argument("--sequences", type=int, default=None, help="L: walks per task")
+    build.add_argument("--length", type=int, default=None, help="K: steps per walk")
+    build.add_argument("--heldout", type=int, default=None, help="held-out walks per task")
+    build.add_argument("--seed", type=int, default=None)
+    build.add_argument("--tokens", action="store_true", help="store token embeddings too")
+    build.add_argument("--no-progress", action="store_true")
+    build.add_argument("--json", action="store_true", help="machine-readable output")
+    build.set_defaults(handler=_dataset_build, json=False)
+    # The shared --json is added by the main parser to top-level subcommands only.
+    dataset.set_defaults(json=False)
+
+    distill = subparsers.add_parser("distill", help="train the distiller GRU on a dataset")
+    distill.add_argument("dataset", help="dataset folder (from 'teamdfa dataset build')")
+    distill.add_argument("-o", "--output", required=True, help="model folder")
+    distill.add_argument("--resume", action="store_true", help="continue from the checkpoint")
+    distill.add_argument("--eval-only", action="store_true", help="evaluate MODEL, no training")
+    distill.add_argument("--steps", type=int, default=None, help="maximum optimizer steps")
+    distill.add_argument("--batch-size", type=int, default=None)
+    distill.add_argument("--lr", type=float, default=None)
+    distill.add_argument("--fresh-batch-size", type=int, default=None, help="curriculum walks")
+    distill.add_argument("--max-length", type=int, default=None, help="longest curriculum walk")
+    distill.add_argument("--stability-weight", type=float, default=None)
+    distill.add_argument("--command-noise", type=float, default=None)
+    distill.add_argument("--command-mix", type=float, default=None, help="mixing probability")
+    distill.add_argument("--seed", type=int, default=None)
+    distill.add_argument("--threads", type=int, default=None)
+    distill.add_argument("--time-limit", type=float, default=None, help="seconds")
+    distill.add_argument("--hidden", type=int, default=None, help="GRU hidden size")
+    distill.add_argument("--command-hidden", type=int, nargs="*", default=None)
+    distill.add_argument("--command-dim", type=int, default=None)
+    distill.add_argument("--encoder", choices=["mlp", "tokens"], default=None)
+    distill.add_argument("--plot", default=None, help="write the rollout figure (PNG)")
+    distill.add_argument("--no-progress", action="store_true")
+    distill.set_defaults(handler=_distill)
+
+    evaluate = subparsers.add_parser("distill-eval", help="evaluate a distiller on a dataset")
+    evaluate.add_argument("model", help="model folder")
+    evaluate.add_argument("dataset", help="dataset folder")
+    evaluate.add_argument("--plot", default=None, help="write the rollout figure (PNG)")
+    evaluate.add_argument("--threads", type=int, default=2)
+    evaluate.set_defaults(handler=_distill_eval)
+
+
+# ---------------------------------------------------------------------- handlers
+def _dataset_build(args: argparse.Namespace) -> int:
+    from teamdfa.verify.cli import CommandError, emit
+
+    from .dataset import DatasetConfig, build_dataset, save_dataset, task_specs_from_library
+
+    tasks = _library(args.library, CommandError)
+    overrides = {
+        "sequences_per_task": args.sequences,
+        "length": args.length,
+        "heldout_per_task": args.heldout,
+        "seed": args.seed,
+    }
+    config = DatasetConfig(
+        **{k: v for k, v in overrides.items() if v is not None}, token_embeddings=args.tokens
+    )
+    embedder = _embedder(args.embedder, args.cache)
+    bar = _bar("dataset", len(tasks), enabled=not args.no_progress)
+    try:
+        data = build_dataset(
+            task_specs_from_library(tasks),
+            config,
+            embedder=embedder,
+            progress=lambda done, total: bar.update(done),
+        )
+    finally:
+        bar.close()
+    folder = save_dataset(data, args.output)
+    summary = {
+        "output": str(folder),
+        "tasks": data.n_tasks,
+        "events": data.n_events,
+        "subtasks": data.n_subtasks,
+        "commands": len(data.command_texts),
+        "counts": data.split_counts(),
+        "embedder": data.manifest["embedder"],
+    }
+    emit(
+        args,
+        lambda: (
+            f"wrote {folder}: {data.n_tasks} tasks, {data.n_events} events, "
+            f"{data.n_subtasks} sub-tasks, splits {data.split_counts()}"
+        ),
+        summary,
+    )
+    return 0
+
+
+def _distill(args: argparse.Namespace) -> int:
+    from teamdfa.verify.cli import CommandError, emit
+
+    from .checkpoint import CheckpointError, load_model, read_checkpoint_json, write_metrics
+    from .dataset import DatasetError, load_dataset
+    from .distill import TrainConfig, model_config_for, train
+    from .distill_eval import EvalConfig, evaluate, plot_rollouts
+
+    try:
+        data = load_dataset(args.dataset)
+        if args.eval_only:
+            model = load_model(args.output)
+            result = None
+        else:
+            overrides = {
+                "steps": args.steps,
+                "batch_size": args.batch_size,
+                "lr": args.lr,
+                "fresh_batch_size": args.fresh_batch_size,
+                "max_length": args.max_length,
+                "stability_weight": args.stability_weight,
+                "command_noise": args.command_noise,
+                "command_mix_prob": args.command_mix,
+                "seed": args.seed,
+                "threads": args.threads,
+                "time_limit_s": args.time_limit,
+            }
+            base = TrainConfig()
+            if args.resume:  # continue with the interrupted run's settings
+                saved = read_checkpoint_json(args.output).get("train", {})
+                known = {f.name for f in dataclasses.fields(TrainConfig)}
+                base = TrainConfig(**{k: v for k, v in saved.items() if k in known})
+            cfg = dataclasses.replace(
+                base,
+                **{k: v for k, v in overrides.items() if v is not None},
+                progress=not args.no_progress,
+            )
+            shape = {
+                "hidden": args.hidden,
+                "command_hidden": None
+                if args.command_hidden is None
+                else tuple(args.command_hidden),
+                "command_dim": args.command_dim,
+                "command_encoder": args.encoder,
+            }
+            shape = {k: v for k, v in shape.items() if v is not None}
+            result = train(
+                cfg,
+                data,
+                model_config=model_config_for(data, **shape),
+                output=args.output,
+                resume=args.resume,
+            )
+            model = result.model
+    except (CheckpointError, DatasetError) as error:
+        raise CommandError(str(error)) from error
+    report = evaluate(model, data, EvalConfig(threads=args.threads or 2))
+    metrics: dict[str, Any] = {"eval": report.to_json()}
+    if result is not None:
+        metrics["train"] = {
+            "steps": result.steps,
+            "wall_s": result.wall_s,
+            "stopped_early": result.stopped_early,
+            "interrupted": result.interrupted,
+            "val_seq": result.val_sequence_accuracy,
+            "val_long_seq": result.val_long_sequence_accuracy,
+            "history": result.history,
+        }
+    write_metrics(args.output, metrics)
+    if args.plot:
+        plot_rollouts(model, data, args.plot)
+    head = ""
+    if result is not None:
+        head = (
+            f"trained {result.steps} steps in {result.wall_s:.1f} s "
+            f"({_stop_reason(result)}); "
+            f"{result.parameters:,} parameters -> {args.output}\n"
+        )
+    emit(args, lambda: head + report.summary(), metrics)
+    return 0
+
+
+def _distill_eval(args: argparse.Namespace) -> int:
+    from teamdfa.verify.cli import CommandError, emit
+
+    from .checkpoint import CheckpointError, load_model, write_metrics
+    from .dataset import DatasetError, load_dataset
+    from .distill_eval import EvalConfig, evaluate, plot_rollouts
+
+    try:
+        model = load_model(args.model)
+        data = load_dataset(args.dataset)
+    except (CheckpointError, DatasetError) as error:
+        raise CommandError(str(error)) from error
+    if model.config.events != data.event_names or model.config.subtasks != data.subtask_names:
+        raise CommandError(f"{args.model}: the model's vocabulary differs from {args.dataset}'s")
+    report = evaluate(model, data, EvalConfig(threads=args.threads))
+    write_metrics(args.model, {"eval": report.to_json()})
+    if args.plot:
+        plot_rollouts(model, data, args.plot)
+    emit(args, report.summary, report.to_json())
+    return 0
+
+
+# ----------------------------------------------------------------------- helpers
+def _library(spec: str, error_type) -> list:
+    if spec == "builtin":
+        from teamdfa.automata.library import load_library
+
+        return list(load_library())
+    if spec.startswith("procedural:"):
+        try:
+            count = int(spec.split(":", 1)[1])
+        except ValueError:
+            raise error_type(f"--library {spec!r}: expected procedural:N") from None
+        from teamdfa.automata.procedural import generate_tasks
+
+        return list(generate_tasks(count, seed=0))
+    raise error_type(f"--library {spec!r}: expected 'builtin' or 'procedural:N'")
+
+
+def _embedder(kind: str, cache: str):
+    from .embed import CachedEmbedder, HashingEmbedder, MiniLMEmbedder
+
+    inner = HashingEmbedder(dim=64) if kind == "hashing" else _lazy(MiniLMEmbedder)
+    return CachedEmbedder(inner, cache) if cache else inner
+
+
+def _lazy(factory):
+    """Build the MiniLM model only if the cache misses."""
+
+    class Lazy:
+        def __init__(self) -> None:
+            self._inner = None
+            self.name = "sentence-transformers/all-MiniLM-L6-v2"
+            self.dim = 384
+
+        def _get(self):
+            if self._inner is None:
+                self._inner = factory()
+                self.name, self.dim = self._inner.name, self._inner.dim
+            return self._inner
+
+        def embed(self, texts, **kwargs):
+            return self._get().embed(texts)
+
+        def embed_tokens(self, texts):
+            return self._get().embed_tokens(texts)
+
+    return Lazy()
+
+
+def _stop_reason(result) -> str:
+    if result.stopped_early:
+        return "early stop: validation at 100%"
+    if result.interrupted:
+        return "interrupted; continue with --resume"
+    return "time limit" if result.steps < result.max_steps else "step limit"
+
+
+class _NoBar:
+    def update(self, done: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _bar(label: str, total: int, *, enabled: bool):
+    if not enabled:
+        return _NoBar()
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    progress = Progress(
+        label,
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+    )
+    progress.start()
+    task = progress.add_task(label, total=total)
+
+    class Bar:
+        def update(self, done: int) -> None:
+            progress.update(task, completed=done)
+
+        def close(self) -> None:
+            progress.stop()
+
+    return Bar()

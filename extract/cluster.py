@@ -1,0 +1,444 @@
+"""DFA extraction by clustering the GRU's reachable hidden states (quantization + refinement).
+
+Algorithm (after Omlin & Giles 1996 and Wang et al. 2018, "An empirical evaluation of rule
+extraction from recurrent neural networks", with the refinement of Weiss et al. 2018's
+partitioning in mind):
+
+1. **Explore** (:func:`explore`): breadth-first over the GRU, one batched cell step per
+   layer for every frontier state and every alphabet symbol. A successor within
+   ``merge_distance`` (Euclidean) of a known state *with the same decoded label* is that
+   state (hidden states never repeat exactly, so rounding never closes; distance-based
+   merging does); otherwise it is new. When ``max_states`` is reached, the successors of
+   the unexpanded states go to their nearest known state of the same label.
+2. **Cluster** within each decoder-label group (k-means from scikit-learn, over-clustered:
+   ``clusters_per_label`` per group). Clustering across labels is what merges states:
+   states of one DFA state can lie further apart than states of two different ones.
+3. **Refine**: a cluster whose members disagree on a successor cluster (beyond
+   ``conflict_tolerance``) is split by successor, until transition-consistent; the
+   remaining disagreements are majority votes, reported as :class:`Conflict` (never "the
+   last observed transition wins").
+4. **Quotient and minimize** with :func:`teamdfa.automata.minimize.minimize` (``by="labels"``).
+
+Examples:
+    >>> from teamdfa.automata.dfa import DFA
+    >>> from teamdfa.extract.compile import compile_dfa
+    >>> from teamdfa.extract.sul import GRUSystem
+    >>> spec = DFA.from_table([[1, 0], [2, 0], [2, 2]], ["a", "b"], labels=["p", "p", "q"])
+    >>> outcome = cluster_extract(GRUSystem(compile_dfa(spec), None, alphabet=["a", "b"]))
+    >>> outcome.dfa.n_states, outcome.dfa.run_labels(["a", "a", "b"])
+    (3, ('p', 'p', 'q', 'q'))
+    >>> outcome.non_unanimous_fraction
+    0.0
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from teamdfa.automata.dfa import DFA
+from teamdfa.automata.minimize import minimize
+from teamdfa.automata.ops import canonical
+
+from .sul import GRUSystem
+
+__all__ = ["ClusterOutcome", "Conflict", "Exploration", "cluster_extract", "explore"]
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """A transition decided by majority: members of one state went to several successors.
+
+    Attributes:
+        state: the extracted (minimized) state whose members disagreed.
+        access_word: a shortest explored word reaching that state.
+        event: the symbol.
+        votes: ``((successor state, number of explored members), ...)``, largest first;
+            the first is the transition taken.
+    """
+
+    state: int
+    access_word: tuple[str, ...]
+    event: str
+    votes: tuple[tuple[int, int], ...]
+
+
+@dataclass
+class Exploration:
+    """The explored, deduplicated hidden states (``N`` of them) and their transitions.
+
+    Attributes:
+        hidden: ``(N, H)`` representative hidden states; row 0 is the initial state.
+        labels: ``(N,)`` decoded sub-task indices.
+        successors: ``(N, A)`` index of the representative each symbol leads to.
+        access: ``(N,)`` parent representative (-1 for the root) and ``access_symbol``
+            ``(N,)`` the symbol from the parent: the BFS tree, i.e. shortest access words.
+        closed: whether the BFS closed within ``max_states`` (no successor mapped by force).
+        n_steps: GRU cell steps used.
+    """
+
+    hidden: np.ndarray
+    labels: np.ndarray
+    successors: np.ndarray
+    parent: np.ndarray
+    access_symbol: np.ndarray
+    closed: bool
+    n_steps: int
+
+    def access_word(self, index: int) -> tuple[int, ...]:
+        """Symbol indices of the BFS-tree word reaching representative ``index``."""
+        word = []
+        while self.parent[index] >= 0:
+            word.append(int(self.access_symbol[index]))
+            index = int(self.parent[index])
+        return tuple(reversed(word))
+
+
+@dataclass
+class ClusterOutcome:
+    """What :func:`cluster_extract` found (wrapped by :class:`~.extraction.ExtractionResult`)."""
+
+    dfa: DFA
+    exploration: Exploration
+    state_of: np.ndarray
+    """``(N,)`` extracted state of each explored representative."""
+    n_clusters: int
+    """Clusters after refinement, before minimization."""
+    n_initial_clusters: int
+    """Clusters from k-means (per label group), before refinement."""
+    non_unanimous_fraction: float
+    conflicts: list[Conflict] = field(default_factory=list)
+    self_consistency: float = 1.0
+    """Fraction of explored states whose access word leads, in the extracted DFA, to the
+    state their cluster became (1.0 = every explored path agrees with the DFA)."""
+
+
+def explore(
+    system: GRUSystem,
+    *,
+    merge_distance: float = 1e-3,
+    max_states: int = 2000,
+    max_depth: int | None = None,
+) -> Exploration:
+    """Batched BFS over the GRU's hidden states with distance-based deduplication.
+
+    Args:
+        system: the GRU for one command; its ``events`` are the symbols explored.
+        merge_distance: a successor this close (Euclidean) to a known state with the same
+            label is that state.
+        max_states: at most this many representatives; then the BFS stops and unexpanded
+            states' successors go to the nearest known state of their label.
+        max_depth: stop after this many BFS layers (same fallback); ``None`` = no limit.
+
+    Returns:
+        The :class:`Exploration`.
+    """
+    n_symbols = len(system.events)
+    capacity = max(1, int(max_states))
+    hidden = np.empty((capacity, system.hidden_size))
+    hidden[0] = system.initial_hidden()
+    labels = np.empty(capacity, dtype=np.int64)
+    labels[0] = system.labels(hidden[:1])[0]
+    successors = np.full((capacity, n_symbols), -1, dtype=np.int64)
+    parent = np.full(capacity, -1, dtype=np.int64)
+    access_symbol = np.full(capacity, -1, dtype=np.int64)
+    count, frontier, depth, steps = 1, np.array([0]), 0, 0
+    threshold = float(merge_distance) ** 2
+    closed = True
+    while frontier.size:
+        if count >= capacity or (max_depth is not None and depth >= max_depth):
+            closed = False
+            break
+        sources = np.repeat(frontier, n_symbols)
+        symbols = np.tile(np.arange(n_symbols), frontier.size)
+        nxt = system.step_symbols(hidden[sources], symbols)
+        nxt_labels = system.labels(nxt)
+        steps += sources.size
+        target, _ = _nearest(nxt, nxt_labels, hidden[:count], labels[:count], threshold)
+        start = count
+        # New states, deduplicated among themselves greedily in BFS order within each
+        # label group (deterministic).
+        fresh = np.flatnonzero(target < 0)
+        for label in np.unique(nxt_labels[fresh]):
+            pending = fresh[nxt_labels[fresh] == label]
+            while pending.size and count < capacity:
+                i = pending[0]
+                hidden[count], labels[count] = nxt[i], label
+                parent[count], access_symbol[count] = sources[i], symbols[i]
+                close = ((nxt[pending] - nxt[i]) ** 2).sum(1) <= threshold
+                close[0] = True
+                target[pending[close]] = count
+                pending = pending[~close]
+                count += 1
+        unplaced = target < 0
+        if unplaced.any():
+            closed = False
+            target[unplaced] = _nearest(
+                nxt[unplaced], nxt_labels[unplaced], hidden[:count], labels[:count], np.inf
+            )[0]
+        successors[sources, symbols] = target
+        frontier = np.arange(start, count)
+        depth += 1
+    if frontier.size:
+        # Budget spent: step the unexpanded states once and map their successors to the
+        # nearest known state of the same label (of any label if none has it).
+        sources = np.repeat(frontier, n_symbols)
+        symbols = np.tile(np.arange(n_symbols), frontier.size)
+        nxt = system.step_symbols(hidden[sources], symbols)
+        steps += sources.size
+        successors[sources, symbols] = _nearest(
+            nxt, system.labels(nxt), hidden[:count], labels[:count], np.inf
+        )[0]
+    return Exploration(
+        hidden=hidden[:count].copy(),
+        labels=labels[:count].copy(),
+        successors=successors[:count].copy(),
+        parent=parent[:count].copy(),
+        access_symbol=access_symbol[:count].copy(),
+        closed=closed,
+        n_steps=steps,
+    )
+
+
+def cluster_extract(
+    system: GRUSystem,
+    *,
+    seed: int = 0,
+    merge_distance: float = 1e-3,
+    max_states: int = 2000,
+    max_depth: int | None = None,
+    clusters_per_label: int = 8,
+    conflict_tolerance: float = 0.0,
+    exploration: Exploration | None = None,
+) -> ClusterOutcome:
+    """Extract a DFA (labels = sub-task names, no accepting states) by clustering.
+
+    Args:
+        system: the GRU for one command; its alphabet is the extracted DFA's.
+        seed: k-means seed (the result is the same DFA for every seed when the clusters
+            are transition-consistent).
+        merge_distance, max_states, max_depth: see :func:`explore`.
+        clusters_per_label: k-means clusters per decoder-label group (over-clustering;
+            refinement and minimization merge what should be one state).
+        conflict_tolerance: a cluster is split on an event unless at least
+            ``1 - conflict_tolerance`` of its members agree on the successor; ``0`` =
+            split until unanimous.
+        exploration: reuse an :func:`explore` result.
+    """
+    if exploration is None:
+        exploration = explore(
+            system, merge_distance=merge_distance, max_states=max_states, max_depth=max_depth
+        )
+    ex = exploration
+    initial = _initial_clusters(ex.hidden, ex.labels, clusters_per_label, seed)
+    n_initial = int(initial.max()) + 1
+    clusters = _refine(initial, ex.successors, conflict_tolerance)
+    n_clusters = int(clusters.max()) + 1
+    table, votes = _majority(clusters, ex.successors, n_clusters)
+    cluster_label = np.zeros(n_clusters, dtype=np.int64)
+    cluster_label[clusters] = ex.labels
+    quotient = DFA._unchecked(
+        events=system.events,
+        states=tuple(range(n_clusters)),
+        table=table,
+        initial=int(clusters[0]),
+        accepting=frozenset(),
+        labels=tuple(system.subtasks[c] for c in cluster_label),
+    )
+    dfa, block = _minimized(quotient)
+    state_of = block[clusters]
+    conflicts, non_unanimous = _conflicts(votes, clusters, block, ex, system)
+    # Self-consistency: does the DFA, run on each explored access word, agree with the
+    # state its representative was put in?
+    reached = _run_tree(dfa, ex)
+    return ClusterOutcome(
+        dfa=dfa,
+        exploration=ex,
+        state_of=state_of,
+        n_clusters=n_clusters,
+        n_initial_clusters=n_initial,
+        non_unanimous_fraction=non_unanimous / max(1, n_clusters * len(system.events)),
+        conflicts=conflicts,
+        self_consistency=float((reached == state_of).mean()),
+    )
+
+
+# ------------------------------------------------------------------------ helpers
+def _nearest(
+    points: np.ndarray,
+    point_labels: np.ndarray,
+    known: np.ndarray,
+    known_labels: np.ndarray,
+    threshold: float,
+    chunk: int = 4096,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the nearest known state with the same label within ``threshold`` (squared
+    distance), else -1 (with ``threshold=inf``: of any label when none shares it)."""
+    out = np.full(points.shape[0], -1, dtype=np.int64)
+    best = np.full(points.shape[0], np.inf)
+    known_sq = (known**2).sum(1)
+    for lo in range(0, points.shape[0], chunk):
+        block = points[lo : lo + chunk]
+        d2 = (block**2).sum(1)[:, None] - 2 * block @ known.T + known_sq[None, :]
+        np.maximum(d2, 0.0, out=d2)
+        any_label = d2.argmin(1)
+        d2[point_labels[lo : lo + chunk, None] != known_labels[None, :]] = np.inf
+        index = d2.argmin(1)
+        dist = d2[np.arange(block.shape[0]), index]
+        ok = dist <= threshold
+        if np.isinf(threshold):
+            index = np.where(np.isinf(dist), any_label, index)
+            ok[:] = True
+        out[lo : lo + chunk] = np.where(ok, index, -1)
+        best[lo : lo + chunk] = dist
+    return out, best
+
+
+def _initial_clusters(
+    hidden: np.ndarray, labels: np.ndarray, per_label: int, seed: int
+) -> np.ndarray:
+    """k-means within each decoder-label group; cluster ids numbered group by group."""
+    clusters = np.empty(labels.size, dtype=np.int64)
+    offset = 0
+    for label in np.unique(labels):
+        members = np.flatnonzero(labels == label)
+        k = min(per_label, members.size)
+        if k == members.size or k <= 1:
+            assignment = np.arange(members.size) if k > 1 else np.zeros(members.size, np.int64)
+        else:
+            points = hidden[members]
+            distinct = np.unique(points, axis=0).shape[0]
+            if distinct <= k:
+                assignment = np.unique(points, axis=0, return_inverse=True)[1].reshape(-1)
+            else:
+                assignment = _kmeans(points, k, seed)
+        clusters[members] = offset + _dense(assignment)
+        offset = int(clusters[members].max()) + 1
+    return clusters
+
+
+def _kmeans(points: np.ndarray, k: int, seed: int) -> np.ndarray:
+    try:
+        from sklearn.cluster import KMeans
+    except ImportError as error:  # pragma: no cover - scikit-learn is a dependency
+        raise ImportError(
+            "clustering extraction needs scikit-learn: pip install scikit-learn"
+        ) from error
+    model = KMeans(n_clusters=k, n_init=1, random_state=seed, max_iter=50)
+    return model.fit_predict(points).astype(np.int64)
+
+
+def _dense(ids: np.ndarray) -> np.ndarray:
+    """Renumber ids ``0..m-1`` in order of first appearance."""
+    _, first, inverse = np.unique(ids, return_index=True, return_inverse=True)
+    rank = np.empty(first.size, dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(first.size)
+    return rank[inverse.reshape(-1)]
+
+
+def _refine(clusters: np.ndarray, successors: np.ndarray, tolerance: float) -> np.ndarray:
+    """Split clusters whose members disagree on a successor cluster (by more than
+    ``tolerance``), until stable."""
+    clusters = _dense(clusters)
+    while True:
+        n = int(clusters.max()) + 1
+        size = np.bincount(clusters, minlength=n)
+        key = clusters.copy()
+        for symbol in range(successors.shape[1]):
+            succ = clusters[successors[:, symbol]]
+            pair = clusters * n + succ
+            pairs, counts = np.unique(pair, return_counts=True)
+            top = np.zeros(n, dtype=np.int64)
+            np.maximum.at(top, pairs // n, counts)
+            split = top < np.ceil((1.0 - tolerance) * size - 1e-9)
+            if split.any():
+                # Members of a cluster that must split are told apart by their successor.
+                key = _dense(np.where(split[clusters], key * (n + 1) + succ + 1, key * (n + 1)))
+        if int(key.max()) + 1 == n:
+            return clusters
+        clusters = key
+
+
+def _majority(
+    clusters: np.ndarray, successors: np.ndarray, n: int
+) -> tuple[np.ndarray, list[list[tuple[np.ndarray, np.ndarray]]]]:
+    """Successor table of the cluster quotient by majority vote (ties: smallest cluster),
+    and the votes ``(successor clusters, counts)`` per (cluster, symbol)."""
+    table = np.empty((n, successors.shape[1]), dtype=np.int64)
+    votes: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in range(n)]
+    for symbol in range(successors.shape[1]):
+        pair = clusters * n + clusters[successors[:, symbol]]
+        pairs, counts = np.unique(pair, return_counts=True)
+        source, target = pairs // n, pairs % n
+        for c in range(n):
+            mask = source == c
+            t, k = target[mask], counts[mask]
+            order = np.lexsort((t, -k))
+            table[c, symbol] = t[order[0]]
+            votes[c].append((t[order], k[order]))
+    return table, votes
+
+
+def _minimized(quotient: DFA) -> tuple[DFA, np.ndarray]:
+    """Minimal DFA (by labels), states renamed 0..n-1 in canonical order, and the block of
+    every quotient state (-1 if unreachable)."""
+    dfa = minimize(quotient, by="labels")
+    dfa = canonical(dfa.replace(states=tuple(range(dfa.n_states))))
+    block = _map_states(quotient, dfa)
+    return dfa, block
+
+
+def _map_states(big: DFA, small: DFA) -> np.ndarray:
+    """For each state of ``big``, the state of the equivalent ``small`` it corresponds to
+    (found by a joint BFS from the initial states); -1 if unreachable."""
+    block = np.full(big.n_states, -1, dtype=np.int64)
+    block[big.initial] = small.initial
+    queue = [big.initial]
+    while queue:
+        nxt = []
+        for q in queue:
+            for e in range(big.n_events):
+                p = int(big.table[q, e])
+                if block[p] < 0:
+                    block[p] = small.table[block[q], e]
+                    nxt.append(p)
+        queue = nxt
+    return block
+
+
+def _run_tree(dfa: DFA, ex: Exploration) -> np.ndarray:
+    """State of ``dfa`` reached by each representative's BFS-tree access word."""
+    reached = np.empty(ex.parent.size, dtype=np.int64)
+    reached[0] = dfa.initial
+    for i in range(1, ex.parent.size):  # parents come before children
+        reached[i] = dfa.table[reached[ex.parent[i]], ex.access_symbol[i]]
+    return reached
+
+
+def _conflicts(votes, clusters, block, ex: Exploration, system: GRUSystem):
+    """Non-unanimous (cluster, symbol) votes, as conflicts between extracted states."""
+    conflicts: list[Conflict] = []
+    non_unanimous = 0
+    first_member = np.full(int(clusters.max()) + 1, -1, dtype=np.int64)
+    for i in range(clusters.size - 1, -1, -1):
+        first_member[clusters[i]] = i
+    for c, per_symbol in enumerate(votes):
+        for symbol, (targets, counts) in enumerate(per_symbol):
+            if targets.size <= 1:
+                continue
+            tally: dict[int, int] = {}
+            for t, k in zip(targets.tolist(), counts.tolist(), strict=True):
+                tally[int(block[t])] = tally.get(int(block[t]), 0) + k
+            if len(tally) == 1:
+                continue  # the successors were equivalent after minimization
+            non_unanimous += 1
+            word = tuple(system.events[s] for s in ex.access_word(int(first_member[c])))
+            conflicts.append(
+                Conflict(
+                    state=int(block[c]),
+                    access_word=word,
+                    event=system.events[symbol],
+                    votes=tuple(sorted(tally.items(), key=lambda kv: (-kv[1], kv[0]))),
+                )
+            )
+    return conflicts, non_unanimous

@@ -1,0 +1,548 @@
+"""Training the distiller on dataset D (paper, Sec. IV-B): supervised sub-task prediction.
+
+:func:`train` reads top to bottom: seeding, model and optimizer (or resume), fixed
+validation batches, then the loop (learning-rate schedule, minibatch from D's train split
+plus fresh longer random walks, cross-entropy over every step, AdamW step, periodic
+validation with early stopping, atomic checkpoints), then the final save.
+
+Beyond the paper, three things make the last fraction of a percent reliable
+(measured in a prototype, see the report):
+
+* a warmup + cosine learning-rate schedule (constant rates left an unstable 0.5%);
+* a length curriculum: part of every batch is freshly generated walks whose length grows
+  from ``K`` to ``max_length`` (trained on ``K`` only, GRUs drift after ~100 steps);
+* command augmentation: mixing two training paraphrases of the same task, plus a little
+  noise, so unseen paraphrases land inside the task's region of embedding space.
+
+Early stopping is judged on the ``val`` split *and* on fixed long validation walks; the
+``test`` split is never looked at during training.
+
+Examples:
+    >>> import tempfile
+    >>> from teamdfa.automata.dfa import DFA
+    >>> from teamdfa.extract.dataset import DatasetConfig, TaskSpec, build_dataset, _ToyEmbedder
+    >>> dfa = DFA.from_dict({"find": {"Blue": "goal"}, "goal": {}},
+    ...                     events=["Blue", "No event"], initial="find")
+    >>> data = build_dataset([TaskSpec("t0", dfa, commands=("find blue",))],
+    ...                      DatasetConfig(sequences_per_task=40, length=6,
+    ...                                    heldout_per_task=0), embedder=_ToyEmbedder())
+    >>> cfg = TrainConfig(steps=200, batch_size=16, fresh_batch_size=4, max_length=12, lr=1e-2,
+    ...                   eval_every=20, val_long_factor=2, progress=False, threads=1)
+    >>> result = train(cfg, data, model_config=model_config_for(data, hidden=8,
+    ...                command_hidden=(8,), command_dim=4))
+    >>> result.val_sequence_accuracy
+    1.0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from .checkpoint import (
+    CheckpointError,
+    load_model,
+    load_training_state,
+    read_checkpoint_json,
+    save_model,
+    save_training_state,
+)
+from .dataset import Dataset, random_walks
+from .model import Distiller, DistillerConfig
+
+__all__ = ["TrainConfig", "TrainResult", "model_config_for", "train"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of :func:`train` (saved in ``config.json`` beside the weights)."""
+
+    seed: int = 0
+    """Seeds the model initialisation, the batches and the augmentation."""
+    steps: int = 4000
+    """Maximum number of optimizer steps (the schedule spans them)."""
+    batch_size: int = 128
+    """Sequences per minibatch drawn from D's train split."""
+    fresh_batch_size: int = 64
+    """Extra freshly generated walks per minibatch (curriculum lengths); 0 disables."""
+    max_length: int = 100
+    """Longest fresh walk at the end of the curriculum."""
+    curriculum_fraction: float = 0.5
+    """Fraction of ``steps`` over which the fresh-walk length grows from K to max_length."""
+    lr: float = 3e-3
+    """Peak learning rate (AdamW)."""
+    final_lr_fraction: float = 0.02
+    """The cosine schedule ends at ``lr * final_lr_fraction``."""
+    warmup_fraction: float = 0.03
+    """Linear warmup, as a fraction of ``steps``."""
+    weight_decay: float = 1e-4
+    """AdamW decoupled weight decay."""
+    grad_clip: float = 1.0
+    """Gradient-norm clipping (0 disables)."""
+    event_drop_prob: float = 0.05
+    """Augmentation on fresh walks: each event bit is dropped (input all-zero, no
+    transition) with this probability."""
+    command_mix_prob: float = 0.5
+    """Probability that a sequence's command embedding is mixed with another training
+    paraphrase of the same task (uniform weight in [0, 1])."""
+    command_noise: float = 0.002
+    """Std of Gaussian noise added to each coordinate of the command embeddings in training
+    (its norm is about ``command_noise * sqrt(embed_dim)``: keep it below the distance
+    between commands that differ only by word order, ~0.1 for MiniLM)."""
+    task_loss_weight: float = 0.1
+    """Weight of an auxiliary loss: a linear probe (training only, not part of the model)
+    must tell the task from the projected command ``c``, which pushes the commands of
+    different tasks apart (pooled embeddings of commands that differ by word order or by
+    one word are ~0.999 similar); 0 disables."""
+    stability_weight: float = 0.0
+    """Weight of a penalty ``|x_k - x_{k-1}|^2`` on steps whose sub-task does not change
+    (pulls hidden states towards fixed points; 0 disables)."""
+    eval_every: int = 100
+    """Validate every this many steps."""
+    val_long_factor: int = 10
+    """Validation also runs walks this many times longer than K (0 disables)."""
+    val_long_per_task: int = 4
+    """Long validation walks per task."""
+    patience: int = 2
+    """Stop after this many consecutive validations at 100% sequence accuracy."""
+    checkpoint_every: int = 500
+    """Write an atomic resume checkpoint every this many steps (needs an output folder)."""
+    threads: int = 2
+    """``torch.set_num_threads`` during training."""
+    device: str = "cpu"
+    """Torch device."""
+    time_limit_s: float = 0.0
+    """Stop (and save) after this many seconds of training (0: no limit)."""
+    progress: bool = True
+    """Show a progress bar with loss and sequence accuracy."""
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns."""
+
+    model: Distiller
+    steps: int
+    wall_s: float
+    stopped_early: bool
+    interrupted: bool
+    val_sequence_accuracy: float
+    val_long_sequence_accuracy: float
+    parameters: int
+    history: list[dict[str, float]] = field(default_factory=list)
+    output: Path | None = None
+    max_steps: int = 0
+
+
+def model_config_for(data: Dataset, **shape: Any) -> DistillerConfig:
+    """A :class:`DistillerConfig` with the dataset's vocabulary and the given shape."""
+    return DistillerConfig(
+        events=data.event_names,
+        subtasks=data.subtask_names,
+        embed_dim=data.embed_dim,
+        **shape,
+    )
+
+
+def train(
+    cfg: TrainConfig,
+    data: Dataset,
+    *,
+    model_config: DistillerConfig | None = None,
+    output: str | Path | None = None,
+    resume: bool = False,
+    should_stop: Callable[[int], bool] | None = None,
+) -> TrainResult:
+    """Train a distiller on ``data``; see the module docstring.
+
+    Args:
+        cfg: training settings.
+        data: dataset D.
+        model_config: model shape; default :func:`model_config_for` ``(data)``. With
+            ``resume`` it is read from the checkpoint instead.
+        output: folder for checkpoints and the final model (weights + config.json).
+        resume: continue from ``output``'s resume checkpoint (same step, optimizer,
+            RNG state: the run continues as if uninterrupted).
+        should_stop: called after every step with the step count; True saves a checkpoint
+            and returns (an interrupt). SIGINT does the same.
+    """
+    # --- seeding and threads
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    device = torch.device(cfg.device)
+    output = Path(output) if output is not None else None
+
+    # --- model, optimizer, or the state to resume
+    start_step, history, good_streak = 0, [], 0
+    if resume:
+        if output is None:
+            raise CheckpointError("<none>", "resume needs an output folder")
+        model = load_model(output, device=device)
+        saved_train = read_checkpoint_json(output).get("train", {})
+        if saved_train.get("seed", cfg.seed) != cfg.seed:
+            raise CheckpointError(output, "resume with a different seed than the checkpoint")
+    else:
+        model = Distiller(model_config or model_config_for(data)).to(device)
+    _check_vocabulary(model.config, data)
+    task_probe = nn.Linear(model.config.command_dim, data.n_tasks).to(device)
+    parameters = list(model.parameters())
+    if cfg.task_loss_weight > 0:
+        parameters += list(task_probe.parameters())
+    optimizer = torch.optim.AdamW(parameters, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if resume:
+        state = load_training_state(output)
+        if cfg.task_loss_weight > 0:
+            if not state.aux:
+                raise CheckpointError(
+                    output,
+                    "no task probe in the resume state: resume it "
+                    "with task_loss_weight=0, as it was trained",
+                )
+            task_probe.load_state_dict({k.removeprefix("probe."): v for k, v in state.aux.items()})
+        optimizer.load_state_dict(state.optimizer)
+        rng.bit_generator.state = state.numpy_rng
+        torch.set_rng_state(state.torch_rng)
+        start_step = state.step
+        history = list(state.extra.get("history", []))
+        good_streak = int(state.extra.get("good_streak", 0))
+
+    # --- fixed tensors: commands, train rows, validation batches
+    commands = torch.as_tensor(data.command_embeddings, device=device)
+    tokens = _optional(data.command_tokens, device)
+    token_mask = _optional(data.command_token_mask, device)
+    train_rows = data.indices("train")
+    train_commands = _command_table(data)
+    val_batches = _validation_batches(cfg, data)
+
+    stop_requested = threading.Event()
+    restore_sigint = _install_sigint(stop_requested)
+    bar = _Progress(cfg.steps, enabled=cfg.progress, start=start_step)
+    started = time.perf_counter()
+    step, stopped_early, interrupted = start_step, False, False
+    val_acc = val_long_acc = float(history[-1]["val_seq"]) if history else 0.0
+    if history:
+        val_long_acc = float(history[-1].get("val_long_seq", val_acc))
+    try:
+        model.train()
+        while step < cfg.steps:
+            # --- learning-rate schedule (a pure function of the step: resumable)
+            for group in optimizer.param_groups:
+                group["lr"] = _learning_rate(cfg, step)
+
+            # --- minibatch: D's train split + fresh curriculum walks
+            mb_rows = rng.choice(train_rows, size=min(cfg.batch_size, len(train_rows)))
+            parts = [
+                (
+                    data.events[mb_rows].astype(np.int64),
+                    data.subtasks[mb_rows].astype(np.int64),
+                    np.ones(data.events[mb_rows].shape, dtype=bool),
+                    data.command[mb_rows].astype(np.int64),
+                    data.task[mb_rows].astype(np.int64),
+                )
+            ]
+            if cfg.fresh_batch_size > 0:
+                parts.append(_fresh_walks(cfg, data, rng, step, train_commands))
+
+            # --- loss: cross-entropy over every step (+ optional stability penalty)
+            loss = torch.zeros((), device=device)
+            n_correct_seq = n_seq = 0
+            for mb_events, mb_targets, mb_keep, mb_command, mb_task in parts:
+                mb_command_vec = _augment_commands(
+                    cfg, data, rng, commands, mb_command, mb_task, train_commands
+                )
+                inputs = model.one_hot(torch.as_tensor(mb_events, device=device))
+                inputs = inputs * torch.as_tensor(mb_keep, device=device).unsqueeze(-1)
+                mb_projected = model.encode_command(
+                    mb_command_vec,
+                    None if tokens is None else tokens[mb_command],
+                    None if token_mask is None else token_mask[mb_command],
+                )
+                logits, hidden = model(inputs, None, projected=mb_projected)
+                targets = torch.as_tensor(mb_targets, device=device)
+                weight = targets.numel() / _total_steps(parts)
+                loss = loss + weight * nn.functional.cross_entropy(
+                    logits.reshape(-1, logits.shape[-1]), targets.reshape(-1)
+                )
+                if cfg.task_loss_weight > 0:
+                    mb_task_t = torch.as_tensor(mb_task, device=device)
+                    loss = loss + cfg.task_loss_weight * nn.functional.cross_entropy(
+                        task_probe(mb_projected), mb_task_t
+                    ) / len(parts)
+                if cfg.stability_weight > 0:
+                    same = (targets[:, 1:] == targets[:, :-1]).to(hidden.dtype)
+                    drift = (hidden[:, 1:] - hidden[:, :-1]).pow(2).sum(-1)
+                    loss = loss + cfg.stability_weight * weight * (same * drift).mean()
+                with torch.no_grad():
+                    n_correct_seq += int((logits.argmax(-1) == targets).all(1).sum())
+                    n_seq += targets.shape[0]
+
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            step += 1
+            bar.update(step, loss=float(loss.detach()), seq=n_correct_seq / max(n_seq, 1))
+
+            # --- validation and early stopping
+            if step % cfg.eval_every == 0 or step == cfg.steps:
+                val_acc, val_long_acc = _validate(model, val_batches, commands, tokens, token_mask)
+                model.train()
+                good_streak = good_streak + 1 if min(val_acc, val_long_acc) == 1.0 else 0
+                history.append(
+                    {
+                        "step": step,
+                        "loss": float(loss.detach()),
+                        "lr": _learning_rate(cfg, step - 1),
+                        "val_seq": val_acc,
+                        "val_long_seq": val_long_acc,
+                        "elapsed_s": time.perf_counter() - started,
+                    }
+                )
+                bar.note(f"val {val_acc:.4f} long {val_long_acc:.4f}")
+                if good_streak >= cfg.patience:
+                    stopped_early = True
+                    break
+
+            # --- checkpoints and interrupts
+            over_time = cfg.time_limit_s > 0 and time.perf_counter() - started > cfg.time_limit_s
+            stop = stop_requested.is_set() or (should_stop is not None and should_stop(step))
+            if output is not None and (step % cfg.checkpoint_every == 0 or stop or over_time):
+                _save(output, model, optimizer, rng, cfg, step, history, good_streak, task_probe)
+            if stop or over_time:
+                interrupted = stop
+                break
+    finally:
+        bar.close()
+        restore_sigint()
+        torch.set_num_threads(previous_threads)
+    model.eval()
+    if output is not None:
+        _save(output, model, optimizer, rng, cfg, step, history, good_streak, task_probe)
+    return TrainResult(
+        model=model,
+        steps=step,
+        wall_s=time.perf_counter() - started,
+        stopped_early=stopped_early,
+        interrupted=interrupted,
+        val_sequence_accuracy=val_acc,
+        val_long_sequence_accuracy=val_long_acc,
+        parameters=model.parameter_count(),
+        history=history,
+        output=output,
+        max_steps=cfg.steps,
+    )
+
+
+# ----------------------------------------------------------------------- helpers
+def _learning_rate(cfg: TrainConfig, step: int) -> float:
+    warmup = max(1, round(cfg.warmup_fraction * cfg.steps))
+    if step < warmup:
+        return cfg.lr * (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, cfg.steps - warmup))
+    floor = cfg.lr * cfg.final_lr_fraction
+    return floor + (cfg.lr - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def _fresh_walks(cfg, data: Dataset, rng, step, train_commands):
+    """A curriculum batch: ``(events, targets, keep, command, task)`` numpy arrays."""
+    ramp = min(1.0, step / max(1.0, cfg.curriculum_fraction * cfg.steps))
+    longest = max(data.length, round(data.length + ramp * (cfg.max_length - data.length)))
+    length = int(rng.integers(data.length, longest + 1))
+    n = cfg.fresh_batch_size
+    task = rng.integers(0, data.n_tasks, size=n)
+    events = random_walks(
+        data.walk,
+        task,
+        n,
+        length,
+        no_event=data.no_event,
+        rng=rng,
+        relevant_fraction=float(data.manifest["config"].get("relevant_fraction", 0.5)),
+    )
+    keep = rng.random(events.shape) >= cfg.event_drop_prob
+    keep[:, 0] = True
+    _, targets = data.walk.run(task, events, keep)
+    return events, targets, keep, _pick_commands(rng, train_commands, task), task
+
+
+def _pick_commands(rng, train_commands, task: np.ndarray) -> np.ndarray:
+    """One random training command per row of ``task``; ``train_commands`` is the padded
+    ``(table (n_tasks, max_commands), counts (n_tasks,))`` pair."""
+    table, counts = train_commands
+    return table[task, (rng.random(len(task)) * counts[task]).astype(np.int64)]
+
+
+def _augment_commands(cfg, data, rng, commands, mb_command, mb_task, train_commands):
+    vectors = commands[mb_command]
+    if cfg.command_mix_prob > 0:
+        partner = _pick_commands(rng, train_commands, mb_task)
+        weight = rng.random(len(mb_command)) * (rng.random(len(mb_command)) < cfg.command_mix_prob)
+        weight_t = torch.as_tensor(weight, dtype=vectors.dtype, device=vectors.device)[:, None]
+        vectors = (1 - weight_t) * vectors + weight_t * commands[partner]
+    if cfg.command_noise > 0:
+        noise = rng.standard_normal(vectors.shape).astype(np.float32) * cfg.command_noise
+        vectors = vectors + torch.as_tensor(noise, dtype=vectors.dtype, device=vectors.device)
+    return vectors
+
+
+def _command_table(data: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    per_task = [data.train_commands(t) for t in range(data.n_tasks)]
+    counts = np.array([len(c) for c in per_task], dtype=np.int64)
+    table = np.zeros((data.n_tasks, max(counts.max(), 1)), dtype=np.int64)
+    for t, commands in enumerate(per_task):
+        table[t, : len(commands)] = commands
+    return table, counts
+
+
+def _total_steps(parts) -> int:
+    return sum(p[1].size for p in parts)
+
+
+def _validation_batches(cfg: TrainConfig, data: Dataset):
+    """Fixed validation sets: D's val split and long walks (own seed, train commands)."""
+    rows = data.indices("val")
+    batches = {"val": (data.events[rows], data.subtasks[rows], data.command[rows])}
+    if cfg.val_long_factor > 0 and cfg.val_long_per_task > 0:
+        rng = np.random.default_rng([cfg.seed, 7919])
+        length = data.length * cfg.val_long_factor
+        events, targets, command = [], [], []
+        for t in range(data.n_tasks):
+            walks = random_walks(
+                data.walk,
+                t,
+                cfg.val_long_per_task,
+                length,
+                no_event=data.no_event,
+                rng=rng,
+                relevant_fraction=float(data.manifest["config"].get("relevant_fraction", 0.5)),
+            )
+            events.append(walks)
+            targets.append(data.walk.run(np.full(len(walks), t), walks)[1])
+            command.append(rng.choice(data.train_commands(t), size=len(walks)))
+        batches["val_long"] = tuple(np.concatenate(x) for x in (events, targets, command))
+    return batches
+
+
+@torch.no_grad()
+def _validate(model, batches, commands, tokens, token_mask) -> tuple[float, float]:
+    model.eval()
+    device = commands.device
+    scores = {}
+    for name, (events, targets, command) in batches.items():
+        if len(events) == 0:
+            scores[name] = 1.0
+            continue
+        command = torch.as_tensor(command, dtype=torch.long, device=device)
+        logits, _ = model(
+            model.one_hot(torch.as_tensor(events, device=device)),
+            commands[command],
+            tokens=None if tokens is None else tokens[command],
+            token_mask=None if token_mask is None else token_mask[command],
+        )
+        correct = logits.argmax(-1).cpu().numpy() == targets
+        scores[name] = float(correct.all(1).mean())
+    return scores.get("val", 1.0), scores.get("val_long", 1.0)
+
+
+def _save(output, model, optimizer, rng, cfg, step, history, good_streak, probe) -> None:
+    save_model(model, output, train_config=cfg)
+    save_training_state(
+        output,
+        step=step,
+        optimizer=optimizer,
+        numpy_rng=rng,
+        extra={"history": history, "good_streak": good_streak},
+        aux={f"probe.{k}": v for k, v in probe.state_dict().items()},
+    )
+
+
+def _check_vocabulary(config: DistillerConfig, data: Dataset) -> None:
+    if config.events != data.event_names or config.subtasks != data.subtask_names:
+        raise CheckpointError(
+            "<model>", "the model's events/sub-tasks differ from the dataset's vocabulary"
+        )
+    if config.embed_dim != data.embed_dim:
+        raise CheckpointError(
+            "<model>", f"model embed_dim {config.embed_dim} != dataset {data.embed_dim}"
+        )
+    if config.command_encoder == "tokens" and data.command_tokens is None:
+        raise CheckpointError("<model>", "the 'tokens' encoder needs a dataset with tokens")
+
+
+def _optional(array, device):
+    return None if array is None else torch.as_tensor(array, device=device)
+
+
+def _install_sigint(flag: threading.Event) -> Callable[[], None]:
+    """SIGINT sets ``flag`` (the loop saves and stops at the step boundary)."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = signal.getsignal(signal.SIGINT)
+
+    def handler(signum, frame):
+        if flag.is_set():  # a second Ctrl-C: stop at once
+            signal.signal(signal.SIGINT, previous)
+            raise KeyboardInterrupt
+        flag.set()
+
+    signal.signal(signal.SIGINT, handler)
+    return lambda: signal.signal(signal.SIGINT, previous)
+
+
+class _Progress:
+    """A rich progress bar with ETA, loss and sequence accuracy; a no-op when disabled."""
+
+    def __init__(self, total: int, *, enabled: bool, start: int = 0) -> None:
+        self._bar = None
+        if not enabled:
+            return
+        from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeRemainingColumn,
+        )
+
+        self._bar = Progress(
+            TextColumn("distill"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeRemainingColumn(),
+            TextColumn("{task.fields[info]}"),
+            console=Console(stderr=True),
+        )
+        self._bar.start()
+        self._task = self._bar.add_task("distill", total=total, completed=start, info="")
+        self._note = ""
+
+    def update(self, step: int, *, loss: float, seq: float) -> None:
+        if self._bar is not None and (step % 10 == 0):
+            info = f"loss {loss:.4f} seq {seq:.3f} {self._note}"
+            self._bar.update(self._task, completed=step, info=info)
+
+    def note(self, text: str) -> None:
+        self._note = text
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+
+def _asdict(cfg: TrainConfig) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)

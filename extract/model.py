@@ -1,0 +1,165 @@
+"""The distiller: a command-conditioned GRU that emulates many task automata (paper, Sec. IV-B).
+
+``x_k = GRU(x_{k-1}, [p_k ; c])`` with ``c = MLP(E)`` the projected command embedding,
+fed at every step, and a single linear decoder ``d(x_k) -> sub-task logits``.
+
+Step-0 convention: ``x_{-1} = x_init`` (a learned vector, one per model), ``p_0`` is the
+one-hot of ``"No event"``, so ``h_0 = argmax d(GRU(x_init, [No event ; c]))`` is the
+initial sub-task, decided by the command alone. Inputs ``p_k`` may be multi-hot
+(aggregated neighbour events) or all-zero (an event bit dropped) at inference.
+
+Command encoders (``DistillerConfig.command_encoder``):
+
+* ``"mlp"``: ``c = MLP(E)`` on the pooled sentence embedding (the paper's);
+* ``"tokens"``: an order-aware encoder over token-level embeddings: tokens are projected,
+  run through a small bidirectional GRU, mean-pooled, concatenated with the pooled
+  embedding and fed to the same MLP (word order survives, which pooling nearly erases).
+
+Examples:
+    >>> import torch
+    >>> cfg = DistillerConfig(events=("a", "No event"), subtasks=("s0", "s1"),
+    ...                       embed_dim=8, hidden=16, command_hidden=(12,), command_dim=4)
+    >>> model = Distiller(cfg)
+    >>> logits, hidden = model(torch.zeros(3, 5, 2), torch.zeros(3, 8))
+    >>> tuple(logits.shape), tuple(hidden.shape)
+    ((3, 5, 2), (3, 5, 16))
+    >>> model.parameter_count() == sum(p.numel() for p in model.parameters())
+    True
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+__all__ = ["Distiller", "DistillerConfig"]
+
+
+@dataclass(frozen=True)
+class DistillerConfig:
+    """Shape and vocabulary of a distiller model (saved as ``config.json``)."""
+
+    events: tuple[str, ...]
+    """Global event alphabet: input column ``j`` is ``events[j]``; includes ``"No event"``."""
+    subtasks: tuple[str, ...]
+    """Sub-task classes: decoder output ``c`` is ``subtasks[c]``."""
+    embed_dim: int = 384
+    """Dimension of the command (sentence) embedding E."""
+    hidden: int = 128
+    """GRU hidden size (the automaton's memory)."""
+    command_hidden: tuple[int, ...] = (128,)
+    """Hidden layer sizes of the command MLP (ReLU after each)."""
+    command_dim: int = 32
+    """Size of the projected command c fed to the GRU at every step."""
+    command_encoder: str = "mlp"
+    """``"mlp"`` (pooled embedding) or ``"tokens"`` (order-aware, over token embeddings)."""
+    token_dim: int = 32
+    """``"tokens"`` encoder: projection size of each token and of each GRU direction."""
+    learn_initial_state: bool = True
+    """Whether ``x_init`` is learned (else fixed at zero)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "events", tuple(self.events))
+        object.__setattr__(self, "subtasks", tuple(self.subtasks))
+        object.__setattr__(self, "command_hidden", tuple(int(h) for h in self.command_hidden))
+        if self.command_encoder not in ("mlp", "tokens"):
+            raise ValueError(
+                f"command_encoder must be 'mlp' or 'tokens', got {self.command_encoder!r}"
+            )
+        if not self.events or not self.subtasks:
+            raise ValueError("a distiller needs at least one event and one sub-task")
+
+    @property
+    def n_events(self) -> int:
+        return len(self.events)
+
+    @property
+    def n_subtasks(self) -> int:
+        return len(self.subtasks)
+
+
+class Distiller(nn.Module):
+    """GRU over event vectors conditioned on a command embedding; see the module docstring."""
+
+    def __init__(self, config: DistillerConfig) -> None:
+        super().__init__()
+        self.config = config
+        mlp_in = config.embed_dim
+        if config.command_encoder == "tokens":
+            self.token_projection = nn.Linear(config.embed_dim, config.token_dim)
+            self.token_gru = nn.GRU(
+                config.token_dim, config.token_dim, batch_first=True, bidirectional=True
+            )
+            mlp_in += 2 * config.token_dim
+        layers: list[nn.Module] = []
+        for width in config.command_hidden:
+            layers += [nn.Linear(mlp_in, width), nn.ReLU()]
+            mlp_in = width
+        layers.append(nn.Linear(mlp_in, config.command_dim))
+        self.command_mlp = nn.Sequential(*layers)
+        self.gru = nn.GRU(config.n_events + config.command_dim, config.hidden, batch_first=True)
+        self.decoder = nn.Linear(config.hidden, config.n_subtasks)
+        self.initial_state = nn.Parameter(
+            torch.zeros(config.hidden), requires_grad=config.learn_initial_state
+        )
+
+    # ---------------------------------------------------------------------- API
+    def encode_command(
+        self,
+        command: torch.Tensor,
+        tokens: torch.Tensor | None = None,
+        token_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Project commands: ``command (B, embed_dim)`` [+ ``tokens (B, T, embed_dim)``,
+        ``token_mask (B, T)`` bool for the ``"tokens"`` encoder] -> ``(B, command_dim)``."""
+        features = command
+        if self.config.command_encoder == "tokens":
+            if tokens is None or token_mask is None:
+                raise ValueError("the 'tokens' command encoder needs tokens and token_mask")
+            out, _ = self.token_gru(torch.tanh(self.token_projection(tokens)))
+            weights = token_mask.to(out.dtype).unsqueeze(-1)
+            pooled = (out * weights).sum(1) / weights.sum(1).clamp_min(1.0)
+            features = torch.cat([command, pooled], dim=-1)
+        return self.command_mlp(features)
+
+    def forward(
+        self,
+        events: torch.Tensor,
+        command: torch.Tensor,
+        state: torch.Tensor | None = None,
+        *,
+        tokens: torch.Tensor | None = None,
+        token_mask: torch.Tensor | None = None,
+        projected: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run sequences.
+
+        Args:
+            events: ``(B, T, n_events)`` one-hot / multi-hot event vectors ``p_k``.
+            command: ``(B, embed_dim)`` command embeddings E (ignored if ``projected``).
+            state: ``(B, hidden)`` state before step 0; default ``x_init``.
+            tokens, token_mask: token embeddings for the ``"tokens"`` encoder.
+            projected: ``(B, command_dim)`` an already projected command.
+
+        Returns:
+            ``(logits, hidden)``: ``(B, T, n_subtasks)`` and ``(B, T, hidden)`` (``x_k``).
+        """
+        if projected is None:
+            projected = self.encode_command(command, tokens, token_mask)
+        batch, steps, _ = events.shape
+        inputs = torch.cat([events, projected.unsqueeze(1).expand(batch, steps, -1)], dim=-1)
+        if state is None:
+            state = self.initial_state.expand(batch, -1)
+        hidden, _ = self.gru(inputs, state.unsqueeze(0).contiguous())
+        return self.decoder(hidden), hidden
+
+    def parameter_count(self) -> int:
+        """Number of parameters (fixed ``x_init`` included)."""
+        return sum(p.numel() for p in self.parameters())
+
+    def one_hot(self, event_indices: torch.Tensor) -> torch.Tensor:
+        """``(B, T)`` event indices -> ``(B, T, n_events)`` one-hot in the model's dtype."""
+        dtype = self.decoder.weight.dtype
+        return nn.functional.one_hot(event_indices.long(), self.config.n_events).to(dtype)

@@ -1,0 +1,197 @@
+"""extract_dfa: clustering and L* recover DFAs compiled into GRUs, deterministically."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from teamdfa.automata.dfa import DFA
+from teamdfa.automata.io import from_json
+from teamdfa.automata.minimize import minimize
+from teamdfa.automata.ops import isomorphic
+from teamdfa.automata.random import random_dfa
+from teamdfa.automata.search import find_counterexample
+from teamdfa.extract.checkpoint import save_model
+from teamdfa.extract.cli_extract import add_extract_parser, cmd_extract
+from teamdfa.extract.cluster import cluster_extract, explore
+from teamdfa.extract.compile import compile_dfa
+from teamdfa.extract.extraction import (
+    ExtractionConfig,
+    ExtractionError,
+    extract_dfa,
+)
+from teamdfa.extract.lstar import AbstractionOracle, lstar_extract
+from teamdfa.extract.sul import NO_EVENT, GRUSystem, SamplingOracle
+
+from tests.strategies import dfas
+
+torch.set_num_threads(1)
+METHODS = ("cluster", "lstar")
+
+
+def _labelled_random_dfa(seed: int) -> DFA:
+    """A random DFA whose states share few labels (so labels alone do not give states)."""
+    rng = np.random.default_rng(seed)
+    n, k = int(rng.integers(2, 10)), int(rng.integers(2, 4))
+    d = random_dfa(n, [f"e{i}" for i in range(k)], seed=seed)
+    return d.replace(labels=tuple(f"L{x}" for x in rng.integers(0, 3, size=n)))
+
+
+def _minimal(spec: DFA) -> DFA:
+    return minimize(spec.replace(labels=tuple(str(x) for x in spec.labels),
+                                 accepting=frozenset()), by="labels")  # fmt: skip
+
+
+def _label_difference(a: DFA, b: DFA):
+    """Shortest word where the label traces differ (acceptance ignored)."""
+    return find_counterexample(a.replace(accepting=frozenset()), b.replace(accepting=frozenset()),
+                               by="labels")  # fmt: skip
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_random_compiled_dfas_are_recovered_exactly(method):
+    for seed in range(40):
+        spec = _labelled_random_dfa(seed)
+        result = extract_dfa(compile_dfa(spec), method=method, alphabet=spec.events, spec=spec)
+        assert result.exact, (seed, result.spec_counterexample)
+        assert isomorphic(result.dfa.replace(accepting=frozenset()), _minimal(spec), labels=True)
+        assert result.gru_steps > 0 and result.seconds > 0
+
+
+@settings(max_examples=20, deadline=None)
+@given(dfas(max_states=5, events=("a", "b", "c"), labels=True))
+def test_extraction_without_spec_equals_the_minimal_dfa(spec):
+    model = compile_dfa(spec)
+    for method in METHODS:
+        got = extract_dfa(model, method=method, alphabet=spec.events).dfa
+        assert got.accepting == frozenset()
+        assert _label_difference(got, _minimal(spec)) is None
+        assert got.n_states == _minimal(spec).n_states
+
+
+def test_same_dfa_for_every_seed_and_both_methods():
+    spec = _labelled_random_dfa(7)
+    model = compile_dfa(spec)
+    results = [extract_dfa(model, seed=s, alphabet=spec.events).dfa for s in range(10)]
+    results.append(extract_dfa(model, method="lstar", alphabet=spec.events).dfa)
+    assert all(r == results[0] for r in results)
+    assert results[0].states == tuple(range(results[0].n_states))
+
+
+def test_default_alphabet_includes_no_event_and_accepting_comes_from_the_spec():
+    spec = DFA.from_dict(
+        {"find": {"Blue": "carry"}, "carry": {"Switch": "goal", "Lost": "find"}, "goal": {}},
+        events=["Blue", "Switch", "Lost", NO_EVENT], initial="find", accepting=["goal"],
+    )  # fmt: skip
+    for method in METHODS:
+        result = extract_dfa(compile_dfa(spec), method=method, spec=spec)
+        assert NO_EVENT in result.dfa.events and result.exact
+        assert [result.dfa.labels[q] for q in result.dfa.accepting] == ["goal"]
+        assert result.purity in (1.0, None)
+    explicit = extract_dfa(compile_dfa(spec), accepting_labels=["carry"])
+    assert [explicit.dfa.labels[q] for q in explicit.dfa.accepting] == ["carry"]
+
+
+def test_cluster_reports_purity_and_unanimity_on_a_consistent_gru():
+    spec = _labelled_random_dfa(3)
+    result = extract_dfa(compile_dfa(spec), alphabet=spec.events, spec=spec)
+    assert result.purity == 1.0 and result.non_unanimous_fraction == 0.0
+    assert result.conflicts == [] and result.closed
+    assert result.n_clusters >= result.dfa.n_states
+
+
+def _drifting_system():
+    """A GRU whose hidden state is not a finite-state machine: a counter that the decoder
+    thresholds, so over-merged clusters must disagree on successors."""
+    spec = DFA.from_table([[1], [2], [3], [4], [4]], ["a"], labels=["x", "x", "x", "y", "y"])
+    return GRUSystem(compile_dfa(spec), None, alphabet=["a"]), spec
+
+
+def test_conflicts_are_majority_votes_never_last_wins():
+    system, spec = _drifting_system()
+    ex = explore(system)
+    # Force one cluster per label and tolerate disagreements: "x" members go to x and y.
+    outcome = cluster_extract(system, exploration=ex, clusters_per_label=1, conflict_tolerance=0.4)
+    assert outcome.conflicts, "a cluster with two successors on one event must be reported"
+    conflict = outcome.conflicts[0]
+    assert conflict.event == "a" and len(conflict.votes) == 2
+    assert conflict.votes[0][1] >= conflict.votes[1][1]  # majority first, taken
+    assert outcome.non_unanimous_fraction > 0
+    # Refining to unanimity instead recovers the spec.
+    exact = cluster_extract(system, exploration=ex, clusters_per_label=1)
+    assert _label_difference(exact.dfa, _minimal(spec)) is None
+
+
+def test_multi_hot_symbols_are_extracted_as_events():
+    spec = DFA.from_table([[1, 0], [1, 0]], ["a", "b"], labels=["p", "q"])
+    both = frozenset({"a", "b"})
+    for method in METHODS:
+        result = extract_dfa(compile_dfa(spec), method=method, alphabet=["a", "b", both])
+        assert result.dfa.events == ("a", "b", "a+b")
+        system = GRUSystem(compile_dfa(spec), None, alphabet=["a", "b", both])
+        for word in (["a+b"], ["a", "a+b", "b"], ["b", "a+b", "a+b"]):
+            assert result.dfa.run_labels(word) == system.run_labels(word)
+
+
+def test_lstar_learns_the_gru_not_the_spec_where_they_differ():
+    spec = _labelled_random_dfa(11)
+    table = spec.table.copy()
+    table[0, 0] = (table[0, 0] + 1) % spec.n_states
+    gru_dfa = spec.replace(table=table, labels=tuple(f"L{i % 3}" for i in range(spec.n_states)))
+    spec = spec.replace(labels=gru_dfa.labels)
+    if _label_difference(gru_dfa, spec) is None:
+        pytest.skip("the mutation happened to be invisible")
+    result = extract_dfa(compile_dfa(gru_dfa), method="lstar", alphabet=spec.events, spec=spec)
+    assert result.exact is False and result.spec_counterexample is not None
+    assert _label_difference(result.dfa, _minimal(gru_dfa)) is None
+    assert result.spec_disagreements
+
+
+def test_lstar_with_sampling_oracle_and_abstraction_oracle():
+    spec = _labelled_random_dfa(5)
+    system = GRUSystem(compile_dfa(spec), None, alphabet=spec.events)
+    learned = lstar_extract(system, oracle=SamplingOracle(system, 200, (0, 12)), confirm=False)
+    assert _label_difference(learned.dfa, _minimal(spec)) is None
+    oracle = AbstractionOracle(system)
+    assert oracle.find_counterexample(learned.dfa) is None and oracle.last_closed
+    wrong = learned.dfa.replace(labels=(learned.dfa.labels[0],) * learned.dfa.n_states)
+    if wrong.labels != learned.dfa.labels:
+        word = oracle.find_counterexample(wrong)
+        assert system.run_labels(word) != tuple(wrong.run_labels(word))
+
+
+def test_exploration_budget_gives_a_bounded_result():
+    spec = random_dfa(30, ["a", "b"], seed=2).replace(labels=tuple(f"s{i % 2}" for i in range(30)))
+    result = extract_dfa(compile_dfa(spec), alphabet=spec.events, max_states=10)
+    assert result.closed is False and result.n_hidden_states_explored == 10
+
+
+def test_bad_settings_raise_extraction_errors():
+    model = compile_dfa(DFA.from_table([[0]], ["a"], labels=["p"]))
+    with pytest.raises(ExtractionError, match="method"):
+        extract_dfa(model, method="kmeans")
+    with pytest.raises(ExtractionError, match="unknown extraction setting"):
+        extract_dfa(model, max_sates=3)
+    with pytest.raises(ExtractionError, match="conflict_tolerance"):
+        ExtractionConfig(conflict_tolerance=0.7)
+    with pytest.raises(ExtractionError, match="'other'"):
+        extract_dfa(model, spec=DFA.from_table([[0]], ["a"], labels=["other"]))
+
+
+def test_cli_handler_writes_the_dfa(tmp_path, capsys):
+    spec = DFA.from_table([[1, 0], [1, 0]], ["a", "b"], labels=["p", "q"])
+    folder = tmp_path / "model"
+    save_model(compile_dfa(spec, embed_dim=16), folder)
+    parser = argparse.ArgumentParser(prog="teamdfa")
+    add_extract_parser(parser.add_subparsers(dest="command"))
+    out = tmp_path / "extracted.json"
+    args = parser.parse_args(["extract", str(folder), "--command", "go", "--embedder", "hashing",
+                              "--method", "lstar", "-o", str(out)])  # fmt: skip
+    args.json = True
+    assert cmd_extract(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["method"] == "lstar"
+    dfa = from_json(out.read_text())
+    assert dfa.run_labels(["a", "b", "a"]) == ("p", "q", "p", "q")
