@@ -30,7 +30,9 @@ COMMAND_MODULES = (
     "teamdfa.extract.cli",
     "teamdfa.extract.cli_extract",
     "teamdfa.verify.cli_verify",
+    "teamdfa.verify.cli_certify",
     "teamdfa.policies.cli",
+    "teamdfa.policies.cli_export",
     "teamdfa.verify.cli_demo",
 )
 

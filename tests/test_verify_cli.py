@@ -1,0 +1,148 @@
+"""``teamdfa verify`` as a CI gate (exit 0 / 1 / 2) and the report it writes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from teamdfa.automata.library import load_library
+from teamdfa.extract.checkpoint import save_model
+from teamdfa.extract.compile import compile_dfas
+from teamdfa.extract.embed import HashingEmbedder
+from teamdfa.verify.cli import main
+from teamdfa.verify.faults import mutate_transition
+
+torch.set_num_threads(1)
+
+TASK_IDS = ("T2", "retrieve-flag/blue")
+FAST = [
+    "--depth",
+    "2",
+    "--samples",
+    "200",
+    "--long-factors",
+    "10",
+    "--embedder",
+    "hashing",
+    "--no-progress",
+]
+DIM = 32
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory) -> dict[str, Path]:
+    """Compiled two-task models whose command layer maps the tasks' first commands (hashing
+    embeddings) to their DFAs: one correct, one with a mutated transition in the second."""
+    library = load_library()
+    tasks = [library[i] for i in TASK_IDS]
+    embeddings = HashingEmbedder(DIM).embed([t.command for t in tasks])
+    root = tmp_path_factory.mktemp("models")
+    good = save_model(compile_dfas([t.dfa for t in tasks], embeddings), root / "good")
+    mutant = mutate_transition(tasks[1].dfa, 1).dfa
+    bad = save_model(compile_dfas([tasks[0].dfa, mutant], embeddings), root / "bad")
+    return {"good": good, "bad": bad}
+
+
+def _builtin(*extra: str) -> list[str]:
+    out = ["builtin"]
+    for task_id in TASK_IDS:
+        out += ["--task", task_id]
+    return [*out, *extra]
+
+
+def test_gate_passes_a_correct_model(models, tmp_path, capsys):
+    code = main(["verify", str(models["good"]), *_builtin(*FAST, "--report", str(tmp_path))])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "**VERIFIED**: 2 of 2" in out
+    assert "| T2 | yes | 4 / 4 |" in out
+    data = json.loads((tmp_path / "report.json").read_text())
+    assert data["all_verified"] and data["counts"]["verified"] == 2
+    assert not list(tmp_path.glob("*.png"))  # pictures only where spec and extraction differ
+
+
+def test_gate_fails_a_mutated_model_with_a_counterexample(models, tmp_path, capsys):
+    code = main(
+        ["verify", str(models["bad"]), *_builtin(*FAST, "--report", str(tmp_path), "--json")]
+    )
+    assert code == 1
+    data = json.loads(capsys.readouterr().out)
+    assert data["counts"] == {"verified": 1, "mismatch": 1, "inconclusive": 0}
+    bad = data["tasks"][1]
+    assert bad["task_id"] == "retrieve-flag/blue" and bad["equivalent"] is False
+    cx = bad["counterexample"]
+    assert cx["replay_confirmed"] and cx["spec_labels"] != cx["gru_labels"]
+    spec = load_library()["retrieve-flag/blue"].dfa
+    assert cx["spec_labels"] == list(spec.run_labels(cx["word"]))
+    (picture,) = tmp_path.glob("*.png")
+    assert picture.name == "retrieve-flag_blue.png" and picture.stat().st_size > 5000
+    markdown = (tmp_path / "report.md").read_text()
+    assert "retrieve-flag/blue: mismatch" in markdown and "![retrieve-flag_blue]" in markdown
+
+
+def test_spec_file_with_its_command(models, tmp_path):
+    task = load_library()["retrieve-flag/blue"]
+    spec = tmp_path / "blue.json"
+    spec.write_text(task.to_spec())  # the command is the spec's description
+    assert main(["verify", str(models["good"]), str(spec), *FAST]) == 0
+    assert main(["verify", str(models["bad"]), str(spec), *FAST]) == 1
+    folder = tmp_path / "specs"
+    folder.mkdir()
+    (folder / "blue.json").write_text(task.to_spec())
+    assert main(["verify", str(models["bad"]), str(folder), *FAST]) == 1
+
+
+def test_bad_input_exits_2(models, tmp_path, capsys):
+    no_command = tmp_path / "nocommand.yaml"
+    no_command.write_text(
+        "events: [Blue, No event]\nsequence:\n  - {task: Find blue flag, "
+        "until: Blue}\n  - {task: done}\n"
+    )
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("events: [Blue]\nstates: {a: {Bleu: a}}\ninitial: a\n")
+    cases = [
+        ["verify", str(tmp_path / "missing-model"), *_builtin(*FAST)],
+        ["verify", str(models["good"]), "builtin", "--task", "no-such-task", *FAST],
+        ["verify", str(models["good"]), str(tmp_path / "missing.yaml"), *FAST],
+        ["verify", str(models["good"]), str(broken), *FAST],
+        ["verify", str(models["good"]), str(no_command), *FAST],
+        ["verify", str(models["good"]), *_builtin(*FAST, "--depth", "-1")],
+    ]
+    for argv in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("teamdfa: error: ") and "Traceback" not in err, err
+
+
+def test_command_overrides_and_mismatched_command(models, tmp_path):
+    task = load_library()["retrieve-flag/blue"]
+    spec = tmp_path / "blue.json"
+    spec.write_text(task.to_spec())
+    # The command of another task selects the other automaton: not equivalent to this spec.
+    other = load_library()["T2"].command
+    assert main(["verify", str(models["good"]), str(spec), "--command", other, *FAST]) == 1
+
+
+def test_subprocess_smoke(models):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "teamdfa.verify.cli",
+            "verify",
+            str(models["bad"]),
+            *_builtin(*FAST, "--method", "none", "--long-factors"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert result.returncode == 1, result.stderr
+    assert "NOT VERIFIED" in result.stdout
