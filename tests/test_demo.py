@@ -1,0 +1,32 @@
+"""`teamdfa demo` end to end on a small budget: every stage runs, then a re-run skips them all."""
+
+import json
+
+import pytest
+
+pytest.importorskip("torch")
+
+from teamdfa.verify.cli import main
+
+
+def test_demo_runs_every_stage_and_resumes(tmp_path, capsys):
+    out = tmp_path / "report"
+    argv = [
+        "demo", "-o", str(out), "--embedder", "hashing", "--distill-seconds", "5",
+        "--samples", "50", "--depth", "2", "--task", "T2", "--task", "retrieve-flag/blue",
+        "--no-progress", "--json",
+    ]  # fmt: skip
+    assert main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["library"]["tasks"] >= 27
+    assert summary["verify"]["fresh"]["tasks"] == 2
+    assert (out / "README.md").exists()
+    assert (out / "verify-fresh" / "report.md").exists()
+    manifest = json.loads((out / "pipeline.json").read_text())
+    assert {"library", "dataset", "distill", "verify-fresh", "report"} <= set(manifest["stages"])
+
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["verify"] == summary["verify"]
+    assert "running" not in captured.err
+    assert captured.err.count("skipped") == len(manifest["stages"])

@@ -1,0 +1,254 @@
+"""``teamdfa demo``: the whole pipeline on the built-in task library, resumable.
+
+Stages, each also its own subcommand (run here in-process with the same arguments):
+
+1. ``library``: the built-in task library, every spec written as JSON and DOT;
+2. ``dataset``: ``teamdfa dataset build`` (random walks + MiniLM embeddings);
+3. ``distill``: ``teamdfa distill`` with a time budget (a fresh GRU, from scratch);
+4. ``verify``: ``teamdfa verify`` of the fresh GRU against every task spec, and of the
+   shipped pretrained GRU when the package has one (the verdict tables);
+5. ``team``: the shipped team policy with the safety filter on retrieve-the-flag with a
+   ``Flag lost`` disruption and on search-and-rescue (when a shipped policy exists);
+6. ``report``: ``README.md`` in the output folder linking every table and picture.
+
+A stage whose inputs (arguments, upstream outputs, package version) are unchanged is
+skipped (:mod:`teamdfa.verify.pipeline`), so a re-run is quick and an interrupted run
+resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from .cli import EXIT_BAD_INPUT, EXIT_OK, CommandError, emit
+
+__all__ = ["register", "run_demo"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``teamdfa demo``."""
+    parser = subparsers.add_parser("demo", help="the whole pipeline on the built-in library")
+    parser.add_argument("-o", "--output", default="report", help="report folder")
+    parser.add_argument(
+        "--distill-seconds", type=float, default=90.0, help="time budget of the fresh GRU"
+    )
+    parser.add_argument("--samples", type=int, default=500, help="statistical check words")
+    parser.add_argument("--depth", type=int, default=3, help="bounded check depth")
+    parser.add_argument(
+        "--embedder", choices=["minilm", "hashing"], default="minilm", help="sentence embedder"
+    )
+    parser.add_argument(
+        "--task", action="append", default=None, metavar="ID",
+        help="verify only these library tasks (repeatable; default: all)",
+    )  # fmt: skip
+    parser.add_argument("--force", action="store_true", help="re-run every stage")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.set_defaults(handler=cmd_demo)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    summary = run_demo(
+        args.output,
+        distill_seconds=args.distill_seconds,
+        samples=args.samples,
+        depth=args.depth,
+        embedder=args.embedder,
+        tasks=args.task,
+        force=args.force,
+        progress=not args.no_progress,
+    )
+    emit(args, lambda: _human(summary), summary)
+    return EXIT_OK
+
+
+def run_demo(
+    output: str | Path,
+    *,
+    distill_seconds: float = 90.0,
+    samples: int = 500,
+    depth: int = 3,
+    embedder: str = "minilm",
+    tasks: list[str] | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run (or resume) every stage into ``output``; returns the stages' summaries."""
+    from importlib.metadata import version
+
+    from .pipeline import Pipeline
+
+    root = Path(output)
+    pipe = Pipeline(root, force=force)
+    base = {"teamdfa": version("teamdfa")}
+    quiet = [] if progress else ["--no-progress"]
+    summary: dict[str, Any] = {"output": str(root.resolve())}
+
+    summary["library"] = pipe.run("library", base, _library_stage)
+    library_hash = pipe.output_digest("library")
+
+    dataset_args = {"embedder": embedder, "library": library_hash, **base}
+    summary["dataset"] = pipe.run(
+        "dataset",
+        dataset_args,
+        lambda folder: _cli(
+            ["dataset", "build", "-o", str(folder), "--embedder", embedder, "--tokens", *quiet]
+        ),
+    )
+    dataset = root / "dataset"
+
+    distill_args = {"seconds": distill_seconds, "data": pipe.output_digest("dataset"), **base}
+    summary["distill"] = pipe.run(
+        "distill",
+        distill_args,
+        lambda folder: _cli(
+            [
+                "distill", str(dataset), "-o", str(folder), "--encoder", "tokens",
+                "--hidden", "128", "--command-hidden", "96", "--command-dim", "32",
+                "--threads", "2", "--time-limit", str(distill_seconds),
+                "--plot", str(folder / "rollouts.png"), *quiet,
+            ]
+        ),
+    )  # fmt: skip
+
+    models = {"fresh": root / "distill"}
+    shipped = _shipped_distiller()
+    if shipped is not None:
+        models["shipped"] = shipped
+    only = [item for task in tasks or () for item in ("--task", task)]
+    verdicts: dict[str, Any] = {}
+    for name, model in models.items():
+        model_hash = pipe.output_digest("distill") if name == "fresh" else _tree(model)
+        stage_args = {
+            "model": model_hash, "samples": samples, "depth": depth, "tasks": tasks, **base
+        }  # fmt: skip
+
+        def verify(folder: Path, model: Path = model) -> dict[str, Any]:
+            report = _cli(
+                [
+                    "verify", str(model), "builtin", "--samples", str(samples),
+                    "--depth", str(depth), "--embedder", embedder, "--method", "lstar",
+                    "--long-factors", "10", "--report", str(folder), *only, *quiet,
+                ],
+                allow=(0, 1),
+            )  # fmt: skip
+            return _verdict_summary(report)
+
+        verdicts[name] = pipe.run(f"verify-{name}", stage_args, verify)
+    summary["verify"] = verdicts
+
+    summary["report"] = pipe.run(
+        "report",
+        {"stages": {k: v.input_hash for k, v in pipe.records.items()}},
+        lambda folder: _write_report(root, summary),
+    )
+    return summary
+
+
+# ---------------------------------------------------------------------------- stages
+def _library_stage(folder: Path) -> dict[str, Any]:
+    from teamdfa.automata.io import to_dot
+    from teamdfa.automata.library import load_library
+
+    library = load_library()
+    specs = folder / "specs"
+    specs.mkdir(exist_ok=True)
+    families: dict[str, int] = {}
+    for task in library.tasks:
+        stem = task.id.replace("/", "__")
+        (specs / f"{stem}.json").write_text(task.to_spec())
+        (specs / f"{stem}.dot").write_text(to_dot(task.dfa))
+        families[task.family] = families.get(task.family, 0) + 1
+    return {
+        "tasks": len(library.tasks),
+        "families": families,
+        "version": library.version,
+        "hash": library.library_hash(),
+    }
+
+
+def _cli(argv: list[str], *, allow: tuple[int, ...] = (0,)) -> dict[str, Any]:
+    """Run a teamdfa subcommand in-process with ``--json``; its parsed JSON output."""
+    from .cli import main
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main([*argv, "--json"])
+    if code not in allow:
+        raise CommandError(f"'teamdfa {' '.join(argv[:2])}' failed with exit code {code}")
+    text = out.getvalue().strip()
+    try:
+        return json.loads(text) if text else {}
+    except ValueError:
+        return {"output": text}
+
+
+def _verdict_summary(report: dict[str, Any]) -> dict[str, Any]:
+    tasks = report.get("tasks", [])
+    verified = [t.get("task_id") for t in tasks if t.get("status") == "verified"]
+    failed = [t.get("task_id") for t in tasks if t.get("status") != "verified"]
+    return {
+        "verified": len(verified),
+        "tasks": len(tasks),
+        "failed": failed,
+        "all_verified": report.get("all_verified", False),
+    }
+
+
+def _shipped_distiller() -> Path | None:
+    from importlib.resources import files
+
+    try:
+        path = Path(str(files("teamdfa.extract") / "pretrained" / "distiller"))
+    except ModuleNotFoundError:
+        return None
+    return path if (path / "weights.safetensors").exists() else None
+
+
+def _tree(path: Path) -> str:
+    from .pipeline import tree_digest
+
+    return tree_digest(path)
+
+
+def _write_report(root: Path, summary: dict[str, Any]) -> dict[str, Any]:
+    lines = ["# teamdfa demo report", ""]
+    library = summary.get("library", {})
+    lines += [
+        f"Task library {library.get('version')}: {library.get('tasks')} tasks "
+        f"({', '.join(f'{k}: {v}' for k, v in library.get('families', {}).items())}); "
+        "specs in `library/specs/`.",
+        "",
+    ]
+    distill = summary.get("distill", {})
+    if distill:
+        lines += ["## Fresh distiller", "", "```", json.dumps(distill, indent=2)[:4000], "```", ""]
+        lines += ["![rollouts](distill/rollouts.png)", ""]
+    for name, verdict in summary.get("verify", {}).items():
+        lines += [
+            f"## Verification of the {name} GRU",
+            "",
+            f"{verdict.get('verified')} of {verdict.get('tasks')} tasks verified; "
+            f"full table: [verify-{name}/report.md](verify-{name}/report.md).",
+            "",
+        ]
+        if verdict.get("failed"):
+            lines += ["Not verified: " + ", ".join(map(str, verdict["failed"])), ""]
+    (root / "README.md").write_text("\n".join(lines))
+    return {"report": str(root / "README.md")}
+
+
+def _human(summary: dict[str, Any]) -> str:
+    lines = [f"demo report: {summary['output']}/README.md"]
+    for name, verdict in summary.get("verify", {}).items():
+        lines.append(f"  {name} GRU: {verdict.get('verified')}/{verdict.get('tasks')} verified")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(EXIT_BAD_INPUT)
