@@ -146,3 +146,24 @@ def test_subprocess_smoke(models):
     )
     assert result.returncode == 1, result.stderr
     assert "NOT VERIFIED" in result.stdout
+
+
+def test_certify_flag_gates_on_certificates(models, tmp_path, capsys):
+    """``verify --certify``: a correct compiled model verifies and is certified (exit 0, a
+    certificate that check-certificate accepts); the mutant is neither (exit 1)."""
+    certs = tmp_path / "certs"
+    argv = ["verify", str(models["good"]), *_builtin(*FAST, "--json")]
+    argv += ["--certify", "--certify-max-radius", "0", "--certificates", str(certs)]
+    assert main(argv) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["all_verified"]
+    assert data["certification"]["certified"] == len(TASK_IDS)
+    written = sorted(certs.glob("*.json"))
+    assert len(written) == len(TASK_IDS)
+    assert main(["check-certificate", str(written[0]), str(models["good"])]) == 0
+    capsys.readouterr()
+
+    bad = ["verify", str(models["bad"]), *_builtin(*FAST, "--json"), "--certify"]
+    assert main([*bad, "--certify-max-radius", "0"]) == 1
+    data = json.loads(capsys.readouterr().out)
+    assert data["certification"]["certified"] < len(TASK_IDS)

@@ -89,6 +89,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--report", default=None, metavar="DIR", help="write report.md, report.json and PNGs here"
     )
     parser.add_argument("--no-progress", action="store_true")
+    from .cli_certify import add_certify_arguments
+
+    add_certify_arguments(parser)
     parser.set_defaults(handler=cmd_verify)
 
 
@@ -136,8 +139,21 @@ def cmd_verify(args: argparse.Namespace) -> int:
         raise CommandError(str(error)) from None
     if args.report:
         report = report.write(args.report)
-    emit(args, report.to_markdown, report.to_dict())
-    return EXIT_OK if report.all_verified else EXIT_MISMATCH
+    if not getattr(args, "certify", False):
+        emit(args, report.to_markdown, report.to_dict())
+        return EXIT_OK if report.all_verified else EXIT_MISMATCH
+    # --certify: a task passes the gate only when it verifies and is certified for
+    # every sequence length.
+    from .cli_certify import certify_for_cli
+
+    certificates = certify_for_cli(args, model, tasks, embedder=embedder)
+    emit(
+        args,
+        lambda: report.to_markdown() + "\n\n" + certificates.to_markdown(),
+        {**report.to_dict(), "certification": certificates.to_dict()},
+    )
+    certified = all(r.certified for r in certificates.results)
+    return EXIT_OK if report.all_verified and certified else EXIT_MISMATCH
 
 
 def load_tasks(source: str, *, ids: list[str] | None = None) -> list:

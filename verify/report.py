@@ -411,10 +411,15 @@ class VerificationReport:
                 )
             if v.bounded is not None:
                 b = v.bounded
-                lines.append(
-                    f"- bounded: {b.words_covered} words up to length {b.depth} over "
-                    f"{b.letters} letters covered, {b.gru_steps} GRU steps"
-                )
+                if b.passed:
+                    reach = f"all {b.words_covered} words up to length {b.depth} agree"
+                else:
+                    n = len(b.first_failing_word)
+                    reach = (
+                        f"all {b.words_covered} words up to length {n - 1} agree, a word of "
+                        f"length {n} fails (depth {b.depth})"
+                    )
+                lines.append(f"- bounded: {reach}; {b.letters} letters, {b.gru_steps} GRU steps")
             for r in v.long:
                 lines.append(
                     f"- {r.factor}x training length ({r.length} steps, {r.samples} words): "
