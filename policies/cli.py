@@ -1,0 +1,184 @@
+"""``teamdfa train``, ``teamdfa eval`` and ``teamdfa rollout`` (registered by ``verify/cli.py``).
+
+* ``teamdfa train --scenario retrieve_flag --frames 1000000 -o runs/rf``: MAPPO
+  (``--method`` picks ours or a baseline); resumes when ``-o`` holds a checkpoint.
+* ``teamdfa eval runs/rf -o runs/rf/eval``: the scenario's paper tables as Markdown and
+  JSON, and the learning curve as PNG.
+* ``teamdfa rollout runs/rf --command "Find the blue flag, then ..."``: episodes from a
+  natural-language command, behind the safety filter.
+
+Torch is imported inside the handlers only (the CLI starts fast).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``train``, ``eval`` and ``rollout`` to the ``teamdfa`` CLI."""
+    train = subparsers.add_parser("train", help="train a team policy with MAPPO")
+    train.add_argument(
+        "--scenario",
+        default="retrieve_flag",
+        choices=["retrieve_flag", "multi_room", "search_rescue"],
+    )
+    train.add_argument("--tasks", nargs="*", default=None, help="library task ids (default: all)")
+    train.add_argument(
+        "--method", default="ours", choices=["ours", "vanilla-rl", "tuned-rewards", "no-language"]
+    )
+    train.add_argument("--frames", type=int, default=1_000_000, help="team frames")
+    train.add_argument("--envs", type=int, default=64, help="scenario copies")
+    train.add_argument("--distiller", default=None, help="distilled GRU folder (default: compile)")
+    train.add_argument("--embedder", default="minilm", choices=["minilm", "hashing"])
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--time-limit", type=float, default=None, help="seconds")
+    train.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="scenario config overrides, e.g. n_robots=3",
+    )
+    train.add_argument("-o", "--output", required=True, help="checkpoint and log folder")
+    train.add_argument("--no-progress", action="store_true")
+    train.set_defaults(handler=_train)
+
+    evaluate = subparsers.add_parser("eval", help="paper tables for a trained policy")
+    evaluate.add_argument("checkpoint", help="policy checkpoint folder")
+    evaluate.add_argument(
+        "-o", "--output", default=None, help="report folder (default: <ckpt>/eval)"
+    )
+    evaluate.add_argument("--episodes", type=int, default=None, help="episodes per row")
+    evaluate.add_argument("--seed", type=int, default=0)
+    evaluate.set_defaults(handler=_eval)
+
+    rollout = subparsers.add_parser("rollout", help="run a policy from a natural-language command")
+    rollout.add_argument("checkpoint", help="policy checkpoint folder")
+    rollout.add_argument("--command", required=True, help="the team's instruction")
+    rollout.add_argument("--robots", type=int, default=None)
+    rollout.add_argument("--episodes", type=int, default=1)
+    rollout.add_argument("--steps", type=int, default=400)
+    rollout.add_argument("--seed", type=int, default=0)
+    rollout.add_argument("--no-filter", action="store_true", help="disable the safety filter")
+    rollout.set_defaults(handler=_rollout)
+
+
+def _overrides(items: list[str]) -> tuple[tuple[str, object], ...]:
+    import json
+
+    from teamdfa.verify.cli import CommandError
+
+    pairs = []
+    for item in items:
+        if "=" not in item:
+            raise CommandError(f"--set expects KEY=VALUE, got {item!r}")
+        key, text = item.split("=", 1)
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        pairs.append((key, value))
+    return tuple(pairs)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from teamdfa.verify.cli import emit
+
+    from .mappo import MAPPOConfig, train
+
+    cfg = MAPPOConfig(
+        scenario=args.scenario,
+        tasks=tuple(args.tasks or ()),
+        method=args.method,
+        total_frames=args.frames,
+        n_envs=args.envs,
+        distiller=args.distiller,
+        embedder=args.embedder,
+        seed=args.seed,
+        time_limit_s=args.time_limit,
+        env_overrides=_overrides(args.set),
+        log_dir=args.output,
+        progress=not args.no_progress and not args.json,
+    )
+    result = train(cfg)
+    last = result.history[-1] if result.history else {}
+    data = {
+        "checkpoint": result.checkpoint,
+        "frames": result.frames,
+        "wall_s": result.wall_s,
+        "frames_per_s": result.frames_per_s,
+        "last": last,
+    }
+    emit(
+        args,
+        f"trained {result.frames:,} frames in {result.wall_s:.0f} s "
+        f"({result.frames_per_s:,.0f} frames/s) -> {result.checkpoint}",
+        data,
+    )
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from teamdfa.verify.cli import emit
+
+    from .evaluate import REPORTS, plot_learning_curves, write_report
+    from .mappo import load_policy
+
+    loaded = load_policy(args.checkpoint)
+    scenario = loaded.config.scenario
+    output = Path(args.output or Path(args.checkpoint) / "eval")
+    kwargs = {"seed": args.seed}
+    if args.episodes is not None:
+        kwargs["episodes"] = args.episodes
+    report = REPORTS[scenario](loaded, **kwargs)
+    markdown = write_report(report, output, scenario)
+    plots = []
+    if (Path(args.checkpoint) / "scalars.csv").is_file():
+        for metric in ("success_rate", "episode_return"):
+            plots.append(
+                str(
+                    plot_learning_curves(
+                        {loaded.config.method: args.checkpoint},
+                        output / f"learning_{metric}.png",
+                        metric,
+                    )
+                )
+            )
+    emit(args, markdown.read_text(), {"report": str(markdown), "plots": plots})
+    return 0
+
+
+def _rollout(args: argparse.Namespace) -> int:
+    from teamdfa.verify.cli import emit
+
+    from .rollout import rollout_command
+
+    stats = rollout_command(
+        args.command,
+        args.checkpoint,
+        n_robots=args.robots,
+        n_episodes=args.episodes,
+        max_steps=args.steps,
+        seed=args.seed,
+        safety=not args.no_filter,
+    )
+    trace = stats.subtask_trace[0] if stats.subtask_trace else []
+    changes = [(k, s) for k, s in enumerate(trace) if k == 0 or s != trace[k - 1]]
+    data = {
+        "success": stats.success.tolist(),
+        "steps": stats.steps.tolist(),
+        "contacts_per_1000": stats.contacts_per_1000,
+        "subtasks_robot0": changes,
+    }
+    lines = [
+        f"success {stats.success_rate:.0%} over {len(stats.success)} episode(s), "
+        f"contacts/1000 robot-steps {stats.contacts_per_1000:.2f}"
+    ]
+    lines += [f"  step {k:4d}: {s}" for k, s in changes]
+    emit(args, "\n".join(lines), data)
+    return 0

@@ -1,0 +1,345 @@
+"""Evaluation harness: the paper's tables for a trained policy checkpoint.
+
+:func:`evaluate_tasks` runs closed-loop episodes (policy + per-robot GRU copies + QP
+safety filter, :func:`teamdfa.policies.rollout.run_team`) for a list of library tasks
+and returns one :class:`EvalRow` per task; the family reports build on it:
+
+* ``retrieve_flag`` (:func:`retrieve_flag_report`): success per task, held-out
+  paraphrases, 20% event drop, ``Flag lost`` disruptions (recovery rate: success among
+  episodes in which a carried flag was lost), scaling to 6/9/12 robots (success and
+  amortized per-robot inference time), contacts per 1,000 robot-steps with and without
+  the filter;
+* ``search_rescue`` (:func:`search_rescue_report`): paper Table I (success at 800 and
+  250 steps per DFA family) and Table II (held-out paraphrases, 20% event drop);
+* ``multi_room`` (:func:`multi_room_report`): success in each of the six initial
+  configurations.
+
+:func:`write_report` writes ``<name>.md`` and ``<name>.json``; :func:`plot_learning_curves`
+turns ``scalars.csv`` files into a PNG.
+
+Examples:
+    >>> row = EvalRow(task="t", split="train", n_robots=3, max_steps=10, episodes=2,
+    ...               success=0.5, mean_steps=7.0, contacts_per_1000=0.0, recovery=None,
+    ...               inference_ms_per_robot=0.01, safety=True, event_drop=0.0)
+    >>> print(markdown_table([row], ["task", "success"]))
+    | task | success |
+    |---|---|
+    | t | 50.0% |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from teamdfa.automata.library import load_library
+
+from .rollout import run_team, safety_config_for, task_env_overrides
+
+__all__ = [
+    "EvalRow",
+    "evaluate_tasks",
+    "markdown_table",
+    "multi_room_report",
+    "plot_learning_curves",
+    "retrieve_flag_report",
+    "search_rescue_report",
+    "write_report",
+]
+
+MULTI_ROOM_STARTS = ("room1", "room2", "room3", "room4", "random", "even")
+
+
+@dataclass
+class EvalRow:
+    """Success and costs of one task under one setting."""
+
+    task: str
+    """Library task id (or a setting label)."""
+    split: str
+    """Command split: ``"train"`` or ``"held_out"``."""
+    n_robots: int
+    """Team size."""
+    max_steps: int
+    """Step budget per episode."""
+    episodes: int
+    """Episodes run."""
+    success: float
+    """Fraction of successful episodes."""
+    mean_steps: float
+    """Mean steps to success over successful episodes (nan when none)."""
+    contacts_per_1000: float
+    """Robot-robot contacts per 1,000 robot-steps."""
+    recovery: float | None
+    """Success among episodes with a ``Flag lost`` disruption (None when none happened)."""
+    inference_ms_per_robot: float
+    """GRU + policy inference per robot per control loop, amortized over the batch (ms)."""
+    safety: bool
+    """Whether the QP safety filter was on."""
+    event_drop: float
+    """Probability of dropping each event bit the GRU copies saw."""
+    setting: str = ""
+    """Free label (initial configuration, family, ...)."""
+
+
+def evaluate_tasks(
+    loaded,
+    task_ids: Sequence[str],
+    *,
+    episodes: int = 20,
+    max_steps: int = 400,
+    n_robots: int | None = None,
+    split: str = "train",
+    event_drop: float = 0.0,
+    safety: bool = True,
+    env_overrides: dict | None = None,
+    seed: int = 0,
+    setting: str = "",
+) -> list[EvalRow]:
+    """One :class:`EvalRow` per task: ``episodes`` episodes of the loaded checkpoint.
+
+    Each episode draws a command of ``split`` for its task (multi-room: each robot the
+    command of the room it starts in); the canonical command for a compiled GRU, which is
+    exact on the canonical embeddings only.
+    """
+    from teamdfa.envs import make_batched
+
+    cfg = loaded.config
+    library = load_library()
+    embedder = loaded.embedder()
+    rng = np.random.default_rng(seed)
+    rows = []
+    for task_id in task_ids:
+        task = library[task_id]
+        overrides = dict(cfg.env_overrides)
+        overrides.update(task_env_overrides(task))
+        overrides.update(env_overrides or {})
+        if n_robots is not None:
+            overrides["n_robots"] = n_robots
+        overrides["max_steps"] = max_steps
+        env = make_batched(cfg.scenario, n_envs=episodes, seed=seed, **overrides)
+        env.reset(seed=seed)
+        texts = _commands(loaded, task, split)
+        per_robot = _robot_tasks(env, task_id, library)
+        vectors = {}
+        embeddings = np.zeros((episodes, env.n_agents, 0), dtype=np.float32)
+        rows_needed = sorted({t for row in per_robot for t in row})
+        for t in rows_needed:
+            options = _commands(loaded, library[t], split) if t != task_id else texts
+            vectors[t] = np.asarray(embedder.embed(list(options)), dtype=np.float32)
+        dim = next(iter(vectors.values())).shape[-1]
+        embeddings = np.zeros((episodes, env.n_agents, dim), dtype=np.float32)
+        for b in range(episodes):
+            for r in range(env.n_agents):
+                table = vectors[per_robot[b][r]]
+                embeddings[b, r] = table[rng.integers(len(table))]
+        reasoner = loaded.reasoner(env.event_names, event_drop=event_drop, seed=seed)
+        safety_config = safety_config_for(env) if safety else None
+        stats = run_team(
+            loaded.policy,
+            reasoner,
+            env,
+            embeddings,
+            max_steps=max_steps,
+            seed=seed,
+            conditioning=cfg.conditioning_input,
+            safety=safety_config,
+        )
+        recovery = None
+        if "Flag lost" in env.event_names and stats.event_counts is not None:
+            lost = stats.event_counts[:, env.event_names.index("Flag lost")] > 0
+            if lost.any():
+                recovery = float(stats.success[lost].mean())
+        steps_run = max(int(stats.steps.max()), 1)
+        rows.append(
+            EvalRow(
+                task=task_id,
+                split=split,
+                n_robots=env.n_agents,
+                max_steps=max_steps,
+                episodes=episodes,
+                success=stats.success_rate,
+                mean_steps=float(stats.steps[stats.success].mean())
+                if stats.success.any()
+                else float("nan"),
+                contacts_per_1000=stats.contacts_per_1000,
+                recovery=recovery,
+                inference_ms_per_robot=1e3
+                * stats.inference_s
+                / (steps_run * episodes * env.n_agents),
+                safety=safety,
+                event_drop=event_drop,
+                setting=setting,
+            )
+        )
+    return rows
+
+
+def _commands(loaded, task, split: str) -> tuple[str, ...]:
+    if loaded.config.distiller is None:  # compiled GRU: exact on the canonical command only
+        return (task.command,)
+    return task.texts(split)
+
+
+def _robot_tasks(env, task_id: str, library) -> list[list[str]]:
+    """Task id per episode and robot (multi-room: the task of the robot's start room)."""
+    B, N = env.n_envs, env.n_agents
+    if getattr(env, "name", "") != "multi_room":
+        return [[task_id] * N for _ in range(B)]
+    width = env.config.room_width
+    rooms = np.clip((env.pos[..., 0] // width).astype(int) + 1, 1, env.config.n_rooms)
+    names = {
+        1: "multi-room",
+        2: "multi-room/from-room-2",
+        3: "multi-room/from-room-3",
+        4: "multi-room/from-room-4",
+    }
+    return [[names[int(rooms[b, r])] for r in range(N)] for b in range(B)]
+
+
+# ------------------------------------------------------------------ family reports
+def retrieve_flag_report(loaded, *, episodes: int = 20, seed: int = 0) -> dict[str, list[EvalRow]]:
+    """Retrieve-the-flag tables (see the module docstring)."""
+    tasks = list(loaded.task_ids)
+    report = {
+        "success": evaluate_tasks(loaded, tasks, episodes=episodes, seed=seed),
+        "event_drop": evaluate_tasks(loaded, tasks, episodes=episodes, event_drop=0.2, seed=seed),
+        "flag_lost": evaluate_tasks(
+            loaded,
+            tasks,
+            episodes=episodes,
+            seed=seed,
+            env_overrides={"flag_lost_prob": 0.02},
+            setting="flag_lost_prob=0.02",
+        ),
+        "no_filter": evaluate_tasks(loaded, tasks, episodes=episodes, safety=False, seed=seed),
+    }
+    if loaded.config.distiller is not None:  # a compiled GRU knows the canonical commands only
+        report["held_out"] = evaluate_tasks(
+            loaded, tasks, episodes=episodes, split="held_out", seed=seed
+        )
+    scaling = []
+    for n in (3, 6, 9, 12):
+        scaling += evaluate_tasks(
+            loaded, tasks[:1], episodes=episodes, n_robots=n, seed=seed, setting=f"N={n}"
+        )
+    report["scaling"] = scaling
+    return report
+
+
+def search_rescue_report(loaded, *, episodes: int = 20, seed: int = 0) -> dict[str, list[EvalRow]]:
+    """Paper Tables I and II for the search-and-rescue families."""
+    families = [f"sar/{f}" for f in ("either", "1-first", "2-first", "mutex")]
+    return {
+        "table1_800": evaluate_tasks(loaded, families, episodes=episodes, max_steps=800, seed=seed),
+        "table1_250": evaluate_tasks(loaded, families, episodes=episodes, max_steps=250, seed=seed),
+        "table2_held_out": evaluate_tasks(
+            loaded, families, episodes=episodes, max_steps=250, split="held_out", seed=seed
+        ),
+        "table2_event_drop": evaluate_tasks(
+            loaded, families, episodes=episodes, max_steps=250, event_drop=0.2, seed=seed
+        ),
+    }
+
+
+def multi_room_report(loaded, *, episodes: int = 500, seed: int = 0) -> dict[str, list[EvalRow]]:
+    """Success in each of the six initial configurations of the multi-room scenario."""
+    rows = []
+    for start in MULTI_ROOM_STARTS:
+        rows += evaluate_tasks(
+            loaded,
+            ["multi-room"],
+            episodes=episodes,
+            seed=seed,
+            env_overrides={"start": start},
+            setting=start,
+        )
+    return {"configurations": rows}
+
+
+REPORTS = {
+    "retrieve_flag": retrieve_flag_report,
+    "search_rescue": search_rescue_report,
+    "multi_room": multi_room_report,
+}
+
+
+# -------------------------------------------------------------------------- output
+def markdown_table(rows: Sequence[EvalRow], columns: Sequence[str]) -> str:
+    """A Markdown table of ``rows`` (fractions as percentages)."""
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for row in rows:
+        cells = []
+        for column in columns:
+            value = getattr(row, column)
+            if column in ("success", "recovery") and value is not None:
+                cells.append(f"{100 * value:.1f}%")
+            elif isinstance(value, float):
+                cells.append(f"{value:.4g}")
+            else:
+                cells.append(str(value))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_report(report: dict[str, list[EvalRow]], directory: str | Path, name: str) -> Path:
+    """Write ``<name>.md`` and ``<name>.json`` into ``directory``; returns the Markdown path."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    columns = [
+        "task",
+        "setting",
+        "split",
+        "n_robots",
+        "max_steps",
+        "episodes",
+        "success",
+        "recovery",
+        "mean_steps",
+        "contacts_per_1000",
+        "inference_ms_per_robot",
+        "safety",
+        "event_drop",
+    ]
+    parts = [f"# {name}\n"]
+    for section, rows in report.items():
+        parts += [f"## {section}\n", markdown_table(rows, columns), ""]
+    markdown = directory / f"{name}.md"
+    markdown.write_text("\n".join(parts))
+    data = {k: [dataclasses.asdict(r) for r in rows] for k, rows in report.items()}
+    (directory / f"{name}.json").write_text(json.dumps(data, indent=2))
+    return markdown
+
+
+def plot_learning_curves(
+    runs: dict[str, str | Path], path: str | Path, metric: str = "success_rate"
+) -> Path:
+    """Plot ``metric`` against frames for every ``{label: run folder}`` into a PNG."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(6, 4))
+    for label, folder in runs.items():
+        with (Path(folder) / "scalars.csv").open() as handle:
+            rows = list(csv.DictReader(handle))
+        frames = [float(r["frames"]) for r in rows]
+        values = [float(r[metric]) for r in rows]
+        axis.plot(frames, values, label=label)
+    axis.set_xlabel("team frames")
+    axis.set_ylabel(metric)
+    axis.legend()
+    axis.grid(alpha=0.3)
+    figure.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path

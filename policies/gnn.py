@@ -1,0 +1,251 @@
+"""Graph-attention team policy (GATv2) and a centralized critic, dense and masked.
+
+Per robot ``r`` (paper, Sec. IV-C, eq. 2)::
+
+    a_r ~ g(a | {o_r'}_{r' in N_r}, x_r)
+
+Every robot encodes its own observation and conditioning vector (its copy of the frozen
+GRU's hidden state ``x_r``) into a node feature ``h_r``; one GATv2 layer (Brody, Alon and
+Yahav, "How attentive are graph attention networks?", ICLR 2022) attends over ``N_r`` and
+``r`` itself, with the relative neighbour position as an edge feature::
+
+    s_rj   = a . LeakyReLU(W_l h_j + W_r h_r + W_e (p_j - p_r))
+    alpha  = softmax_j over {j in N_r} u {r}
+    m_r    = sum_j alpha_rj (W_l h_j + W_e (p_j - p_r))
+
+and a small MLP head maps ``[h_r ; m_r]`` to the mean of a diagonal Gaussian over the
+velocity command (state-independent log-std).
+
+Why dense and not ``torch_geometric``: teams have 3-12 robots, so the graph is an
+``(n_agents, n_agents)`` boolean mask and the whole layer is a handful of batched matmuls
+over ``(B, N, N, d)``; a sparse edge-list library pays gather/scatter and index
+bookkeeping per call that dominates at this size (and ``torch_geometric`` is not
+installed). ``bench/policy.py`` reports the measured time of this dense layer.
+
+The critic is the same architecture on the *complete* graph (every robot sees every
+robot) and outputs one value per robot: centralized training, decentralized actors
+(MAPPO, Yu et al. 2022).
+
+Examples:
+    >>> import torch
+    >>> cfg = GNNConfig(hidden=16, head_hidden=(16,))
+    >>> policy = TeamPolicy(obs_dim=5, cond_dim=3, config=cfg)
+    >>> obs, cond = torch.zeros(2, 4, 5), torch.zeros(2, 4, 3)
+    >>> adjacency = torch.ones(2, 4, 4, dtype=torch.bool)
+    >>> mean, log_std = policy.actor(obs, cond, adjacency)
+    >>> tuple(mean.shape), tuple(policy.critic(obs, cond).shape)
+    ((2, 4, 2), (2, 4))
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+__all__ = ["DenseGATv2", "GNNConfig", "GNNError", "TeamGNN", "TeamPolicy"]
+
+
+class GNNError(ValueError):
+    """A GNN configuration or input is invalid; the message names it."""
+
+
+@dataclass(frozen=True)
+class GNNConfig:
+    """Shape of the team policy and critic (saved as JSON beside every checkpoint)."""
+
+    hidden: int = 64
+    """Width of the node features ``h_r`` and of the attention layer."""
+    head_hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of the MLP head after attention."""
+    cond_hidden: int = 32
+    """The conditioning vector ``x_r`` is first projected to this width (0: used raw)."""
+    film: bool = True
+    """Condition multiplicatively (FiLM, Perez et al. 2018): ``h = tanh(W o * (1 + g(x)) +
+    b(x))``; selecting which observed target to follow from ``x_r`` is a gating of the
+    observation, which concatenation alone learned far more slowly."""
+    negative_slope: float = 0.2
+    """LeakyReLU slope inside the GATv2 scores."""
+    initial_log_std: float = -0.5
+    """Initial log standard deviation of the Gaussian action distribution."""
+    action_dim: int = 2
+    """Size of one robot's action (a planar velocity command)."""
+    action_gain: float = 1.0
+    """Environment command = ``action_gain * action`` (the scenario clips it to norm 1):
+    a gain above 1 lets a small mean already mean full speed, so the deterministic policy
+    does not crawl where the stochastic one was pushed along by its noise."""
+    position_slice: tuple[int, int] = (0, 2)
+    """Columns of a robot's observation holding its own position (for edge features)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "head_hidden", tuple(int(h) for h in self.head_hidden))
+        object.__setattr__(self, "position_slice", tuple(int(i) for i in self.position_slice))
+        for name in ("hidden", "action_dim"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise GNNError(f"GNNConfig.{name} must be a positive int, got {value!r}")
+        if not isinstance(self.cond_hidden, int) or self.cond_hidden < 0:
+            raise GNNError(f"GNNConfig.cond_hidden must be an int >= 0, got {self.cond_hidden!r}")
+        if any(h < 1 for h in self.head_hidden):
+            raise GNNError(f"GNNConfig.head_hidden must be positive, got {self.head_hidden}")
+        low, high = self.position_slice
+        if high - low != 2 or low < 0:
+            raise GNNError(f"GNNConfig.position_slice must span 2 columns, got {(low, high)}")
+
+
+class DenseGATv2(nn.Module):
+    """One single-head GATv2 layer over a dense boolean adjacency (self-loops added).
+
+    Args:
+        dim: node feature width (in and out).
+        edge_dim: width of the edge features (relative positions: 2).
+        negative_slope: LeakyReLU slope of the scores.
+    """
+
+    def __init__(self, dim: int, edge_dim: int = 2, negative_slope: float = 0.2) -> None:
+        super().__init__()
+        self.source = nn.Linear(dim, dim)
+        self.target = nn.Linear(dim, dim, bias=False)
+        self.edge = nn.Linear(edge_dim, dim, bias=False)
+        self.score = nn.Linear(dim, 1, bias=False)
+        self.negative_slope = negative_slope
+
+    def forward(
+        self, h: torch.Tensor, relative: torch.Tensor, adjacency: torch.Tensor | None
+    ) -> torch.Tensor:
+        """Aggregate neighbour messages.
+
+        Args:
+            h: ``(B, N, dim)`` node features.
+            relative: ``(B, N, N, edge_dim)`` edge features, ``[b, r, j] = p_j - p_r``.
+            adjacency: ``(B, N, N)`` bool, ``[b, r, j]``: ``j`` is a neighbour of ``r``;
+                None means the complete graph. The diagonal is always included.
+
+        Returns:
+            ``(B, N, dim)`` aggregated messages ``m_r``.
+        """
+        messages = self.source(h).unsqueeze(1) + self.edge(relative)  # (B, N_r, N_j, dim)
+        scores = self.score(
+            nn.functional.leaky_relu(messages + self.target(h).unsqueeze(2), self.negative_slope)
+        ).squeeze(-1)  # (B, N_r, N_j)
+        if adjacency is not None:
+            eye = torch.eye(h.shape[1], dtype=torch.bool, device=h.device)
+            scores = scores.masked_fill(~(adjacency | eye), float("-inf"))
+        alpha = torch.softmax(scores, dim=-1)
+        return torch.einsum("brj,brjd->brd", alpha, messages)
+
+
+class TeamGNN(nn.Module):
+    """Encoder -> GATv2 -> MLP head, applied to every robot of every team at once.
+
+    Args:
+        obs_dim: size of one robot's observation.
+        cond_dim: size of one robot's conditioning vector (0: unconditioned).
+        out_dim: outputs per robot.
+        config: the :class:`GNNConfig`.
+    """
+
+    def __init__(self, obs_dim: int, cond_dim: int, out_dim: int, config: GNNConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.cond_dim = cond_dim
+        if cond_dim and config.cond_hidden:
+            self.cond_projection: nn.Module = nn.Sequential(
+                nn.Linear(cond_dim, config.cond_hidden), nn.Tanh()
+            )
+            cond_width = config.cond_hidden
+        else:
+            self.cond_projection = nn.Identity()
+            cond_width = cond_dim
+        self.film = bool(config.film and cond_dim)
+        if self.film:
+            self.observation = nn.Linear(obs_dim, config.hidden)
+            self.modulation = nn.Linear(cond_width, 2 * config.hidden)
+        else:
+            self.encoder = nn.Sequential(nn.Linear(obs_dim + cond_width, config.hidden), nn.Tanh())
+        self.attention = DenseGATv2(config.hidden, 2, config.negative_slope)
+        layers: list[nn.Module] = []
+        width = 2 * config.hidden
+        for size in config.head_hidden:
+            layers += [nn.Linear(width, size), nn.Tanh()]
+            width = size
+        layers.append(nn.Linear(width, out_dim))
+        self.head = nn.Sequential(*layers)
+
+    def forward(
+        self, obs: torch.Tensor, cond: torch.Tensor | None, adjacency: torch.Tensor | None
+    ) -> torch.Tensor:
+        """``obs (B, N, obs_dim)``, ``cond (B, N, cond_dim)`` or None, ``adjacency (B, N, N)``
+        bool or None (complete graph) -> ``(B, N, out_dim)``."""
+        if self.cond_dim and cond is None:
+            raise GNNError(f"this network needs a conditioning vector of size {self.cond_dim}")
+        if self.film:
+            scale, shift = self.modulation(self.cond_projection(cond)).chunk(2, dim=-1)
+            h = torch.tanh(self.observation(obs) * (1.0 + scale) + shift)
+        elif self.cond_dim:
+            h = self.encoder(torch.cat([obs, self.cond_projection(cond)], dim=-1))
+        else:
+            h = self.encoder(obs)
+        low, high = self.config.position_slice
+        position = obs[..., low:high]
+        relative = position.unsqueeze(1) - position.unsqueeze(2)  # [b, r, j] = p_j - p_r
+        message = self.attention(h, relative, adjacency)
+        return self.head(torch.cat([h, nn.functional.elu(message)], dim=-1))
+
+
+class TeamPolicy(nn.Module):
+    """Decentralized GATv2 actor plus centralized GATv2 critic (MAPPO).
+
+    Args:
+        obs_dim: size of one robot's observation.
+        cond_dim: size of the conditioning vector ``x_r`` (0 for unconditioned baselines).
+        config: the :class:`GNNConfig`.
+    """
+
+    def __init__(self, obs_dim: int, cond_dim: int, config: GNNConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or GNNConfig()
+        self.obs_dim, self.cond_dim = int(obs_dim), int(cond_dim)
+        self.actor_net = TeamGNN(obs_dim, cond_dim, self.config.action_dim, self.config)
+        self.critic_net = TeamGNN(obs_dim, cond_dim, 1, self.config)
+        self.log_std = nn.Parameter(
+            torch.full((self.config.action_dim,), self.config.initial_log_std)
+        )
+        with torch.no_grad():  # small initial actions: PPO's usual last-layer scaling
+            self.actor_net.head[-1].weight.mul_(0.01)
+            self.actor_net.head[-1].bias.zero_()
+
+    def actor(
+        self, obs: torch.Tensor, cond: torch.Tensor | None, adjacency: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mean, log_std)``: ``(B, N, action_dim)`` and ``(action_dim,)``."""
+        return self.actor_net(obs, cond, adjacency), self.log_std
+
+    def critic(self, obs: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
+        """``(B, N)`` normalized values from the whole team's observations (complete graph)."""
+        return self.critic_net(obs, cond, None).squeeze(-1)
+
+    def distribution(
+        self, obs: torch.Tensor, cond: torch.Tensor | None, adjacency: torch.Tensor | None
+    ) -> torch.distributions.Normal:
+        """The action distribution, batch shape ``(B, N, action_dim)``."""
+        mean, log_std = self.actor(obs, cond, adjacency)
+        return torch.distributions.Normal(mean, log_std.exp().expand_as(mean))
+
+    def to_command(self, action: torch.Tensor) -> torch.Tensor:
+        """The scenario command for ``action (B, N, action_dim)``: ``action_gain * action``."""
+        return action * self.config.action_gain
+
+    def act(
+        self,
+        obs: torch.Tensor,
+        cond: torch.Tensor | None,
+        adjacency: torch.Tensor | None,
+        deterministic: bool = False,
+    ) -> torch.Tensor:
+        """``(B, N, action_dim)`` actions (the mean when ``deterministic``)."""
+        mean, log_std = self.actor(obs, cond, adjacency)
+        if deterministic:
+            return mean
+        return mean + log_std.exp() * torch.randn_like(mean)

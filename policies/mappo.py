@@ -1,0 +1,938 @@
+"""MAPPO for the GRU-conditioned GATv2 team policy (paper, Sec. IV-C).
+
+Multi-Agent PPO (Yu et al., "The surprising effectiveness of PPO in cooperative
+multi-agent games", NeurIPS 2022): decentralized GATv2 actors over the communication
+graph, a centralized GATv2 critic over the whole team, GAE, the clipped surrogate,
+value normalization (running mean/std of the returns), advantage normalization per
+minibatch. The loop follows cleanrl's ``ppo.py`` top to bottom in :func:`train`.
+
+As in the paper, training runs on *short segments of individual sub-tasks with
+randomized sub-task and reward*: every segment samples a task of the scenario, a
+command, and a random event prefix per robot fed to its GRU copy, so robots start in
+random sub-tasks; each robot's reward is the shaped environment reward of the sub-task
+its own GRU copy decodes (:class:`teamdfa.policies.rollout.SubtaskMap`); the GRU copies
+keep stepping on the aggregated events, so a segment also crosses sub-task boundaries.
+One policy thus covers every sub-task of the scenario, and selects its target from
+``x_r`` alone (observations list every candidate target).
+
+Methods (``MAPPOConfig.method``, the paper's baselines in the same harness):
+
+* ``"ours"``: policy reads ``x_r`` of the GRU fed with the command; automaton reward;
+* ``"no-language"`` (LATMOS-like): the GRU copies get no command (the mean command
+  embedding of the scenario's tasks, identical for every task); automaton reward;
+* ``"tuned-rewards"``: no conditioning; the hand-staged reward of the task's stages
+  (computed from the true automaton, which the policy never sees);
+* ``"vanilla-rl"``: no conditioning, no automaton: only the final reward (the
+  shaped ``go to goal`` reward and a success bonus; the team milestones for
+  search-and-rescue).
+
+Checkpoints: ``policy.safetensors`` + ``config.json`` (every config, JSON), the frozen
+GRU in ``gru/`` (:func:`teamdfa.extract.checkpoint.save_model`), and ``resume/``
+(optimizer, value normalizer, counters; safetensors + JSON). Scalars go to
+``scalars.csv`` and ``scalars.jsonl``. Resuming continues bit for bit: environments and
+generators are reseeded from ``(seed, update)`` at every checkpoint boundary.
+
+Examples:
+    >>> import torch
+    >>> cfg = MAPPOConfig(scenario="retrieve_flag", tasks=("retrieve-flag/purple",),
+    ...     n_envs=4, rollout_steps=8, total_frames=64, n_minibatches=2, update_epochs=1,
+    ...     embedder="hashing", progress=False, threads=1)
+    >>> result = train(cfg)
+    >>> result.frames, len(result.history)
+    (64, 2)
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from teamdfa.automata.library import Task, load_library
+
+from .gnn import GNNConfig, TeamPolicy
+from .rollout import (
+    RolloutError,
+    SubtaskMap,
+    TeamReasoner,
+    env_subtask_weights,
+    scenario_roles,
+    task_env_overrides,
+)
+
+__all__ = [
+    "METHODS",
+    "LoadedPolicy",
+    "MAPPOConfig",
+    "TrainError",
+    "TrainResult",
+    "load_policy",
+    "train",
+]
+
+METHODS = ("ours", "no-language", "tuned-rewards", "vanilla-rl")
+
+EnvFn = Callable[..., Any]
+
+
+class TrainError(ValueError):
+    """A training configuration or checkpoint is invalid; the message names it."""
+
+
+@dataclass(frozen=True)
+class MAPPOConfig:
+    """MAPPO training settings (written as JSON beside every checkpoint)."""
+
+    scenario: str = "retrieve_flag"
+    """Scenario to train in (``teamdfa.envs.SCENARIOS``)."""
+    tasks: tuple[str, ...] = ()
+    """Library task ids to train on; () = the scenario's default set (:func:`default_tasks`)."""
+    env_overrides: tuple[tuple[str, Any], ...] = ()
+    """Scenario config overrides as ``(key, value)`` pairs (e.g. ``(("n_robots", 3),)``)."""
+    method: str = "ours"
+    """``"ours"``, ``"no-language"``, ``"tuned-rewards"`` or ``"vanilla-rl"`` (module doc)."""
+    distiller: str | None = None
+    """Folder of a distilled GRU (``teamdfa.extract`` checkpoint); None compiles the tasks'
+    DFAs exactly into a GRU (:func:`teamdfa.extract.compile.compile_dfas`)."""
+    embedder: str = "minilm"
+    """Command embedder: ``"minilm"`` (the bundled all-MiniLM-L6-v2) or ``"hashing"`` (tests)."""
+    aggregate: str = "or"
+    """Event aggregation over neighbours for the GRU copies (``rollout.AGGREGATORS``)."""
+    event_drop: float = 0.0
+    """Probability of dropping each event bit the GRU copies see during training."""
+    n_envs: int = 64
+    """Scenario copies stepped together (split evenly over the task groups)."""
+    rollout_steps: int = 64
+    """Steps per copy between updates (the PPO batch is ``n_envs * rollout_steps``)."""
+    total_frames: int = 1_000_000
+    """Team frames (copy-steps) to train for."""
+    segment_steps: int = 200
+    """Length of a training segment (the scenario's ``max_steps`` while training)."""
+    max_prefix: int = 3
+    """Random event prefix length (0..max_prefix) fed to the GRU copies at segment start."""
+    independent_subtask_prob: float = 0.5
+    """Probability that a segment draws each robot's prefix independently (else shared)."""
+    train_commands: bool = True
+    """Sample the tasks' training paraphrases (False: the canonical command only; forced
+    for compiled GRUs, which are exact on the canonical embeddings only)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip_coef: float = 0.2
+    """PPO ratio clip."""
+    learning_rate: float = 1e-3
+    """Adam learning rate."""
+    anneal_lr: bool = True
+    """Linearly anneal the learning rate to 0."""
+    update_epochs: int = 4
+    """PPO epochs per update."""
+    n_minibatches: int = 4
+    """Minibatches per epoch."""
+    ent_coef: float = 0.0
+    """Entropy bonus coefficient."""
+    vf_coef: float = 0.5
+    """Value loss coefficient."""
+    max_grad_norm: float = 0.5
+    """Gradient norm clip."""
+    value_norm: bool = True
+    """Normalize value targets with running statistics (MAPPO's ValueNorm)."""
+    collision_penalty: float = 0.05
+    """Reward subtracted per robot-robot contact of a robot in a step."""
+    success_bonus: float = 5.0
+    """Reward to every robot when the whole task is done (all methods)."""
+    seed: int = 0
+    """Seed of torch, numpy and the environments."""
+    device: str = "cpu"
+    """Torch device of the policy."""
+    threads: int = 1
+    """``torch.set_num_threads`` while training (1: on a loaded 2-core machine a second
+    intra-op thread made small matmuls 15x slower)."""
+    checkpoint_every: int = 25
+    """Updates between checkpoints (and deterministic reseeds; 0: only at the end)."""
+    log_dir: str | None = None
+    """Folder for checkpoints and scalar logs (None: nothing written)."""
+    resume: bool = True
+    """Continue from ``log_dir``'s checkpoint when one exists."""
+    time_limit_s: float | None = None
+    """Stop (and checkpoint) after this much wall time."""
+    progress: bool = True
+    """Show a progress bar."""
+    gnn: GNNConfig = field(default_factory=GNNConfig)
+    """Policy and critic shape."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tasks", tuple(self.tasks))
+        object.__setattr__(
+            self, "env_overrides", tuple((str(k), _tuplify(v)) for k, v in self.env_overrides)
+        )
+        if isinstance(self.gnn, dict):
+            object.__setattr__(self, "gnn", GNNConfig(**self.gnn))
+        if self.method not in METHODS:
+            raise TrainError(f"MAPPOConfig.method must be one of {METHODS}, got {self.method!r}")
+        if self.embedder not in ("minilm", "hashing"):
+            raise TrainError(f"MAPPOConfig.embedder must be minilm or hashing: {self.embedder!r}")
+        for name in ("n_envs", "rollout_steps", "total_frames", "segment_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise TrainError(f"MAPPOConfig.{name} must be a positive int, got {value!r}")
+        for name in ("update_epochs", "n_minibatches"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise TrainError(f"MAPPOConfig.{name} must be a positive int")
+        if self.n_envs % self.n_minibatches:
+            raise TrainError(
+                f"MAPPOConfig.n_envs {self.n_envs} must be divisible by n_minibatches "
+                f"{self.n_minibatches} (minibatches split whole copies)"
+            )
+        for name in ("gamma", "gae_lambda", "event_drop", "independent_subtask_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise TrainError(f"MAPPOConfig.{name} must be in [0, 1]")
+
+    @property
+    def conditioning_input(self) -> str:
+        """``"gru"`` when the policy reads ``x_r``, ``"none"`` for the unconditioned baselines."""
+        return "gru" if self.method in ("ours", "no-language") else "none"
+
+    def to_json(self) -> dict:
+        """A JSON-ready dict (``MAPPOConfig(**d)`` rebuilds it)."""
+        return json.loads(json.dumps(dataclasses.asdict(self), default=list))
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns."""
+
+    policy: TeamPolicy
+    """The trained policy (actor and critic)."""
+    config: MAPPOConfig
+    """The settings used."""
+    frames: int
+    """Team frames trained (resumed runs count the earlier ones too)."""
+    wall_s: float
+    """Wall time of this call (seconds)."""
+    history: list[dict[str, float]]
+    """One row of scalars per update of this call."""
+    checkpoint: str | None = None
+    """Folder of the last checkpoint (None without ``log_dir``)."""
+
+    @property
+    def frames_per_s(self) -> float:
+        """Team frames per second over this call."""
+        trained = sum(row["frames_this_update"] for row in self.history)
+        return trained / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def default_tasks(scenario: str) -> tuple[str, ...]:
+    """The task ids trained on by default: every library task of the scenario."""
+    library = load_library()
+    return tuple(task.id for task in library if task.scenario == scenario)
+
+
+def train(cfg: MAPPOConfig, env_fn: EnvFn | None = None) -> TrainResult:
+    """Train the team policy with MAPPO; see the module docstring.
+
+    Args:
+        cfg: the settings.
+        env_fn: ``env_fn(scenario, n_envs=..., seed=..., **overrides)`` returning a batched
+            scenario (default :func:`teamdfa.envs.make_batched`).
+
+    Returns:
+        A :class:`TrainResult`.
+    """
+    start_time = time.perf_counter()
+    # ---- seeding
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    device = torch.device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+
+    # ---- tasks, environments, GRU copies
+    setup = _Setup(cfg, env_fn)
+    envs, B, N = setup.envs, setup.n_envs, setup.n_agents
+    policy = TeamPolicy(envs.obs_dim, setup.cond_dim, cfg.gnn).to(device)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    value_norm = _RunningMeanStd()
+    n_updates = math.ceil(cfg.total_frames / (B * cfg.rollout_steps))
+    first_update, frames = 0, 0
+    log_dir = Path(cfg.log_dir) if cfg.log_dir else None
+    if log_dir is not None and cfg.resume and (log_dir / "resume" / "state.json").is_file():
+        first_update, frames = _load_resume(log_dir, policy, optimizer, value_norm, cfg)
+
+    # ---- storage (batch-first per step: (T, B, N, ...))
+    T = cfg.rollout_steps
+    b_obs = torch.zeros(T, B, N, envs.obs_dim)
+    b_cond = torch.zeros(T, B, N, max(setup.cond_dim, 1))
+    b_adjacency = torch.zeros(T, B, N, N, dtype=torch.bool)
+    b_actions = torch.zeros(T, B, N, 2)
+    b_logprobs = torch.zeros(T, B, N)
+    b_rewards = torch.zeros(T, B, N)
+    b_dones = torch.zeros(T, B)
+    b_values = torch.zeros(T, B, N)
+
+    history: list[dict[str, float]] = []
+    logger = _ScalarLog(log_dir) if log_dir is not None else None
+    progress = _Progress(cfg.progress, n_updates, first_update)
+    checkpoint_path: str | None = None
+    if first_update > 0:  # a resumed run reseeds exactly as the boundary did
+        torch.manual_seed(cfg.seed + first_update)
+        rng = np.random.default_rng(cfg.seed + first_update)
+    obs, adjacency = setup.reset_all(cfg.seed + first_update, rng)
+    episode_return = np.zeros(B)
+    finished_returns: list[float] = []
+    finished_success: list[float] = []
+    update = first_update
+    try:
+        for update in range(first_update, n_updates):
+            boundary = cfg.checkpoint_every and update % cfg.checkpoint_every == 0
+            if boundary and update != first_update:  # reseed like a resumed run would
+                torch.manual_seed(cfg.seed + update)
+                rng = np.random.default_rng(cfg.seed + update)
+                obs, adjacency = setup.reset_all(cfg.seed + update, rng)
+                episode_return[:] = 0
+            update_start = time.perf_counter()
+            if cfg.anneal_lr:
+                optimizer.param_groups[0]["lr"] = cfg.learning_rate * (1.0 - update / n_updates)
+
+            # ---- rollout
+            policy.eval()
+            for step in range(T):
+                cond = setup.cond()
+                obs_t = torch.as_tensor(obs)
+                adjacency_t = torch.as_tensor(adjacency)
+                with torch.no_grad():
+                    dist = policy.distribution(obs_t, cond, adjacency_t)
+                    action = dist.sample()
+                    b_logprobs[step] = dist.log_prob(action).sum(-1)
+                    b_values[step] = policy.critic(obs_t, cond)
+                b_obs[step], b_adjacency[step], b_actions[step] = obs_t, adjacency_t, action
+                if cond is not None:
+                    b_cond[step] = cond
+                result = envs.step(policy.to_command(action).numpy())
+                reward = setup.rewards(result)
+                done = result.terminated | result.truncated
+                truncated = result.truncated & ~result.terminated
+                setup.step_gru(result)
+                if truncated.any():  # bootstrap the cut-off segment from its last state
+                    ids = np.flatnonzero(truncated)
+                    final_cond = setup.cond()
+                    with torch.no_grad():
+                        final = policy.critic(
+                            torch.as_tensor(result.final_obs[ids]),
+                            None if final_cond is None else final_cond[ids],
+                        )
+                    reward[ids] += cfg.gamma * value_norm.denormalize(final).numpy()
+                episode_return += reward.mean(axis=1)
+                b_rewards[step] = torch.as_tensor(reward)
+                b_dones[step] = torch.as_tensor(done, dtype=torch.float32)
+                if done.any():
+                    ids = np.flatnonzero(done)
+                    finished_returns.extend(episode_return[ids].tolist())
+                    finished_success.extend(result.success[ids].astype(float).tolist())
+                    episode_return[ids] = 0
+                    setup.reset_copies(ids, rng)
+                obs, adjacency = result.obs, result.adjacency
+
+            # ---- advantages (GAE on denormalized values)
+            with torch.no_grad():
+                next_value = value_norm.denormalize(
+                    policy.critic(torch.as_tensor(obs), setup.cond())
+                )
+                values = value_norm.denormalize(b_values)
+                b_advantages = torch.zeros_like(b_rewards)
+                last = torch.zeros(B, N)
+                for t in reversed(range(T)):
+                    following = next_value if t == T - 1 else values[t + 1]
+                    alive = (1.0 - b_dones[t]).unsqueeze(-1)
+                    delta = b_rewards[t] + cfg.gamma * following * alive - values[t]
+                    last = delta + cfg.gamma * cfg.gae_lambda * alive * last
+                    b_advantages[t] = last
+                b_returns = b_advantages + values
+            if cfg.value_norm:
+                value_norm.update(b_returns)
+            b_targets = value_norm.normalize(b_returns)
+
+            # ---- minibatch epochs (samples are whole teams at one step)
+            policy.train()
+            flat = T * B
+            f_obs, f_cond = b_obs.reshape(flat, N, -1), b_cond.reshape(flat, N, -1)
+            f_adjacency, f_actions = b_adjacency.reshape(flat, N, N), b_actions.reshape(flat, N, 2)
+            f_logprobs, f_advantages = b_logprobs.reshape(flat, N), b_advantages.reshape(flat, N)
+            f_targets, f_values = b_targets.reshape(flat, N), b_values.reshape(flat, N)
+            minibatch = flat // cfg.n_minibatches
+            clip_fractions, approx_kls = [], []
+            for _epoch in range(cfg.update_epochs):
+                order = torch.randperm(flat)
+                for begin in range(0, flat, minibatch):
+                    mb = order[begin : begin + minibatch]
+                    mb_cond = f_cond[mb] if setup.cond_dim else None
+                    dist = policy.distribution(f_obs[mb], mb_cond, f_adjacency[mb])
+                    mb_logprobs = dist.log_prob(f_actions[mb]).sum(-1)
+                    log_ratio = mb_logprobs - f_logprobs[mb]
+                    ratio = log_ratio.exp()
+                    with torch.no_grad():
+                        approx_kls.append(float(((ratio - 1) - log_ratio).mean()))
+                        clip_fractions.append(
+                            float(((ratio - 1).abs() > cfg.clip_coef).float().mean())
+                        )
+                    mb_advantages = f_advantages[mb]
+                    mb_advantages = (mb_advantages - mb_advantages.mean()) / (
+                        mb_advantages.std() + 1e-8
+                    )
+                    pg_loss = torch.max(
+                        -mb_advantages * ratio,
+                        -mb_advantages * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef),
+                    ).mean()
+                    mb_values = policy.critic(f_obs[mb], mb_cond)
+                    clipped = f_values[mb] + (mb_values - f_values[mb]).clamp(
+                        -cfg.clip_coef, cfg.clip_coef
+                    )
+                    v_loss = (
+                        0.5
+                        * torch.max(
+                            (mb_values - f_targets[mb]) ** 2, (clipped - f_targets[mb]) ** 2
+                        ).mean()
+                    )
+                    entropy = dist.entropy().sum(-1).mean()
+                    loss = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
+                    optimizer.zero_grad()
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
+                    optimizer.step()
+
+            # ---- logging
+            frames += B * T
+            recent = finished_returns[-200:]
+            row = {
+                "update": update + 1,
+                "frames": frames,
+                "frames_this_update": B * T,
+                "fps": B * T / (time.perf_counter() - update_start),
+                "episode_return": float(np.mean(recent)) if recent else float("nan"),
+                "success_rate": float(np.mean(finished_success[-200:]))
+                if finished_success
+                else float("nan"),
+                "policy_loss": float(pg_loss.detach()),
+                "value_loss": float(v_loss.detach()),
+                "entropy": float(entropy.detach()),
+                "approx_kl": float(np.mean(approx_kls)),
+                "clip_fraction": float(np.mean(clip_fractions)),
+                "learning_rate": float(optimizer.param_groups[0]["lr"]),
+                "wall_s": time.perf_counter() - start_time,
+            }
+            history.append(row)
+            if logger is not None:
+                logger.write(row)
+            progress.advance(row)
+            next_update = update + 1
+            at_boundary = cfg.checkpoint_every and next_update % cfg.checkpoint_every == 0
+            out_of_time = (
+                cfg.time_limit_s is not None and time.perf_counter() - start_time > cfg.time_limit_s
+            )
+            if log_dir is not None and (at_boundary or next_update == n_updates or out_of_time):
+                checkpoint_path = _save(
+                    log_dir, policy, optimizer, value_norm, cfg, setup, next_update, frames
+                )
+            if out_of_time:
+                break
+    finally:
+        progress.close()
+        torch.set_num_threads(previous_threads)
+    return TrainResult(
+        policy=policy.eval(),
+        config=cfg,
+        frames=frames,
+        wall_s=time.perf_counter() - start_time,
+        history=history,
+        checkpoint=checkpoint_path,
+    )
+
+
+# ---------------------------------------------------------------------- the setup
+class _Setup:
+    """Environments per task group, GRU copies, command tables, reward maps."""
+
+    def __init__(self, cfg: MAPPOConfig, env_fn: EnvFn | None) -> None:
+        from teamdfa.envs import make_batched
+
+        self.cfg = cfg
+        env_fn = env_fn or make_batched
+        library = load_library()
+        ids = cfg.tasks or default_tasks(cfg.scenario)
+        tasks = [library[i] for i in ids]
+        for task in tasks:
+            if task.scenario != cfg.scenario:
+                raise TrainError(f"task {task.id!r} runs in {task.scenario}, not {cfg.scenario}")
+        self.tasks = tasks
+        overrides = dict(cfg.env_overrides)
+        overrides["max_steps"] = cfg.segment_steps
+        # Tasks that need different scenario settings (retrieve-the-flag's task_flags)
+        # get their own batch of copies; the copies are split evenly over the groups.
+        groups: dict[str, list[int]] = {}
+        group_overrides: dict[str, dict] = {}
+        for t, task in enumerate(tasks):
+            extra = task_env_overrides(task)
+            if cfg.scenario == "multi_room":
+                extra = {}
+            key = json.dumps(extra, sort_keys=True)
+            groups.setdefault(key, []).append(t)
+            group_overrides[key] = extra
+        keys = list(groups)
+        if cfg.n_envs < len(keys):
+            raise TrainError(f"n_envs {cfg.n_envs} is below the {len(keys)} task groups")
+        sizes = [cfg.n_envs // len(keys) + (g < cfg.n_envs % len(keys)) for g in range(len(keys))]
+        parts = [
+            env_fn(cfg.scenario, n_envs=size, seed=cfg.seed + g, **overrides, **group_overrides[k])
+            for g, (k, size) in enumerate(zip(keys, sizes, strict=True))
+        ]
+        self.envs = _Concat(parts)
+        self.group_tasks = [groups[k] for k in keys]
+        self.copy_group = np.repeat(np.arange(len(keys)), sizes)
+        self.n_envs, self.n_agents = self.envs.n_envs, self.envs.n_agents
+        # ---- the frozen GRU and the command tables
+        self.embedder = _make_embedder(cfg.embedder)
+        self.model = _load_or_compile(cfg, tasks, self.embedder)
+        compiled = cfg.distiller is None
+        self.commands = [
+            (task.command,) if (compiled or not cfg.train_commands) else task.commands
+            for task in tasks
+        ]
+        texts = sorted({c for commands in self.commands for c in commands})
+        vectors = np.asarray(self.embedder.embed(texts), dtype=np.float32)
+        row = {text: i for i, text in enumerate(texts)}
+        self.reasoner = TeamReasoner(
+            self.model, self.envs.event_names, cfg.aggregate, cfg.event_drop, seed=cfg.seed
+        )
+        projected = self.reasoner.project(vectors)
+        self.projected = [projected[[row[c] for c in commands]] for commands in self.commands]
+        self.language_free: TeamReasoner | None = None
+        if cfg.method == "no-language":
+            self.language_free = TeamReasoner(
+                self.model, self.envs.event_names, cfg.aggregate, cfg.event_drop, seed=cfg.seed + 1
+            )
+            self.mean_projected = self.reasoner.project(vectors.mean(axis=0, keepdims=True))[0]
+        self.cond_dim = self.model.config.hidden if cfg.conditioning_input == "gru" else 0
+        roles = scenario_roles(self.envs.parts[0])
+        self.map = SubtaskMap.build(
+            tasks,
+            self.model.config.subtasks,
+            self.envs.subtasks,
+            self.n_agents,
+            roles,
+            self.envs.parts[0].config,
+        )
+        self.final_weights = np.stack([_final_weights(cfg.scenario, self.envs) for _ in tasks])
+        model_events = self.model.config.events
+        self.prefix_events = [
+            np.array([model_events.index(e) for e in task.relevant_events if e in model_events])
+            for task in tasks
+        ]
+        self.task_index = np.zeros((self.n_envs, self.n_agents), dtype=np.int64)
+
+    # ---- resets
+    def reset_all(self, seed: int, rng: np.random.Generator):
+        self.reasoner.rng = np.random.default_rng(seed)
+        obs = self.envs.reset(seed)
+        self.reasoner.state = None
+        if self.language_free is not None:
+            self.language_free.state = None
+        self.reset_copies(np.arange(self.n_envs), rng, first=True)
+        return obs, self.envs.adjacency()
+
+    def reset_copies(self, ids: np.ndarray, rng: np.random.Generator, first: bool = False):
+        """New segment in copies ``ids`` (their environments were reset already)."""
+        N = self.n_agents
+        k = len(ids)
+        tasks = np.zeros((k, N), dtype=np.int64)
+        for i, e in enumerate(ids):
+            candidates = self.group_tasks[self.copy_group[e]]
+            tasks[i] = self._robot_tasks(e, candidates, rng)
+        self.task_index[ids] = tasks
+        C = self.projected[0].shape[-1]
+        projected = torch.zeros(k, N, C, dtype=self.reasoner.dtype)
+        for i in range(k):
+            for r in range(N):
+                table = self.projected[tasks[i, r]]
+                projected[i, r] = table[rng.integers(len(table))]
+        self.reasoner.reset(projected, None if first else ids)
+        words = self._prefixes(tasks, rng)
+        self.reasoner.advance(words, None if first else ids)
+        if self.language_free is not None:
+            blank = self.mean_projected.expand(k, N, -1)
+            self.language_free.reset(blank, None if first else ids)
+            self.language_free.advance(words, None if first else ids)
+
+    def _robot_tasks(self, e: int, candidates: list[int], rng) -> np.ndarray:
+        if self.cfg.scenario == "multi_room":
+            # Each robot gets the command of the room it starts in (paper, Sec. V-B).
+            x = self.envs.position(e)[:, 0]
+            width = self.envs.parts[0].config.room_width
+            rooms = np.clip((x // width).astype(int) + 1, 1, 4)
+            by_room = {}
+            for t in candidates:
+                task = self.tasks[t]
+                room = 1 if task.id == "multi-room" else int(task.id.rsplit("-", 1)[-1])
+                by_room[room] = t
+            return np.array([by_room.get(int(room), candidates[0]) for room in rooms])
+        return np.full(self.n_agents, candidates[rng.integers(len(candidates))])
+
+    def _prefixes(self, tasks: np.ndarray, rng) -> np.ndarray:
+        cfg = self.cfg
+        k, N = tasks.shape
+        L = max(cfg.max_prefix, 1)
+        words = np.full((k, N, L), -1, dtype=np.int64)
+        if cfg.max_prefix == 0:
+            return words
+        for i in range(k):
+            independent = rng.random() < cfg.independent_subtask_prob
+            shared = None
+            for r in range(N):
+                if shared is not None and not independent:
+                    words[i, r] = shared
+                    continue
+                alphabet = self.prefix_events[tasks[i, r]]
+                length = rng.integers(0, cfg.max_prefix + 1)
+                if length and len(alphabet):
+                    words[i, r, :length] = rng.choice(alphabet, size=length)
+                shared = words[i, r].copy()
+        return words
+
+    # ---- per step
+    def cond(self) -> torch.Tensor | None:
+        if self.cfg.conditioning_input != "gru":
+            return None
+        source = self.language_free if self.language_free is not None else self.reasoner
+        return source.state.float()
+
+    def step_gru(self, result) -> None:
+        self.reasoner.step(result.events, result.adjacency)
+        if self.language_free is not None:
+            self.language_free.step(result.events, result.adjacency)
+
+    def rewards(self, result) -> np.ndarray:
+        """``(B, N)`` rewards of the step just taken (before the GRU copies step)."""
+        cfg = self.cfg
+        subtask_rewards = self.envs.subtask_rewards()
+        if cfg.method == "vanilla-rl":
+            if cfg.scenario == "search_rescue":
+                reward = np.repeat(result.task_reward[:, None], self.n_agents, axis=1)
+            else:
+                weights = self.final_weights[self.task_index, np.arange(self.n_agents)]
+                reward = np.einsum("bns,bns->bn", weights, subtask_rewards)
+        else:
+            classes = self.reasoner.classes().numpy()
+            reward = self.map.rewards(subtask_rewards, self.task_index, classes)
+        reward = reward + cfg.success_bonus * result.success[:, None]
+        if cfg.collision_penalty:
+            reward = reward - cfg.collision_penalty * self.envs.contacts()
+        return reward.astype(np.float32)
+
+
+def _final_weights(scenario: str, envs) -> np.ndarray:
+    """``(N, S)`` weights of the final sub-task (vanilla RL's only reward)."""
+    if scenario == "search_rescue":
+        return np.zeros((envs.n_agents, len(envs.subtasks)))
+    row = env_subtask_weights("Go to goal", scenario, envs.subtasks, envs.parts[0].config)
+    return np.broadcast_to(row, (envs.n_agents, len(envs.subtasks))).copy()
+
+
+class _Concat:
+    """Several batched scenarios (same scenario, different settings) as one batch."""
+
+    def __init__(self, parts: list) -> None:
+        self.parts = parts
+        first = parts[0]
+        self.n_agents, self.obs_dim = first.n_agents, first.obs_dim
+        self.event_names, self.subtasks = first.event_names, first.subtasks
+        self.sizes = [p.n_envs for p in parts]
+        self.offsets = np.cumsum([0, *self.sizes])
+        self.n_envs = int(self.offsets[-1])
+        self.radius = first.config.robot_radius
+
+    def reset(self, seed: int) -> np.ndarray:
+        return np.concatenate([p.reset(seed=seed + g) for g, p in enumerate(self.parts)])
+
+    def adjacency(self) -> np.ndarray:
+        return np.concatenate([p.adjacency for p in self.parts])
+
+    def position(self, e: int) -> np.ndarray:
+        g = int(np.searchsorted(self.offsets, e, side="right") - 1)
+        return self.parts[g].pos[e - self.offsets[g]]
+
+    def step(self, actions: np.ndarray):
+        results = [
+            p.step(actions[self.offsets[g] : self.offsets[g + 1]]) for g, p in enumerate(self.parts)
+        ]
+        if len(results) == 1:
+            result = results[0]
+        else:
+            result = type(results[0])(
+                **{
+                    f.name: np.concatenate([getattr(r, f.name) for r in results])
+                    for f in dataclasses.fields(results[0])
+                    if f.name != "final_obs"
+                }
+            )
+            if any(r.final_obs is not None for r in results):
+                result.final_obs = np.concatenate(
+                    [r.obs if r.final_obs is None else r.final_obs for r in results]
+                )
+        if result.final_obs is None:
+            result.final_obs = result.obs
+        return result
+
+    def subtask_rewards(self) -> np.ndarray:
+        return np.concatenate([p.subtask_rewards() for p in self.parts])
+
+    def contacts(self) -> np.ndarray:
+        """``(B, N)`` robot-robot contacts of each robot now."""
+        pos = np.concatenate([p.pos for p in self.parts])
+        gap = np.linalg.norm(pos[:, :, None] - pos[:, None], axis=-1)
+        touching = gap < 2 * self.radius + 1e-3
+        return touching.sum(-1) - 1
+
+
+def _make_embedder(name: str):
+    from teamdfa.extract.embed import HashingEmbedder, MiniLMEmbedder
+
+    return HashingEmbedder(dim=384) if name == "hashing" else MiniLMEmbedder()
+
+
+def _load_or_compile(cfg: MAPPOConfig, tasks: list[Task], embedder):
+    if cfg.distiller is not None:
+        from teamdfa.extract.checkpoint import load_model
+
+        return load_model(cfg.distiller).float().eval()
+    from teamdfa.extract.compile import compile_dfa, compile_dfas
+
+    if len(tasks) == 1:
+        return compile_dfa(tasks[0].dfa, embed_dim=embedder.dim, dtype=torch.float32)
+    vectors = np.asarray(embedder.embed([t.command for t in tasks]), dtype=np.float64)
+    return compile_dfas([t.dfa for t in tasks], vectors, dtype=torch.float32)
+
+
+# ------------------------------------------------------------- value normalization
+class _RunningMeanStd:
+    """Running mean and variance of the returns (scalar), Welford-merged per update."""
+
+    def __init__(self) -> None:
+        self.mean, self.var, self.count = 0.0, 1.0, 1e-4
+
+    def update(self, x: torch.Tensor) -> None:
+        batch_mean, batch_var, n = float(x.mean()), float(x.var()), x.numel()
+        delta, total = batch_mean - self.mean, self.count + n
+        self.mean += delta * n / total
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        self.var, self.count = m2 / total, total
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / math.sqrt(self.var + 1e-8)
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return x * math.sqrt(self.var + 1e-8) + self.mean
+
+
+# --------------------------------------------------------------------- checkpoints
+def _save(log_dir: Path, policy, optimizer, value_norm, cfg, setup, update: int, frames: int):
+    from safetensors.torch import save_file
+    from teamdfa.extract.checkpoint import save_model
+
+    log_dir.mkdir(parents=True, exist_ok=True)
+    resume = log_dir / "resume"
+    resume.mkdir(exist_ok=True)
+    save_file(
+        {k: v.contiguous() for k, v in policy.state_dict().items()},
+        str(log_dir / "policy.safetensors.tmp"),
+    )
+    (log_dir / "policy.safetensors.tmp").replace(log_dir / "policy.safetensors")
+    if not (log_dir / "gru" / "weights.safetensors").is_file():
+        save_model(setup.model, log_dir / "gru")
+    config = {
+        "schema": "teamdfa.policy/1",
+        "mappo": cfg.to_json(),
+        "obs_dim": setup.envs.obs_dim,
+        "cond_dim": setup.cond_dim,
+        "n_agents": setup.n_agents,
+        "event_names": list(setup.envs.event_names),
+        "task_ids": [t.id for t in setup.tasks],
+    }
+    _write_json(log_dir / "config.json", config)
+    tensors, meta = {}, {"param_groups": [], "state_keys": []}
+    state = optimizer.state_dict()
+    for group in state["param_groups"]:
+        meta["param_groups"].append({k: v for k, v in group.items()})
+    for index, values in state["state"].items():
+        for key, value in values.items():
+            tensors[f"opt.{index}.{key}"] = (
+                torch.as_tensor(value).reshape(-1).clone() if key == "step" else value.contiguous()
+            )
+            meta["state_keys"].append([int(index), key])
+    save_file(tensors or {"empty": torch.zeros(1)}, str(resume / "state.safetensors.tmp"))
+    (resume / "state.safetensors.tmp").replace(resume / "state.safetensors")
+    meta.update(
+        update=update, frames=frames, value_norm=[value_norm.mean, value_norm.var, value_norm.count]
+    )
+    _write_json(resume / "state.json", meta)
+    return str(log_dir)
+
+
+def _load_resume(log_dir: Path, policy, optimizer, value_norm, cfg) -> tuple[int, int]:
+    from safetensors.torch import load_file
+
+    saved = json.loads((log_dir / "config.json").read_text())["mappo"]
+    current = cfg.to_json()
+    differs = sorted(
+        k
+        for k in current
+        if k not in ("total_frames", "progress", "time_limit_s", "resume", "log_dir", "threads")
+        and current[k] != saved.get(k)
+    )
+    if differs:
+        raise TrainError(f"{log_dir}: cannot resume, config differs in {differs}")
+    policy.load_state_dict(load_file(str(log_dir / "policy.safetensors")))
+    meta = json.loads((log_dir / "resume" / "state.json").read_text())
+    tensors = load_file(str(log_dir / "resume" / "state.safetensors"))
+    state: dict[int, dict] = {}
+    for index, key in meta["state_keys"]:
+        value = tensors[f"opt.{index}.{key}"]
+        state.setdefault(int(index), {})[key] = value.reshape(()) if key == "step" else value
+    optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    value_norm.mean, value_norm.var, value_norm.count = meta["value_norm"]
+    return int(meta["update"]), int(meta["frames"])
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    tmp.replace(path)
+
+
+@dataclass
+class LoadedPolicy:
+    """A trained policy checkpoint with its frozen GRU (see :func:`load_policy`)."""
+
+    policy: TeamPolicy
+    """The actor-critic, in eval mode."""
+    config: MAPPOConfig
+    """The training settings."""
+    model: Any
+    """The frozen distiller GRU."""
+    task_ids: tuple[str, ...]
+    """The tasks it was trained on."""
+    _embedder: Any = field(default=None, repr=False)
+
+    def reasoner(
+        self,
+        env_event_names,
+        aggregate: str | None = None,
+        event_drop: float = 0.0,
+        seed: int | None = None,
+    ) -> TeamReasoner:
+        """Fresh per-robot GRU copies for an environment's event columns."""
+        return TeamReasoner(
+            self.model, env_event_names, aggregate or self.config.aggregate, event_drop, seed
+        )
+
+    def embedder(self):
+        """The command embedder used in training (built once, then reused)."""
+        if self._embedder is None:
+            self._embedder = _make_embedder(self.config.embedder)
+        return self._embedder
+
+    def task_for_command(self, command: str) -> Task | None:
+        """The trained task whose commands (training or held-out) contain ``command``."""
+        library = load_library()
+        for task_id in self.task_ids:
+            task = library[task_id]
+            if command in task.texts("all"):
+                return task
+        return None
+
+
+def load_policy(directory: str | Path) -> LoadedPolicy:
+    """Load a checkpoint folder written by :func:`train` (safetensors + JSON only)."""
+    from safetensors.torch import load_file
+    from teamdfa.extract.checkpoint import load_model
+
+    directory = Path(directory)
+    path = directory / "config.json"
+    if not path.is_file():
+        raise TrainError(f"{path}: missing policy checkpoint config")
+    data = json.loads(path.read_text())
+    if data.get("schema") != "teamdfa.policy/1":
+        raise TrainError(f"{path}: schema {data.get('schema')!r}, expected 'teamdfa.policy/1'")
+    mappo = dict(data["mappo"])
+    mappo["gnn"] = GNNConfig(**mappo["gnn"])
+    cfg = MAPPOConfig(**mappo)
+    policy = TeamPolicy(data["obs_dim"], data["cond_dim"], cfg.gnn)
+    try:
+        policy.load_state_dict(load_file(str(directory / "policy.safetensors")))
+    except (RuntimeError, FileNotFoundError) as error:
+        raise TrainError(f"{directory / 'policy.safetensors'}: {error}") from error
+    model = load_model(directory / "gru").float().eval()
+    return LoadedPolicy(policy.eval(), cfg, model, tuple(data["task_ids"]))
+
+
+# ------------------------------------------------------------------ logs, progress
+class _ScalarLog:
+    """TensorBoard-style scalars, one row per update, to ``scalars.csv`` and ``.jsonl``."""
+
+    def __init__(self, directory: Path) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        self.csv_path = directory / "scalars.csv"
+        self.json_path = directory / "scalars.jsonl"
+
+    def write(self, row: dict[str, float]) -> None:
+        new = not self.csv_path.is_file()
+        with self.csv_path.open("a", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(row))
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+        with self.json_path.open("a") as handle:
+            handle.write(json.dumps(row) + "\n")
+
+
+class _Progress:
+    """A rich progress bar with ETA (disabled in tests)."""
+
+    def __init__(self, enabled: bool, total: int, completed: int) -> None:
+        self.bar = None
+        if enabled:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(
+                TextColumn("MAPPO"),
+                BarColumn(),
+                TextColumn("{task.fields[info]}"),
+                TimeRemainingColumn(),
+            )
+            self.bar.start()
+            self.task = self.bar.add_task("train", total=total, completed=completed, info="")
+
+    def advance(self, row: dict[str, float]) -> None:
+        if self.bar is not None:
+            info = (
+                f"{row['frames']:,} fr  {row['fps']:,.0f} fr/s  "
+                f"ret {row['episode_return']:.2f}  succ {row['success_rate']:.2f}"
+            )
+            self.bar.update(self.task, advance=1, info=info)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def _tuplify(value: Any) -> Any:
+    return tuple(_tuplify(v) for v in value) if isinstance(value, list | tuple) else value
+
+
+del RolloutError  # re-exported from rollout only

@@ -1,0 +1,681 @@
+"""Team rollout: per-robot copies of the frozen GRU, event aggregation, policy, safety filter.
+
+Each robot ``r`` carries its own copy of the distiller GRU (paper, Sec. IV-C): its state
+``x_r`` is stepped on the *aggregated* events ``p_bar_r = (+)({p_r'}_{r' in N_r u {r}})``,
+OR over the neighbours' event bits by default (:data:`AGGREGATORS`; any function
+``(events (B, N, E) bool, adjacency (B, N, N) bool) -> (B, N, E) bool`` plugs in), and the
+policy acts on ``(o_r, neighbours, x_r)``. The GRU never sees the environment's sub-task
+and the policy never sees a sub-task id: it reads ``x_r``.
+
+Pieces:
+
+* :class:`TeamReasoner`: the batched per-robot GRU copies (``(B, N, hidden)`` states),
+  reset with one projected command per robot, stepped on environment events mapped
+  onto the GRU's alphabet (with optional event-bit dropout, paper Table II);
+* :class:`SubtaskMap`: which environment sub-task reward a GRU sub-task class stands for,
+  per task and robot role (e.g. ``"Bring flag to switch"`` -> ``"go to switch"``);
+* :func:`task_env_overrides`: the scenario settings a library task needs
+  (``task_flags`` for retrieve-the-flag);
+* :func:`run_team` / :func:`rollout_command`: closed-loop episodes with the policy, the
+  GRU copies and the QP safety filter, from a natural-language command.
+
+Examples:
+    >>> import numpy as np, torch
+    >>> from teamdfa.automata.library import load_library
+    >>> from teamdfa.extract.compile import compile_dfa
+    >>> task = load_library()["retrieve-flag/purple"]
+    >>> model = compile_dfa(task.dfa, dtype=torch.float32)
+    >>> env_events = ("Purple", "Switch", "Flag lost", "Goal", "No event")
+    >>> reasoner = TeamReasoner(model, env_events)
+    >>> reasoner.reset(reasoner.project(np.zeros((1, 3, model.config.embed_dim))))
+    >>> [model.config.subtasks[c] for c in reasoner.classes()[0].tolist()]
+    ['Find purple flag', 'Find purple flag', 'Find purple flag']
+    >>> events = np.zeros((1, 3, 5), dtype=bool); events[..., 4] = True
+    >>> events[0, 0] = [True, False, False, False, False]  # robot 0 finds the flag
+    >>> adjacency = np.zeros((1, 3, 3), dtype=bool); adjacency[0, 0, 1] = adjacency[0, 1, 0] = True
+    >>> _ = reasoner.step(events, adjacency)  # robot 1 hears it, robot 2 is out of range
+    >>> [model.config.subtasks[c] for c in reasoner.classes()[0].tolist()]
+    ['Bring flag to switch', 'Bring flag to switch', 'Find purple flag']
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from teamdfa.automata.library import Task
+
+__all__ = [
+    "AGGREGATORS",
+    "EpisodeStats",
+    "RolloutError",
+    "SubtaskMap",
+    "TeamReasoner",
+    "env_subtask_weights",
+    "or_aggregate",
+    "own_events",
+    "rollout_command",
+    "run_team",
+    "task_env_overrides",
+]
+
+NO_EVENT = "No event"
+
+Aggregator = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+class RolloutError(ValueError):
+    """A rollout input (task, model, command, shapes) is invalid; the message names it."""
+
+
+def or_aggregate(events: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """OR of a robot's own event bits and its neighbours': ``(B, N, E)`` bool.
+
+    Args:
+        events: ``(B, N, E)`` bool event bits per robot.
+        adjacency: ``(B, N, N)`` bool, ``[b, r, j]``: ``j`` is a neighbour of ``r``.
+    """
+    heard = np.einsum("brj,bje->bre", adjacency.astype(np.uint8), events.astype(np.uint8)) > 0
+    return events | heard
+
+
+def own_events(events: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """No sharing: every robot steps its GRU on its own events only."""
+    return events.copy()
+
+
+#: Named event aggregation functions ``(events (B,N,E), adjacency (B,N,N)) -> (B,N,E)``.
+AGGREGATORS: dict[str, Aggregator] = {"or": or_aggregate, "own": own_events}
+
+
+class TeamReasoner:
+    """Per-robot copies of a frozen distiller GRU, stepped on aggregated events.
+
+    Args:
+        model: the frozen :class:`teamdfa.extract.model.Distiller` (compiled or distilled).
+        env_event_names: the environment's event columns; each is mapped onto the GRU's
+            alphabet by name (columns the GRU does not know are ignored).
+        aggregate: ``"or"``, ``"own"``, or a function (see the module docstring).
+        event_drop: probability of dropping each set event bit before the GRU sees it.
+        seed: seed of the event-drop generator.
+    """
+
+    def __init__(
+        self,
+        model,
+        env_event_names: Sequence[str],
+        aggregate: str | Aggregator = "or",
+        event_drop: float = 0.0,
+        seed: int | None = None,
+    ) -> None:
+        if isinstance(aggregate, str):
+            if aggregate not in AGGREGATORS:
+                raise RolloutError(f"unknown aggregate {aggregate!r}; known: {sorted(AGGREGATORS)}")
+            aggregate = AGGREGATORS[aggregate]
+        if not 0.0 <= event_drop <= 1.0:
+            raise RolloutError(f"event_drop must be in [0, 1], got {event_drop!r}")
+        self.model = model.eval()
+        for parameter in self.model.parameters():
+            parameter.requires_grad_(False)
+        cfg = model.config
+        if NO_EVENT not in cfg.events:
+            raise RolloutError(f"the GRU alphabet has no {NO_EVENT!r} column")
+        self.aggregate = aggregate
+        self.event_drop = float(event_drop)
+        self.rng = np.random.default_rng(seed)
+        self.dtype = model.decoder.weight.dtype
+        self.device = model.decoder.weight.device
+        self.hidden_size = cfg.hidden
+        self.n_model_events = cfg.n_events
+        self.no_event = cfg.events.index(NO_EVENT)
+        names = tuple(env_event_names)
+        known = [i for i, name in enumerate(names) if name in cfg.events and name != NO_EVENT]
+        self._env_columns = np.array(known, dtype=np.int64)
+        self._model_columns = np.array([cfg.events.index(names[i]) for i in known], dtype=np.int64)
+        self.cell = torch.nn.GRUCell(cfg.n_events + cfg.command_dim, cfg.hidden)
+        self.cell.load_state_dict(
+            {
+                "weight_ih": model.gru.weight_ih_l0,
+                "weight_hh": model.gru.weight_hh_l0,
+                "bias_ih": model.gru.bias_ih_l0,
+                "bias_hh": model.gru.bias_hh_l0,
+            }
+        )
+        self.cell.to(device=self.device, dtype=self.dtype).requires_grad_(False)
+        self.state: torch.Tensor | None = None
+        self.projected: torch.Tensor | None = None
+
+    @torch.no_grad()
+    def project(self, embeddings: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """Command embeddings ``(..., embed_dim)`` -> projected commands ``(..., command_dim)``."""
+        tensor = torch.as_tensor(np.array(embeddings), dtype=self.dtype, device=self.device)
+        shape = tensor.shape[:-1]
+        return self.model.encode_command(tensor.reshape(-1, tensor.shape[-1])).reshape(*shape, -1)
+
+    @torch.no_grad()
+    def reset(self, projected: torch.Tensor, env_ids: np.ndarray | None = None) -> None:
+        """Start the GRU copies at ``x_init`` and take step 0 on ``"No event"``.
+
+        Args:
+            projected: ``(B, N, command_dim)`` projected command per robot (all copies), or
+                ``(len(env_ids), N, command_dim)`` for the copies ``env_ids``.
+            env_ids: copies to reset (all when None; the first call must reset all).
+        """
+        projected = projected.to(device=self.device, dtype=self.dtype)
+        if env_ids is None or self.state is None:
+            B, N = projected.shape[:2]
+            self.projected = projected.clone()
+            self.state = torch.zeros(B, N, self.hidden_size, dtype=self.dtype, device=self.device)
+            env_ids = np.arange(B)
+        else:
+            self.projected[torch.as_tensor(env_ids)] = projected
+        ids = torch.as_tensor(np.asarray(env_ids), dtype=torch.long)
+        init = self.model.initial_state.to(self.dtype)
+        self.state[ids] = init.expand(len(ids), self.state.shape[1], -1)
+        no_event = torch.zeros(len(ids), self.state.shape[1], self.n_model_events, dtype=self.dtype)
+        no_event[..., self.no_event] = 1.0
+        self.state[ids] = self._cell(no_event, self.state[ids], self.projected[ids])
+
+    @torch.no_grad()
+    def advance(self, word: np.ndarray, env_ids: np.ndarray | None = None) -> None:
+        """Feed GRU-alphabet event indices ``word (k, N, L)`` to copies ``env_ids`` (one-hot,
+        step by step); ``-1`` entries are padding (``"No event"``)."""
+        assert self.state is not None and self.projected is not None
+        ids = np.arange(self.state.shape[0]) if env_ids is None else np.asarray(env_ids)
+        index = torch.as_tensor(ids, dtype=torch.long)
+        state, projected = self.state[index], self.projected[index]
+        word = np.where(word < 0, self.no_event, word)
+        for k in range(word.shape[-1]):
+            inputs = torch.nn.functional.one_hot(
+                torch.as_tensor(word[..., k]), self.n_model_events
+            ).to(self.dtype)
+            state = self._cell(inputs, state, projected)
+        self.state[index] = state
+
+    @torch.no_grad()
+    def step(self, events: np.ndarray, adjacency: np.ndarray) -> torch.Tensor:
+        """Aggregate, map onto the GRU alphabet, drop bits, step every copy.
+
+        Args:
+            events: ``(B, N, n_env_events)`` bool event bits of the last environment step.
+            adjacency: ``(B, N, N)`` bool communication graph of that step.
+
+        Returns:
+            ``(B, N, hidden)`` the new states ``x_r``.
+        """
+        assert self.state is not None and self.projected is not None, "call reset first"
+        heard = self.aggregate(np.asarray(events, dtype=bool), np.asarray(adjacency, dtype=bool))
+        B, N = heard.shape[:2]
+        bits = np.zeros((B, N, self.n_model_events), dtype=bool)
+        bits[..., self._model_columns] = heard[..., self._env_columns]
+        bits[..., self.no_event] = ~bits.any(axis=-1)
+        if self.event_drop > 0:
+            bits &= self.rng.random(bits.shape) >= self.event_drop
+        inputs = torch.as_tensor(bits, dtype=self.dtype, device=self.device)
+        self.state = self._cell(inputs, self.state, self.projected)
+        return self.state
+
+    @torch.no_grad()
+    def classes(self) -> torch.Tensor:
+        """``(B, N)`` decoded sub-task class of every robot's GRU copy."""
+        assert self.state is not None, "call reset first"
+        return self.model.decoder(self.state).argmax(-1)
+
+    def _cell(self, inputs: torch.Tensor, state: torch.Tensor, projected: torch.Tensor):
+        B, N = inputs.shape[:2]
+        x = torch.cat([inputs, projected], dim=-1).reshape(B * N, -1)
+        return self.cell(x, state.reshape(B * N, -1)).reshape(B, N, -1)
+
+
+# ------------------------------------------------------------------- sub-task mapping
+def env_subtask_weights(
+    label: str, scenario: str, env_subtasks: Sequence[str], env_config=None
+) -> np.ndarray:
+    """``(n_env_subtasks,)`` weights: the environment reward(s) a library sub-task means.
+
+    Zero weights (no shaped reward) for waiting sub-tasks (``"Hold position"``, ``"Wait for
+    a found target"``, ``"Constraint violated"``, search-and-rescue's ``"Task complete"``).
+    ``"Task complete"`` in the navigation scenarios keeps the ``"go to goal"`` reward: a
+    robot that heard a teammate's ``Goal`` event must still reach its own goal.
+    """
+    weights = np.zeros(len(env_subtasks))
+    index = {name: i for i, name in enumerate(env_subtasks)}
+
+    def add(*names: str) -> np.ndarray:
+        for name in names:
+            if name not in index:
+                raise RolloutError(f"{scenario} has no sub-task {name!r} (for {label!r})")
+            weights[index[name]] += 1.0 / len(names)
+        return weights
+
+    text = str(label)
+    if scenario == "retrieve_flag":
+        found = re.fullmatch(r"Find (\w+) flag", text)
+        if found:
+            return add(f"find {found.group(1).capitalize()}")
+        if text.startswith("Bring flag"):
+            return add("go to switch")
+        if text in ("Go to goal", "Task complete"):
+            return add("go to goal")
+    elif scenario == "multi_room":
+        pressed = re.fullmatch(r"Press (\w+) switch", text)
+        if pressed:
+            colours = [c.lower() for c in getattr(env_config, "switch_colours", ())]
+            colour = pressed.group(1).lower()
+            if colour not in colours:
+                raise RolloutError(f"multi_room has no {colour} switch (for {label!r})")
+            return add(f"go to room {colours.index(colour) + 1} switch")
+        if text in ("Go to goal", "Task complete"):
+            return add("go to goal")
+    elif scenario == "search_rescue":
+        if text == "Search for targets 1 and 2":
+            return add("find target 1", "find target 2")
+        search = re.fullmatch(r"Search for target (\d+)", text)
+        if search:
+            return add(f"find target {search.group(1)}")
+        lift = re.fullmatch(r"Lift target (\d+)", text)
+        if lift:
+            return add(f"lift target {lift.group(1)}")
+        carry = re.fullmatch(r"Carry target (\d+) to bay \d+", text)
+        if carry:
+            return add(f"carry target {carry.group(1)} to bay")
+        if text in ("Hold position", "Wait for a found target", "Constraint violated"):
+            return weights
+        if text == "Task complete":
+            return weights
+    else:
+        raise RolloutError(f"no sub-task mapping for scenario {scenario!r}")
+    raise RolloutError(f"{scenario}: no environment sub-task for library sub-task {label!r}")
+
+
+@dataclass
+class SubtaskMap:
+    """Reward weights of every GRU class for every task and robot (role views included).
+
+    ``weights[t, r, c, s]``: weight of environment sub-task ``s`` in robot ``r``'s reward
+    when its GRU decodes class ``c`` under task ``t``. Classes that name no state of
+    task ``t`` get zero weight (the GRU should never visit them).
+    """
+
+    weights: np.ndarray
+    """``(n_tasks, n_agents, n_classes, n_env_subtasks)`` float32."""
+    task_ids: tuple[str, ...] = field(default_factory=tuple)
+    """Task ids, in the first axis's order."""
+
+    @classmethod
+    def build(
+        cls,
+        tasks: Sequence[Task],
+        classes: Sequence[str],
+        env_subtasks: Sequence[str],
+        n_agents: int,
+        roles: Sequence[str] | None = None,
+        env_config=None,
+    ) -> SubtaskMap:
+        """Map every ``(task, robot, class)``; ``roles[r]`` picks robot ``r``'s role view."""
+        weights = np.zeros((len(tasks), n_agents, len(classes), len(env_subtasks)), np.float32)
+        for t, task in enumerate(tasks):
+            names = {str(label): q for q, label in enumerate(task.dfa.labels)}
+            names.update({text: q for q, text in enumerate(task.descriptions)})
+            for c, name in enumerate(classes):
+                q = names.get(str(name))
+                if q is None:
+                    continue
+                for r in range(n_agents):
+                    label = task.dfa.labels[q]
+                    if task.role_labels:
+                        if roles is None:
+                            raise RolloutError(f"task {task.id!r} has roles; pass roles")
+                        label = dict(task.role_labels)[roles[r]][q]
+                    weights[t, r, c] = env_subtask_weights(
+                        label, task.scenario, env_subtasks, env_config
+                    )
+        return cls(weights, tuple(task.id for task in tasks))
+
+    def rewards(
+        self, subtask_rewards: np.ndarray, task_index: np.ndarray, classes: np.ndarray
+    ) -> np.ndarray:
+        """``(B, N)`` rewards from ``subtask_rewards (B, N, S)``, ``task_index (B, N)`` and
+        decoded ``classes (B, N)``."""
+        agents = np.arange(subtask_rewards.shape[1])[None, :]
+        w = self.weights[task_index, agents, classes]  # (B, N, S)
+        return np.einsum("bns,bns->bn", w, subtask_rewards).astype(np.float32)
+
+
+def task_env_overrides(task: Task) -> dict:
+    """Scenario settings a library task needs (``task_flags`` of retrieve-the-flag)."""
+    if task.scenario == "retrieve_flag":
+        # Ids name the flags in task order: "retrieve-flag/blue-green".
+        colours = [c.capitalize() for c in task.id.split("/", 1)[-1].split("-")]
+        return {"task_flags": tuple(colours)}
+    return {}
+
+
+def safety_config_for(env, clearance: float = 0.01):
+    """The safety filter's settings for a scenario: robots stay ``clearance`` beyond contact
+    with each other and with the (thick) walls, at the scenario's control period."""
+    from .safety import SafetyConfig
+
+    cfg = env.config
+    return SafetyConfig(
+        safe_distance=2 * cfg.robot_radius + clearance,
+        wall_distance=cfg.robot_radius + cfg.wall_radius + clearance,
+        dt=cfg.dt,
+        gamma=1.0 / cfg.dt,
+        v_max=cfg.max_speed,
+    )
+
+
+def scenario_roles(env) -> tuple[str, ...] | None:
+    """Per-robot role names for heterogeneous scenarios (search-and-rescue), else None."""
+    if getattr(env, "name", "") == "search_rescue":
+        return tuple("scout" if s else "carrier" for s in env.is_scout)
+    return None
+
+
+# ------------------------------------------------------------------ closed-loop episodes
+@dataclass
+class EpisodeStats:
+    """Outcome of :func:`run_team` over a batch of episodes."""
+
+    success: np.ndarray
+    """``(n_episodes,)`` bool: the whole task was done within the step budget."""
+    steps: np.ndarray
+    """``(n_episodes,)`` steps taken (the budget when unsuccessful)."""
+    collisions: np.ndarray
+    """``(n_episodes,)`` robot-robot contacts (pairs closer than two radii), summed over steps."""
+    robot_steps: int
+    """Robot-steps simulated (for contacts per 1,000 robot-steps)."""
+    inference_s: float
+    """Wall time of GRU + policy inference, all steps."""
+    filter_s: float
+    """Wall time of the safety filter, all steps."""
+    subtask_trace: list[list[str]] = field(default_factory=list)
+    """Decoded sub-task of robot 0 per step, first episode (for plots and demos)."""
+    event_counts: np.ndarray | None = None
+    """``(n_episodes, n_env_events)`` steps in which each event fired for some robot."""
+
+    @property
+    def success_rate(self) -> float:
+        """Fraction of successful episodes."""
+        return float(np.mean(self.success)) if len(self.success) else 0.0
+
+    @property
+    def contacts_per_1000(self) -> float:
+        """Robot-robot contacts per 1,000 robot-steps."""
+        return 1000.0 * float(self.collisions.sum()) / max(self.robot_steps, 1)
+
+
+@torch.no_grad()
+def run_team(
+    policy,
+    reasoner: TeamReasoner | None,
+    env,
+    embeddings: np.ndarray,
+    *,
+    max_steps: int,
+    seed: int = 0,
+    conditioning: str = "gru",
+    safety=None,
+    deterministic: bool = True,
+    trace: bool = False,
+) -> EpisodeStats:
+    """Run one episode in every copy of ``env`` with the policy, GRU copies and safety filter.
+
+    Args:
+        policy: a :class:`teamdfa.policies.gnn.TeamPolicy`.
+        reasoner: the GRU copies (None for unconditioned baselines).
+        env: a batched scenario; its ``max_steps`` should be at least ``max_steps``.
+        embeddings: ``(B, N, embed_dim)`` command embedding per copy and robot.
+        max_steps: step budget per episode.
+        seed: environment seed.
+        conditioning: ``"gru"`` (policy reads ``x_r``) or ``"none"``.
+        safety: a :class:`teamdfa.policies.safety.SafetyConfig` to filter every command
+            through a QP safety filter per team (None: unfiltered).
+        deterministic: act with the policy mean.
+        trace: record robot 0's decoded sub-tasks in copy 0.
+    """
+    B, N = env.n_envs, env.n_agents
+    obs = env.reset(seed=seed)
+    radius = env.config.robot_radius
+    if reasoner is not None:
+        reasoner.reset(reasoner.project(embeddings))
+    filters = None
+    walls = None
+    if safety is not None:
+        from .safety import SafetyFilter
+
+        filters = [SafetyFilter(N, safety) for _ in range(B)]
+        segments = np.concatenate([env.walls, env.gates]).reshape(-1, 2, 2)
+        walls = segments
+    done = np.zeros(B, dtype=bool)
+    success = np.zeros(B, dtype=bool)
+    steps = np.full(B, max_steps)
+    collisions = np.zeros(B, dtype=np.int64)
+    event_counts = np.zeros((B, len(env.event_names)), dtype=np.int64)
+    adjacency = env.adjacency.copy()
+    inference_s = filter_s = 0.0
+    robot_steps = 0
+    subtask_trace: list[list[str]] = [[]]
+    classes = reasoner.model.config.subtasks if reasoner is not None else ()
+    for k in range(max_steps):
+        start = time.perf_counter()
+        cond = reasoner.state.float() if (reasoner is not None and conditioning == "gru") else None
+        action = policy.act(torch.as_tensor(obs), cond, torch.as_tensor(adjacency), deterministic)
+        to_command = getattr(policy, "to_command", None)
+        action = (to_command(action) if to_command is not None else action).numpy()
+        inference_s += time.perf_counter() - start
+        if trace and reasoner is not None:
+            subtask_trace[0].append(classes[int(reasoner.classes()[0, 0])])
+        norm = np.maximum(np.linalg.norm(action, axis=-1, keepdims=True), 1.0)
+        velocity = action / norm * env.config.max_speed
+        if filters is not None:
+            start = time.perf_counter()
+            for b in np.flatnonzero(~done):
+                open_gates = env.gate_open[b] if len(env.gates) else np.zeros(0, bool)
+                segs = walls if walls is not None else None
+                if len(env.gates):
+                    keep = np.concatenate([np.ones(len(env.walls), bool), ~open_gates])
+                    segs = walls[keep]
+                # Chipmunk integrates positions before velocities: the robots first
+                # move with their current velocity, and a command acts one step later.
+                # The filter therefore certifies the command at the predicted positions.
+                predicted = env.pos[b] + env.vel[b] * env.config.dt
+                velocity[b] = filters[b].filter(predicted, velocity[b], segs)
+            filter_s += time.perf_counter() - start
+        result = env.step(velocity / env.config.max_speed, autoreset=False)
+        alive = ~done
+        robot_steps += int(alive.sum()) * N
+        gap = np.linalg.norm(env.pos[:, :, None] - env.pos[:, None], axis=-1)
+        touching = (gap < 2 * radius - 1e-3) & ~np.eye(N, dtype=bool)
+        collisions += np.where(alive, touching.sum(axis=(1, 2)) // 2, 0)
+        event_counts += np.where(alive[:, None], result.events.any(axis=1), 0)
+        newly = alive & result.success
+        success |= newly
+        steps[newly] = k + 1
+        done |= result.success | result.terminated | result.truncated
+        start = time.perf_counter()
+        if reasoner is not None:
+            reasoner.step(result.events, result.adjacency)
+        inference_s += time.perf_counter() - start
+        obs, adjacency = result.obs, result.adjacency
+        if done.all():
+            break
+    return EpisodeStats(
+        success=success,
+        steps=steps,
+        collisions=collisions,
+        robot_steps=robot_steps,
+        inference_s=inference_s,
+        filter_s=filter_s,
+        subtask_trace=subtask_trace if trace else [],
+        event_counts=event_counts,
+    )
+
+
+def rollout_command(
+    command: str,
+    checkpoint: str,
+    *,
+    n_robots: int | None = None,
+    n_episodes: int = 1,
+    max_steps: int = 400,
+    seed: int = 0,
+    safety: bool = True,
+    embedder=None,
+) -> EpisodeStats:
+    """Run a trained policy checkpoint on a natural-language command.
+
+    The command is embedded (MiniLM by default, :mod:`teamdfa.extract.embed`), projected
+    by the checkpoint's frozen GRU, and every robot steps its own copy of the GRU while
+    the GNN policy acts behind the QP safety filter. The scenario and its settings are
+    the checkpoint's; the task (which flags matter) is read from the GRU's decoded
+    initial sub-task only through the scenario's task library entry that lists this
+    command, else the scenario defaults.
+    """
+    from .mappo import load_policy
+
+    loaded = load_policy(checkpoint)
+    cfg = loaded.config
+    env_overrides = dict(cfg.env_overrides)
+    task = loaded.task_for_command(command)
+    if task is not None:
+        env_overrides.update(task_env_overrides(task))
+    if n_robots is not None:
+        env_overrides["n_robots"] = n_robots
+    env_overrides["max_steps"] = max(max_steps, 1)
+    from teamdfa.envs import make_batched
+
+    env = make_batched(cfg.scenario, n_envs=n_episodes, seed=seed, **env_overrides)
+    if embedder is None:
+        embedder = loaded.embedder()
+    vector = np.asarray(embedder.embed([command]), dtype=np.float32)[0]
+    embeddings = np.broadcast_to(vector, (n_episodes, env.n_agents, vector.shape[-1]))
+    reasoner = loaded.reasoner(env.event_names)
+    safety_config = safety_config_for(env) if safety else None
+    return run_team(
+        loaded.policy,
+        reasoner,
+        env,
+        embeddings,
+        max_steps=max_steps,
+        seed=seed,
+        conditioning=cfg.conditioning_input,
+        safety=safety_config,
+        trace=True,
+    )
+
+
+# ----------------------------------------------------------- one robot's control loop
+class RobotController:
+    """One robot's decentralized loop in numpy: its GRU copy step plus the GATv2 policy.
+
+    Each robot, every control loop, (1) steps its own GRU copy on the aggregated event
+    bits, (2) computes and broadcasts its node message ``(h_r, W_l h_r + b, p_r)``, and
+    (3) attends over the messages received from its neighbours and itself to produce its
+    velocity command (the policy mean). Together the robots compute exactly what
+    :meth:`TeamPolicy.actor` computes for the team (tested), at batch size 1 per robot.
+
+    Args:
+        policy: a trained :class:`teamdfa.policies.gnn.TeamPolicy` (with conditioning).
+        model: the frozen distiller GRU the policy was trained with.
+        projected: ``(command_dim,)`` this robot's projected command.
+    """
+
+    def __init__(self, policy, model, projected: np.ndarray) -> None:
+        net = policy.actor_net
+
+        def array(tensor):
+            return tensor.detach().cpu().numpy().astype(np.float32)
+
+        gru = model.gru
+        self.w_ih, self.w_hh = array(gru.weight_ih_l0), array(gru.weight_hh_l0)
+        self.b_ih, self.b_hh = array(gru.bias_ih_l0), array(gru.bias_hh_l0)
+        self.hidden_size = model.config.hidden
+        self.n_events = model.config.n_events
+        self.projected = np.asarray(projected, dtype=np.float32)
+        # The command's share of the input projection never changes: fold it into the bias.
+        self.b_input = self.b_ih + self.w_ih[:, self.n_events :] @ self.projected
+        self.w_events = np.ascontiguousarray(self.w_ih[:, : self.n_events])
+        cond = net.cond_projection
+        self.w_cond, self.b_cond = array(cond[0].weight), array(cond[0].bias)
+        self.film = net.film
+        if self.film:
+            self.w_obs, self.b_obs = array(net.observation.weight), array(net.observation.bias)
+            self.w_mod, self.b_mod = array(net.modulation.weight), array(net.modulation.bias)
+        else:
+            self.w_enc, self.b_enc = array(net.encoder[0].weight), array(net.encoder[0].bias)
+        attention = net.attention
+        self.w_src, self.b_src = array(attention.source.weight), array(attention.source.bias)
+        self.w_tgt = array(attention.target.weight)
+        self.w_edge = array(attention.edge.weight)
+        self.a = array(attention.score.weight)[0]
+        self.slope = attention.negative_slope
+        self.head = [(array(m.weight), array(m.bias)) for m in net.head if hasattr(m, "weight")]
+        self.low, self.high = net.config.position_slice
+        self.gain = float(net.config.action_gain)
+        initial = array(model.initial_state) if model.initial_state.numel() else None
+        self.x = np.zeros(self.hidden_size, np.float32) if initial is None else initial.copy()
+        no_event = np.zeros(self.n_events, np.float32)
+        no_event[model.config.events.index(NO_EVENT)] = 1.0
+        self.step_gru(no_event)
+
+    def step_gru(self, bits: np.ndarray) -> np.ndarray:
+        """Step the GRU copy on ``bits (n_model_events,)``; returns ``x_r (hidden,)``."""
+        H = self.hidden_size
+        gi = self.w_events @ bits
+        gi += self.b_input
+        gh = self.w_hh @ self.x
+        gh += self.b_hh
+        gates = gi[: 2 * H] + gh[: 2 * H]
+        np.negative(gates, out=gates)
+        np.exp(gates, out=gates)
+        gates += 1.0
+        np.reciprocal(gates, out=gates)  # sigmoid of the reset and update gates at once
+        n = np.tanh(gi[2 * H :] + gates[:H] * gh[2 * H :])
+        z = gates[H:]
+        self.x = n + z * (self.x - n)
+        return self.x
+
+    def broadcast(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """This robot's message ``(h_r, W_l h_r + b, p_r)`` from ``obs (obs_dim,)``."""
+        cond = np.tanh(self.w_cond @ self.x + self.b_cond)
+        if self.film:
+            modulation = self.w_mod @ cond + self.b_mod
+            dim = len(self.b_obs)
+            h = np.tanh(
+                (self.w_obs @ obs + self.b_obs) * (1.0 + modulation[:dim]) + modulation[dim:]
+            )
+        else:
+            h = np.tanh(self.w_enc @ np.concatenate([obs, cond]) + self.b_enc)
+        return h, self.w_src @ h + self.b_src, obs[self.low : self.high]
+
+    def act(self, own: tuple, sources: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """The scenario command (``action_gain`` x policy mean) from the messages.
+
+        Args:
+            own: this robot's :meth:`broadcast` message.
+            sources: ``(k, dim)`` the neighbours' ``W_l h_j + b``.
+            positions: ``(k, 2)`` the neighbours' positions.
+        """
+        h, source, p = own
+        messages = np.empty((len(sources) + 1, len(source)), np.float32)
+        messages[0] = source
+        messages[1:] = sources
+        messages[1:] += (positions - p) @ self.w_edge.T
+        pre = messages + self.w_tgt @ h
+        pre = np.maximum(pre, self.slope * pre)  # LeakyReLU (slope < 1)
+        scores = pre @ self.a
+        weights = np.exp(scores - scores.max())
+        m = (weights / weights.sum()) @ messages
+        out = np.concatenate([h, np.where(m > 0, m, np.expm1(np.minimum(m, 0.0)))])
+        last = len(self.head) - 1
+        for k, (w, b) in enumerate(self.head):
+            out = w @ out + b
+            if k < last:
+                out = np.tanh(out)
+        return out * self.gain

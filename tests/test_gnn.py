@@ -1,0 +1,86 @@
+"""Tests of the dense GATv2 team policy (teamdfa.policies.gnn)."""
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from teamdfa.policies.gnn import GNNConfig, GNNError, TeamPolicy
+
+torch.set_num_threads(1)
+
+
+def _policy(obs_dim=6, cond_dim=3, seed=0):
+    torch.manual_seed(seed)
+    policy = TeamPolicy(obs_dim, cond_dim, GNNConfig(hidden=16, head_hidden=(16,)))
+    with torch.no_grad():  # undo the small-output init so differences are visible
+        policy.actor_net.head[-1].weight.normal_()
+    return policy
+
+
+def test_shapes_and_distribution():
+    policy = _policy()
+    obs, cond = torch.randn(5, 4, 6), torch.randn(5, 4, 3)
+    adjacency = torch.rand(5, 4, 4) < 0.5
+    mean, log_std = policy.actor(obs, cond, adjacency)
+    assert mean.shape == (5, 4, 2) and log_std.shape == (2,)
+    assert policy.critic(obs, cond).shape == (5, 4)
+    assert policy.distribution(obs, cond, adjacency).sample().shape == (5, 4, 2)
+    assert torch.equal(policy.act(obs, cond, adjacency, deterministic=True), mean)
+
+
+@settings(max_examples=12, deadline=None)
+@given(n=st.integers(2, 6), seed=st.integers(0, 1000), data=st.data())
+def test_output_depends_only_on_neighbours(n, seed, data):
+    """Changing a non-neighbour's observation leaves a robot's action unchanged."""
+    policy = _policy(seed=seed % 7)
+    generator = torch.Generator().manual_seed(seed)
+    obs, cond = torch.randn(1, n, 6, generator=generator), torch.randn(1, n, 3, generator=generator)
+    adjacency = torch.rand(1, n, n, generator=generator) < 0.5
+    adjacency = adjacency | adjacency.transpose(1, 2)
+    adjacency &= ~torch.eye(n, dtype=torch.bool)
+    r = data.draw(st.integers(0, n - 1))
+    others = [j for j in range(n) if j != r and not adjacency[0, r, j]]
+    before = policy.actor(obs, cond, adjacency)[0][0, r]
+    if others:
+        changed = obs.clone()
+        changed[0, others] += 3.0
+        after = policy.actor(changed, cond, adjacency)[0][0, r]
+        assert torch.allclose(before, after, atol=1e-6)
+    neighbours = [j for j in range(n) if adjacency[0, r, j]]
+    if neighbours:
+        changed = obs.clone()
+        changed[0, neighbours] += 3.0
+        after = policy.actor(changed, cond, adjacency)[0][0, r]
+        assert not torch.allclose(before, after, atol=1e-6)
+
+
+@settings(max_examples=10, deadline=None)
+@given(n=st.integers(2, 6), seed=st.integers(0, 1000))
+def test_permutation_equivariance(n, seed):
+    policy = _policy()
+    generator = torch.Generator().manual_seed(seed)
+    obs, cond = torch.randn(2, n, 6, generator=generator), torch.randn(2, n, 3, generator=generator)
+    adjacency = torch.rand(2, n, n, generator=generator) < 0.5
+    perm = torch.randperm(n, generator=generator)
+    mean = policy.actor(obs, cond, adjacency)[0]
+    permuted = policy.actor(obs[:, perm], cond[:, perm], adjacency[:, perm][:, :, perm])[0]
+    assert torch.allclose(mean[:, perm], permuted, atol=1e-5)
+    value = policy.critic(obs, cond)
+    assert torch.allclose(value[:, perm], policy.critic(obs[:, perm], cond[:, perm]), atol=1e-5)
+
+
+def test_team_size_generalizes():
+    policy = _policy()
+    for n in (3, 6, 12):
+        mean, _ = policy.actor(torch.randn(1, n, 6), torch.randn(1, n, 3), None)
+        assert mean.shape == (1, n, 2) and torch.isfinite(mean).all()
+
+
+def test_bad_config_and_missing_condition():
+    with pytest.raises(GNNError, match="hidden"):
+        GNNConfig(hidden=0)
+    with pytest.raises(GNNError, match="position_slice"):
+        GNNConfig(position_slice=(0, 3))
+    policy = _policy()
+    with pytest.raises(GNNError, match="conditioning"):
+        policy.actor(torch.zeros(1, 2, 6), None, None)

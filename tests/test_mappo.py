@@ -1,0 +1,176 @@
+"""Tests of MAPPO training (teamdfa.policies.mappo): learning, seeding, checkpoints, resume."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from teamdfa.policies.gnn import GNNConfig
+from teamdfa.policies.mappo import MAPPOConfig, TrainError, load_policy, train
+from teamdfa.policies.rollout import rollout_command
+
+torch.set_num_threads(1)
+
+TINY = dict(
+    scenario="multi_room",
+    tasks=("multi-room/from-room-4",),
+    env_overrides=(("start", "room4"),),
+    n_envs=16,
+    rollout_steps=32,
+    embedder="hashing",
+    progress=False,
+    segment_steps=64,
+    learning_rate=3e-3,
+    update_epochs=4,
+    n_minibatches=2,
+    max_prefix=0,
+    gnn=GNNConfig(hidden=32, head_hidden=(32,)),
+)
+
+
+def _parameters(policy):
+    return torch.cat([p.detach().reshape(-1) for p in policy.parameters()])
+
+
+def test_training_improves_return():
+    result = train(MAPPOConfig(total_frames=16 * 32 * 10, **TINY))
+    returns = [
+        row["episode_return"] for row in result.history if not math.isnan(row["episode_return"])
+    ]
+    assert returns[-1] > returns[0] + 0.08, returns
+    assert result.frames == 16 * 32 * 10 and result.frames_per_s > 0
+
+
+def test_same_seed_same_policy_other_seed_differs():
+    cfg = MAPPOConfig(total_frames=16 * 32 * 2, **TINY)
+    first, second = train(cfg), train(cfg)
+    assert torch.equal(_parameters(first.policy), _parameters(second.policy))
+    other = train(MAPPOConfig(total_frames=16 * 32 * 2, seed=1, **TINY))
+    assert not torch.equal(_parameters(first.policy), _parameters(other.policy))
+
+
+def test_checkpoint_and_resume_after_interrupt_is_exact(tmp_path):
+    base = dict(TINY, total_frames=16 * 32 * 3, checkpoint_every=1)
+    straight = train(MAPPOConfig(log_dir=str(tmp_path / "straight"), **base))
+    interrupted = train(MAPPOConfig(log_dir=str(tmp_path / "resumed"), time_limit_s=0.0, **base))
+    assert interrupted.frames == 16 * 32  # stopped after one update, checkpointed
+    resumed = train(MAPPOConfig(log_dir=str(tmp_path / "resumed"), **base))
+    assert resumed.frames == straight.frames and len(resumed.history) == 2
+    assert torch.equal(_parameters(straight.policy), _parameters(resumed.policy))
+    # Logs, config and the checkpoint itself (safetensors + JSON only).
+    rows = (tmp_path / "resumed" / "scalars.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 3 and rows[0].startswith("update,frames")
+    config = json.loads((tmp_path / "resumed" / "config.json").read_text())
+    assert config["schema"] == "teamdfa.policy/1" and config["mappo"]["scenario"] == "multi_room"
+    loaded = load_policy(tmp_path / "resumed")
+    assert torch.equal(_parameters(loaded.policy), _parameters(resumed.policy))
+    # A changed setting refuses to resume into the same folder.
+    with pytest.raises(TrainError, match="learning_rate"):
+        train(MAPPOConfig(log_dir=str(tmp_path / "resumed"), **dict(base, learning_rate=1e-4)))
+    # The checkpoint runs from a natural-language command behind the safety filter.
+    stats = rollout_command(
+        "Go to the goal.", str(tmp_path / "resumed"), n_episodes=2, max_steps=20
+    )
+    assert stats.success.shape == (2,) and stats.collisions.sum() == 0
+    assert stats.subtask_trace and stats.subtask_trace[0][0] == "Go to goal"
+
+
+def test_bad_config_is_named():
+    with pytest.raises(TrainError, match="method"):
+        MAPPOConfig(method="magic")
+    with pytest.raises(TrainError, match="n_minibatches"):
+        MAPPOConfig(n_envs=10, n_minibatches=4)
+    with pytest.raises(TrainError, match="runs in"):
+        train(MAPPOConfig(**dict(TINY, tasks=("retrieve-flag/red",), total_frames=32)))
+
+
+@pytest.mark.parametrize("method", ["no-language", "tuned-rewards", "vanilla-rl"])
+def test_baselines_train_in_the_same_harness(method):
+    cfg = dict(
+        TINY,
+        scenario="retrieve_flag",
+        tasks=("retrieve-flag/red", "retrieve-flag/blue"),
+        env_overrides=(),
+        max_prefix=2,
+        n_envs=4,
+    )
+    result = train(MAPPOConfig(method=method, total_frames=4 * 32, **cfg))
+    assert np.isfinite(result.history[-1]["value_loss"])
+    expected = 0 if method != "no-language" else result.policy.cond_dim
+    assert result.policy.cond_dim == expected
+
+
+@pytest.mark.parametrize(
+    ("scenario", "overrides"),
+    [("multi_room", (("start", "even"),)), ("search_rescue", ())],
+)
+def test_every_scenario_trains_with_its_whole_task_family(scenario, overrides):
+    """Multi-room robots get their start room's command; search-and-rescue uses role views."""
+    cfg = MAPPOConfig(
+        scenario=scenario,
+        env_overrides=overrides,
+        n_envs=4,
+        rollout_steps=8,
+        total_frames=32,
+        n_minibatches=2,
+        embedder="hashing",
+        progress=False,
+        gnn=GNNConfig(hidden=8, head_hidden=(8,)),
+    )
+    result = train(cfg)
+    assert result.frames == 32 and np.isfinite(result.history[-1]["value_loss"])
+
+
+def test_cli_train_rollout_and_report_files(tmp_path, capsys):
+    from teamdfa.policies.evaluate import EvalRow, plot_learning_curves, write_report
+    from teamdfa.verify.cli import main
+
+    out = tmp_path / "run"
+    argv = [
+        "train",
+        "--scenario",
+        "multi_room",
+        "--tasks",
+        "multi-room/from-room-4",
+        "--frames",
+        "64",
+        "--envs",
+        "4",
+        "--embedder",
+        "hashing",
+        "--set",
+        "start=room4",
+        "-o",
+        str(out),
+        "--json",
+    ]
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == 4 * 64
+    assert (
+        main(["rollout", str(out), "--command", "Head to the goal.", "--steps", "5", "--json"]) == 0
+    )
+    data = json.loads(capsys.readouterr().out)
+    assert data["subtasks_robot0"][0] == [0, "Go to goal"] and data["contacts_per_1000"] == 0
+    assert main(["train", "--set", "oops", "-o", str(tmp_path / "x")]) == 2
+    row = EvalRow(
+        task="t",
+        split="train",
+        n_robots=3,
+        max_steps=5,
+        episodes=1,
+        success=1.0,
+        mean_steps=3.0,
+        contacts_per_1000=0.0,
+        recovery=None,
+        inference_ms_per_robot=0.1,
+        safety=True,
+        event_drop=0.0,
+    )
+    markdown = write_report({"success": [row]}, tmp_path / "eval", "demo")
+    assert "| t |" in markdown.read_text()
+    assert json.loads((tmp_path / "eval" / "demo.json").read_text())["success"][0]["success"] == 1
+    png = plot_learning_curves(
+        {"ours": str(out)}, tmp_path / "eval" / "curve.png", "episode_return"
+    )
+    assert png.read_bytes()[:4] == b"\x89PNG"

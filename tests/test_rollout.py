@@ -1,0 +1,171 @@
+"""Tests of the team rollout: GRU copies, aggregation, sub-task maps, safety filter."""
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from teamdfa.automata.library import load_library
+from teamdfa.envs import make_batched
+from teamdfa.extract.compile import compile_dfa
+from teamdfa.policies.gnn import GNNConfig, TeamPolicy
+from teamdfa.policies.rollout import (
+    RolloutError,
+    SubtaskMap,
+    TeamReasoner,
+    env_subtask_weights,
+    or_aggregate,
+    run_team,
+    scenario_roles,
+    task_env_overrides,
+)
+from teamdfa.policies.safety import SafetyConfig
+
+torch.set_num_threads(1)
+LIBRARY = load_library()
+SCENARIO_TASKS = [t.id for t in LIBRARY if t.scenario != "none"]
+
+
+@settings(max_examples=30, deadline=None)
+@given(b=st.integers(1, 3), n=st.integers(1, 5), e=st.integers(1, 4), seed=st.integers(0, 999))
+def test_or_aggregate_matches_loops(b, n, e, seed):
+    rng = np.random.default_rng(seed)
+    events, adjacency = rng.random((b, n, e)) < 0.3, rng.random((b, n, n)) < 0.4
+    expected = events.copy()
+    for i in range(b):
+        for r in range(n):
+            for j in range(n):
+                if adjacency[i, r, j]:
+                    expected[i, r] |= events[i, j]
+    assert np.array_equal(or_aggregate(events, adjacency), expected)
+
+
+@settings(max_examples=15, deadline=None)
+@given(word=st.lists(st.sampled_from(["Purple", "Switch", "Flag lost", "Goal", "Red"]), max_size=8))
+def test_gru_copies_follow_the_automaton(word):
+    """A robot hearing nothing stays put; one stepped on a word follows dfa.run_labels."""
+    task = LIBRARY["retrieve-flag/purple"]
+    model = compile_dfa(task.dfa, dtype=torch.float32)
+    env_events = ("Red", "Green", "Blue", "Purple", "Switch", "Flag lost", "Goal", "No event")
+    reasoner = TeamReasoner(model, env_events)
+    reasoner.reset(reasoner.project(np.zeros((1, 2, model.config.embed_dim))))
+    adjacency = np.zeros((1, 2, 2), dtype=bool)
+    labels = task.dfa.run_labels(word)
+    names = model.config.subtasks
+    assert names[int(reasoner.classes()[0, 0])] == labels[0]
+    for k, event in enumerate(word):
+        events = np.zeros((1, 2, len(env_events)), dtype=bool)
+        events[0, 0, env_events.index(event)] = True
+        events[0, 1, -1] = True
+        reasoner.step(events, adjacency)
+        assert names[int(reasoner.classes()[0, 0])] == labels[k + 1]
+        assert names[int(reasoner.classes()[0, 1])] == labels[0]
+
+
+def test_event_drop_drops_everything_at_probability_one():
+    task = LIBRARY["retrieve-flag/purple"]
+    model = compile_dfa(task.dfa, dtype=torch.float32)
+    reasoner = TeamReasoner(model, ("Purple", "No event"), event_drop=1.0, seed=0)
+    reasoner.reset(reasoner.project(np.zeros((1, 1, model.config.embed_dim))))
+    reasoner.step(np.array([[[True, False]]]), np.zeros((1, 1, 1), dtype=bool))
+    assert model.config.subtasks[int(reasoner.classes()[0, 0])] == "Find purple flag"
+    with pytest.raises(RolloutError, match="aggregate"):
+        TeamReasoner(model, ("Purple",), aggregate="xor3")
+
+
+@pytest.mark.parametrize("task_id", SCENARIO_TASKS)
+def test_every_library_subtask_maps_to_an_environment_reward(task_id):
+    task = LIBRARY[task_id]
+    env = make_batched(task.scenario, n_envs=1, seed=0, **task_env_overrides(task))
+    classes = tuple(str(label) for label in dict.fromkeys(task.dfa.labels))
+    roles = scenario_roles(env)
+    sub_map = SubtaskMap.build([task], classes, env.subtasks, env.n_agents, roles, env.config)
+    waiting = {"Hold position", "Wait for a found target", "Constraint violated", "Task complete"}
+    for c, name in enumerate(classes):
+        for r in range(env.n_agents):
+            label = (
+                task.role_view(task.dfa.states[classes.index(name)])[roles[r]] if roles else name
+            )
+            total = sub_map.weights[0, r, c].sum()
+            assert total == pytest.approx(0.0 if (roles and label in waiting) else 1.0), (name, r)
+    if task.scenario == "retrieve_flag":
+        assert set(env.config.task_flags) <= set(env.config.flags)
+
+
+def test_unknown_subtask_is_named():
+    with pytest.raises(RolloutError, match="Dance"):
+        env_subtask_weights("Dance", "retrieve_flag", ("go to goal",))
+
+
+def test_safety_filter_removes_collisions_of_a_random_policy():
+    """A policy pushing every robot to one point collides without the filter, not with it."""
+    task = LIBRARY["retrieve-flag/purple"]
+    model = compile_dfa(task.dfa, embed_dim=8, dtype=torch.float32)
+    env = make_batched("retrieve_flag", n_envs=2, seed=0, n_robots=4, max_steps=60)
+    policy = TeamPolicy(env.obs_dim, 0, GNNConfig(hidden=8, head_hidden=(8,)))
+
+    class Towards:  # every robot drives at the first robot's position
+        def act(self, obs, cond, adjacency, deterministic=True):
+            position = obs[..., 0:2]
+            return (position[:, :1] - position) * 5.0
+
+    embeddings = np.zeros((2, 4, 8), dtype=np.float32)
+    reasoner = TeamReasoner(model, env.event_names)
+    unsafe = run_team(Towards(), reasoner, env, embeddings, max_steps=60, conditioning="none")
+    assert unsafe.collisions.sum() > 0
+    safety = SafetyConfig(safe_distance=0.21, dt=0.1, gamma=10.0, v_max=0.5)
+    safe = run_team(
+        Towards(), reasoner, env, embeddings, max_steps=60, conditioning="none", safety=safety
+    )
+    assert safe.collisions.sum() == 0
+    assert safe.robot_steps == 2 * 4 * 60 and safe.filter_s > 0
+    assert isinstance(policy, TeamPolicy)
+
+
+def test_robot_controller_matches_the_team_policy():
+    """Robots running their own loops compute what the batched team policy computes."""
+    from teamdfa.policies.rollout import RobotController
+
+    task = LIBRARY["retrieve-flag/purple"]
+    model = compile_dfa(task.dfa, embed_dim=8, dtype=torch.float32)
+    env = make_batched("retrieve_flag", n_envs=1, seed=3, n_robots=5)
+    obs = env.reset(seed=3)
+    torch.manual_seed(0)
+    policy = TeamPolicy(env.obs_dim, model.config.hidden, GNNConfig(hidden=16, head_hidden=(16,)))
+    with torch.no_grad():
+        policy.actor_net.head[-1].weight.normal_()
+    reasoner = TeamReasoner(model, env.event_names)
+    projected = reasoner.project(np.zeros((1, 5, 8)))
+    reasoner.reset(projected)
+    robots = [RobotController(policy, model, projected[0, r].numpy()) for r in range(5)]
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        result = env.step(rng.normal(size=(1, 5, 2)))
+        reasoner.step(result.events, result.adjacency)
+        from teamdfa.policies.rollout import or_aggregate
+
+        heard = or_aggregate(result.events, result.adjacency)[0]
+        for r, robot in enumerate(robots):
+            bits = np.zeros(model.config.n_events, np.float32)
+            for e, name in enumerate(env.event_names):
+                if heard[r, e] and name != "No event":
+                    bits[model.config.events.index(name)] = 1.0
+            bits[model.config.events.index("No event")] = float(not bits.any())
+            robot.step_gru(bits)
+        assert np.allclose(np.stack([r.x for r in robots]), reasoner.state[0].numpy(), atol=1e-5)
+        messages = [robot.broadcast(result.obs[0, r]) for r, robot in enumerate(robots)]
+        expected = (
+            policy.actor(
+                torch.as_tensor(result.obs),
+                reasoner.state.float(),
+                torch.as_tensor(result.adjacency),
+            )[0][0]
+            .detach()
+            .numpy()
+        )
+        for r, robot in enumerate(robots):
+            near = np.flatnonzero(result.adjacency[0, r])
+            sources = np.array([messages[j][1] for j in near]).reshape(len(near), 16)
+            positions = np.array([messages[j][2] for j in near]).reshape(len(near), 2)
+            assert np.allclose(robot.act(messages[r], sources, positions), expected[r], atol=1e-4)
+    assert obs.shape == (1, 5, env.obs_dim)
