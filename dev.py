@@ -5,8 +5,8 @@
     python3 dev.py test     # the test suite (what CI runs)
 
 Needs only Python >= 3.11. The first run creates ``.venv`` beside this file and
-installs teamdfa with every extra (CPU torch); later runs reinstall only when
-``pyproject.toml`` changed. Extra arguments are passed on (to ``teamdfa demo`` or
+installs teamdfa with every extra (CPU torch) and the benchmark peers; later runs
+reinstall only when ``pyproject.toml`` changed. Extra arguments are passed on (to ``teamdfa demo`` or
 to pytest).
 """
 
@@ -41,11 +41,11 @@ def ensure_venv() -> None:
     if STAMP.exists() and STAMP.read_text() == wanted:
         return
     pip = [str(python()), "-m", "pip", "install", "--disable-pip-version-check", "-q"]
-    print(f"installing {TORCH} and teamdfa[all,test] into {VENV} ...", flush=True)
+    print(f"installing {TORCH} and teamdfa[all,test,bench] into {VENV} ...", flush=True)
     probe = subprocess.run([str(python()), "-c", "import torch"], capture_output=True)
     if probe.returncode != 0:
         subprocess.run([*pip, TORCH], check=True)
-    subprocess.run([*pip, "-e", f"{ROOT}[all,test]"], check=True)
+    subprocess.run([*pip, "-e", f"{ROOT}[all,test,bench]"], check=True)
     STAMP.write_text(wanted)
 
 

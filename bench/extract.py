@@ -33,6 +33,7 @@ slow) or ``--quick`` (a few seconds). AALpy is a benchmark-only dependency
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -166,6 +167,9 @@ def run(
         rows += [ours, run_ours(name, specs, "lstar", confirm=True)]
         rows.append(run_ours(name, specs, "cluster"))
         if mode == "ours-only":
+            continue
+        if importlib.util.find_spec("aalpy") is None:
+            print("AALpy unavailable (pip install -e .[bench]): peer rows skipped")
             continue
         for peer in peers:
             row = run_aalpy(name, specs, peer)

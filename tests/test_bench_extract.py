@@ -4,9 +4,11 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 torch.set_num_threads(1)
+HAVE_AALPY = importlib.util.find_spec("aalpy") is not None
 
 
 def _bench():
@@ -22,9 +24,14 @@ def test_quick_mode_runs(capsys):
     bench = _bench()
     assert bench.main(["--quick"]) == 0
     out = capsys.readouterr().out
-    assert "ours-lstar" in out and "aalpy-lstar" in out and "aalpy-kv" in out
+    assert "ours-lstar" in out
+    if HAVE_AALPY:
+        assert "aalpy-lstar" in out and "aalpy-kv" in out
+    else:
+        assert "AALpy unavailable" in out
 
 
+@pytest.mark.skipif(not HAVE_AALPY, reason="AALpy (the peer) is in the 'bench' extra")
 def test_every_variant_is_exact_on_small_random_dfas():
     bench = _bench()
     rows = bench.run(n_random=3, aalpy_random=3, library=False)
