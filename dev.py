@@ -32,7 +32,7 @@ def python() -> Path:
 
 
 def ensure_venv() -> None:
-    if sys.version_info < (3, 11):
+    if sys.version_info < (3, 11):  # noqa: UP036 (dev.py may run on an older python3)
         sys.exit(f"teamdfa needs Python >= 3.11, this is {sys.version.split()[0]}")
     if not python().exists():
         print(f"creating {VENV} ...", flush=True)

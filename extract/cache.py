@@ -57,7 +57,8 @@ def content_key(value: Any) -> str:
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to ``path`` via a temporary file and :func:`os.replace`.
 
-    Readers see either the old file or the complete new one, never a partial one.
+    Readers see either the old file or the complete new one, never a partial one. The
+    file gets the usual ``0o644`` permissions (``mkstemp`` alone would leave ``0o600``).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -67,6 +68,7 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
             file.write(data)
             file.flush()
             os.fsync(file.fileno())
+        os.chmod(temporary, 0o644)
         os.replace(temporary, path)
     except BaseException:
         try:

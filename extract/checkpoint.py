@@ -31,7 +31,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -39,6 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .cache import atomic_write_bytes
 from .model import Distiller, DistillerConfig
 
 __all__ = [
@@ -98,7 +98,7 @@ def save_model(
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    _atomic_write(directory / WEIGHTS_FILE, save(tensors))
+    atomic_write_bytes(directory / WEIGHTS_FILE, save(tensors))
     config = {
         "schema": SCHEMA,
         "model": dataclasses.asdict(model.config),
@@ -109,7 +109,7 @@ def save_model(
         config["train"] = dataclasses.asdict(train_config)
     if extra:
         config.update(extra)
-    _atomic_write(directory / CONFIG_FILE, json.dumps(config, indent=2).encode())
+    atomic_write_bytes(directory / CONFIG_FILE, json.dumps(config, indent=2).encode())
     if metrics is not None:
         write_metrics(directory, metrics)
     return directory
@@ -118,7 +118,7 @@ def save_model(
 def write_metrics(directory: str | os.PathLike, metrics: Mapping[str, Any]) -> Path:
     """Write ``metrics.json`` atomically."""
     path = Path(directory) / METRICS_FILE
-    _atomic_write(path, json.dumps(metrics, indent=2, default=_json_default).encode())
+    atomic_write_bytes(path, json.dumps(metrics, indent=2, default=_json_default).encode())
     return path
 
 
@@ -216,7 +216,7 @@ def save_training_state(
             else:
                 scalars.setdefault(str(index), {})[key] = value
     blob = save(tensors)
-    _atomic_write(resume / STATE_TENSORS, blob)
+    atomic_write_bytes(resume / STATE_TENSORS, blob)
     weights = (Path(directory) / WEIGHTS_FILE).read_bytes()
     state = {
         "schema": SCHEMA,
@@ -228,7 +228,7 @@ def save_training_state(
         "weights_sha256": hashlib.sha256(weights).hexdigest(),
         "extra": dict(extra or {}),
     }
-    _atomic_write(resume / STATE_JSON, json.dumps(state, default=_json_default).encode())
+    atomic_write_bytes(resume / STATE_JSON, json.dumps(state, default=_json_default).encode())
 
 
 def load_training_state(directory: str | os.PathLike) -> TrainingState:
@@ -303,20 +303,6 @@ def _check_tensors(
             raise CheckpointError(path, f"dtype {got.dtype}, expected {want.dtype}", tensor=name)
         if not torch.isfinite(got).all():
             raise CheckpointError(path, "non-finite values (NaN or inf)", tensor=name)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _json_default(value: Any) -> Any:

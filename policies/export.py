@@ -56,7 +56,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -64,6 +63,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from teamdfa.extract.cache import atomic_write_bytes
 
 __all__ = [
     "MANIFEST_FILE",
@@ -231,8 +231,8 @@ def export_onnx(
     text = json.dumps(manifest, indent=2).encode()
     directory.mkdir(parents=True, exist_ok=True)
     for file_name, blob in blobs.items():
-        _atomic_write(directory / file_name, blob)
-    _atomic_write(directory / MANIFEST_FILE, text)  # last: it names the graphs above
+        atomic_write_bytes(directory / file_name, blob)
+    atomic_write_bytes(directory / MANIFEST_FILE, text)  # last: it names the graphs above
     files[MANIFEST_FILE] = hashlib.sha256(text).hexdigest()
     return ExportResult(directory, files, diffs, decomposition, manifest)
 
@@ -814,15 +814,3 @@ def _numpy(value) -> np.ndarray:
     if hasattr(value, "detach"):
         return value.detach().cpu().float().numpy()
     return np.asarray(value)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
