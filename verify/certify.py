@@ -1183,25 +1183,19 @@ def _leader_clusters(points: np.ndarray, radius: float, limit: int = 10_000) -> 
 
 
 def _spec_of(task, task_id: str | None) -> tuple[DFA, str]:
-    if isinstance(task, DFA):
-        return task, task_id or "spec"
-    dfa = getattr(task, "dfa", None)
-    if not isinstance(dfa, DFA):
-        raise CertificateError(f"cannot certify a {type(task).__name__}: need a Task, TaskSpec "
-                               f"or DFA")  # fmt: skip
-    name = task_id or getattr(task, "id", None) or getattr(task, "name", None)
-    return dfa, name or str(getattr(task, "source", None) or "spec")
+    """The spec DFA and name of a Task / TaskSpec / DFA, as :mod:`.checks` reads them."""
+    from .checks import VerifyError
+    from .checks import _spec_of as spec_of
+
+    try:
+        return spec_of(task, task_id)
+    except VerifyError as error:
+        raise CertificateError(str(error).replace("verify", "certify")) from None
 
 
 def _state_texts(task, spec: DFA) -> tuple[str, ...] | None:
-    """The sub-task sentence of each state, as dataset D names its classes (or ``None``)."""
-    descriptions = getattr(task, "descriptions", None)
-    if not descriptions:
-        return None
-    if not isinstance(descriptions, Mapping):
-        descriptions = dict(zip(spec.states, descriptions, strict=False))
-    out = []
-    for name, label in zip(spec.states, spec.labels, strict=True):
-        text = descriptions.get(name, descriptions.get(label))
-        out.append(str(label) if text is None else str(text))
-    return tuple(out)
+    """The sub-task sentence of each state, matched to the model's classes as
+    verification matches them (one rule for both, so they never disagree)."""
+    from .checks import _state_texts as state_texts
+
+    return state_texts(task, spec)
