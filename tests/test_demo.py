@@ -14,7 +14,7 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, capsys):
     argv = [
         "demo", "-o", str(out), "--embedder", "hashing", "--distill-seconds", "5",
         "--samples", "50", "--depth", "2", "--task", "T2", "--task", "retrieve-flag/blue",
-        "--no-progress", "--json",
+        "--no-shipped", "--no-progress", "--json",
     ]  # fmt: skip
     assert main(argv) == 0
     summary = json.loads(capsys.readouterr().out)

@@ -47,6 +47,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--task", action="append", default=None, metavar="ID",
         help="verify only these library tasks (repeatable; default: all)",
     )  # fmt: skip
+    parser.add_argument(
+        "--no-shipped", action="store_true", help="do not verify the shipped pretrained GRU"
+    )
     parser.add_argument("--force", action="store_true", help="re-run every stage")
     parser.add_argument("--no-progress", action="store_true")
     parser.set_defaults(handler=cmd_demo)
@@ -60,6 +63,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         depth=args.depth,
         embedder=args.embedder,
         tasks=args.task,
+        shipped=not args.no_shipped,
         force=args.force,
         progress=not args.no_progress,
     )
@@ -75,6 +79,7 @@ def run_demo(
     depth: int = 3,
     embedder: str = "minilm",
     tasks: list[str] | None = None,
+    shipped: bool = True,
     force: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -117,9 +122,9 @@ def run_demo(
     )  # fmt: skip
 
     models = {"fresh": root / "distill"}
-    shipped = _shipped_distiller()
-    if shipped is not None:
-        models["shipped"] = shipped
+    pretrained = _shipped_distiller() if shipped else None
+    if pretrained is not None:
+        models["shipped"] = pretrained
     only = [item for task in tasks or () for item in ("--task", task)]
     verdicts: dict[str, Any] = {}
     for name, model in models.items():
