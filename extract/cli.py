@@ -57,6 +57,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     distill.add_argument("--fresh-batch-size", type=int, default=None, help="curriculum walks")
     distill.add_argument("--max-length", type=int, default=None, help="longest curriculum walk")
     distill.add_argument("--stability-weight", type=float, default=None)
+    distill.add_argument(
+        "--saturation-weight", type=float, default=None, help="hidden-state saturation penalty"
+    )
+    distill.add_argument(
+        "--contraction-weight", type=float, default=None, help="one-step Jacobian gain penalty"
+    )
+    distill.add_argument("--contraction-target", type=float, default=None)
+    distill.add_argument("--saturation-warmup", type=float, default=None, help="ramp fraction")
+    distill.add_argument("--curriculum", type=float, default=None, help="curriculum fraction")
+    distill.add_argument("--warmup", type=float, default=None, help="lr warmup fraction")
+    distill.add_argument("--eval-every", type=int, default=None, help="validation interval")
+    distill.add_argument("--token-dim", type=int, default=None, help="'tokens' encoder size")
     distill.add_argument("--command-noise", type=float, default=None)
     distill.add_argument("--command-mix", type=float, default=None, help="mixing probability")
     distill.add_argument("--seed", type=int, default=None)
@@ -127,6 +139,7 @@ def _dataset_build(args: argparse.Namespace) -> int:
 
 
 def _distill(args: argparse.Namespace) -> int:
+    _quiet_openmp()
     from teamdfa.verify.cli import CommandError, emit
 
     from .checkpoint import CheckpointError, load_model, read_checkpoint_json, write_metrics
@@ -147,6 +160,13 @@ def _distill(args: argparse.Namespace) -> int:
                 "fresh_batch_size": args.fresh_batch_size,
                 "max_length": args.max_length,
                 "stability_weight": args.stability_weight,
+                "saturation_weight": args.saturation_weight,
+                "saturation_warmup_fraction": args.saturation_warmup,
+                "contraction_weight": args.contraction_weight,
+                "contraction_target": args.contraction_target,
+                "curriculum_fraction": args.curriculum,
+                "warmup_fraction": args.warmup,
+                "eval_every": args.eval_every,
                 "command_noise": args.command_noise,
                 "command_mix_prob": args.command_mix,
                 "seed": args.seed,
@@ -170,6 +190,7 @@ def _distill(args: argparse.Namespace) -> int:
                 else tuple(args.command_hidden),
                 "command_dim": args.command_dim,
                 "command_encoder": args.encoder,
+                "token_dim": args.token_dim,
             }
             shape = {k: v for k, v in shape.items() if v is not None}
             result = train(
@@ -188,6 +209,7 @@ def _distill(args: argparse.Namespace) -> int:
         metrics["train"] = {
             "steps": result.steps,
             "wall_s": result.wall_s,
+            "cpu_s": result.cpu_s,
             "stopped_early": result.stopped_early,
             "interrupted": result.interrupted,
             "val_seq": result.val_sequence_accuracy,
@@ -201,6 +223,7 @@ def _distill(args: argparse.Namespace) -> int:
     if result is not None:
         head = (
             f"trained {result.steps} steps in {result.wall_s:.1f} s "
+            f"(CPU {result.cpu_s:.1f} s) "
             f"({_stop_reason(result)}); "
             f"{result.parameters:,} parameters -> {args.output}\n"
         )
@@ -231,6 +254,17 @@ def _distill_eval(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------- helpers
+def _quiet_openmp() -> None:
+    """Passive OpenMP waiting: idle torch threads sleep instead of spinning, which on a
+    loaded machine made 2-thread GRU training 15x slower than 1 thread (measured). Only
+    effective before torch is first imported; an explicit environment setting wins."""
+    import os
+    import sys
+
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
 def _library(spec: str, error_type) -> list:
     if spec == "builtin":
         from teamdfa.automata.library import load_library

@@ -17,6 +17,16 @@ Beyond the paper, three things make the last fraction of a percent reliable
 Early stopping is judged on the ``val`` split *and* on fixed long validation walks; the
 ``test`` split is never looked at during training.
 
+For certification (:mod:`teamdfa.verify.certify` needs hidden states that sit near
+contracting attractors), ``TrainConfig.saturation_weight`` adds a penalty
+``mean(1 - x_k^2) + mean(1 - n_k^2)`` on the visited hidden states and the GRU candidates,
+ramped in after the automata are learned (cf. the saturation / quantization constraints
+used to extract automata from trained RNNs). ``TrainResult`` reports wall and CPU seconds.
+
+The shipped model (``extract/pretrained/distiller``, made by ``teamdfa distill``) is
+read by :func:`load_pretrained`, its folder by :func:`pretrained_path`, and the stored
+embeddings of each task's canonical command by :func:`pretrained_commands`.
+
 Examples:
     >>> import tempfile
     >>> from teamdfa.automata.dfa import DFA
@@ -61,7 +71,22 @@ from .checkpoint import (
 from .dataset import Dataset, random_walks
 from .model import Distiller, DistillerConfig
 
-__all__ = ["TrainConfig", "TrainResult", "model_config_for", "train"]
+__all__ = [
+    "PretrainedCommand",
+    "TrainConfig",
+    "TrainResult",
+    "load_pretrained",
+    "model_config_for",
+    "package_pretrained",
+    "pretrained_commands",
+    "pretrained_path",
+    "train",
+]
+
+#: File of a pretrained folder holding each task's canonical command (embedding + tokens).
+COMMANDS_FILE = "commands.safetensors"
+#: File of a pretrained folder recording how it was made.
+ORIGIN_FILE = "ORIGIN.json"
 
 
 @dataclass(frozen=True)
@@ -108,6 +133,22 @@ class TrainConfig:
     stability_weight: float = 0.0
     """Weight of a penalty ``|x_k - x_{k-1}|^2`` on steps whose sub-task does not change
     (pulls hidden states towards fixed points; 0 disables)."""
+    saturation_weight: float = 0.0
+    """Weight of a saturation penalty ``mean(1 - x_k^2) + mean(1 - n_k^2)`` over every
+    visited hidden state ``x_k`` and GRU candidate ``n_k`` (pushes the hidden states to
+    the corners of the cube, where the step's Jacobian is small: easier certificates, see
+    :mod:`teamdfa.verify.certify`; 0 disables)."""
+    contraction_weight: float = 0.0
+    """Weight of a contraction penalty: the squared gain ``|J_k v|^2`` of the one-step
+    Jacobian ``J_k = d x_k / d x_{k-1}`` along a random unit direction ``v`` (a finite
+    difference), above ``contraction_target^2``, at every visited step (``E|J v|^2`` is
+    ``|J|_F^2 / hidden``: small gains make the hidden boxes of a certificate close; 0
+    disables)."""
+    contraction_target: float = 0.3
+    """Gains below this are not penalised."""
+    saturation_warmup_fraction: float = 0.3
+    """The saturation and contraction penalties ramp up linearly over this fraction of
+    ``steps`` (first learn the automata, then saturate them)."""
     eval_every: int = 100
     """Validate every this many steps."""
     val_long_factor: int = 10
@@ -135,6 +176,9 @@ class TrainResult:
     model: Distiller
     steps: int
     wall_s: float
+    """Wall-clock seconds of this call's training loop (shared machines inflate it)."""
+    cpu_s: float
+    """CPU seconds this process spent in the loop (all threads): less load-dependent."""
     stopped_early: bool
     interrupted: bool
     val_sequence_accuracy: float
@@ -231,6 +275,7 @@ def train(
     restore_sigint = _install_sigint(stop_requested)
     bar = _Progress(cfg.steps, enabled=cfg.progress, start=start_step)
     started = time.perf_counter()
+    started_cpu = time.process_time()
     step, stopped_early, interrupted = start_step, False, False
     val_acc = val_long_acc = float(history[-1]["val_seq"]) if history else 0.0
     if history:
@@ -256,8 +301,10 @@ def train(
             if cfg.fresh_batch_size > 0:
                 parts.append(_fresh_walks(cfg, data, rng, step, train_commands))
 
-            # --- loss: cross-entropy over every step (+ optional stability penalty)
+            # --- loss: cross-entropy over every step (+ optional stability / saturation)
             loss = torch.zeros((), device=device)
+            ramp = min(1.0, step / max(1.0, cfg.saturation_warmup_fraction * cfg.steps))
+            saturation, contraction = cfg.saturation_weight * ramp, cfg.contraction_weight * ramp
             n_correct_seq = n_seq = 0
             for mb_events, mb_targets, mb_keep, mb_command, mb_task in parts:
                 mb_command_vec = _augment_commands(
@@ -285,6 +332,11 @@ def train(
                     same = (targets[:, 1:] == targets[:, :-1]).to(hidden.dtype)
                     drift = (hidden[:, 1:] - hidden[:, :-1]).pow(2).sum(-1)
                     loss = loss + cfg.stability_weight * weight * (same * drift).mean()
+                if saturation > 0 or contraction > 0:
+                    unsaturated, gain = _attractor_terms(
+                        model, inputs, mb_projected, hidden, cfg.contraction_target
+                    )
+                    loss = loss + weight * (saturation * unsaturated + contraction * gain)
                 with torch.no_grad():
                     n_correct_seq += int((logits.argmax(-1) == targets).all(1).sum())
                     n_seq += targets.shape[0]
@@ -310,6 +362,7 @@ def train(
                         "val_seq": val_acc,
                         "val_long_seq": val_long_acc,
                         "elapsed_s": time.perf_counter() - started,
+                        "cpu_s": time.process_time() - started_cpu,
                     }
                 )
                 bar.note(f"val {val_acc:.4f} long {val_long_acc:.4f}")
@@ -336,6 +389,7 @@ def train(
         model=model,
         steps=step,
         wall_s=time.perf_counter() - started,
+        cpu_s=time.process_time() - started_cpu,
         stopped_early=stopped_early,
         interrupted=interrupted,
         val_sequence_accuracy=val_acc,
@@ -347,6 +401,120 @@ def train(
     )
 
 
+# -------------------------------------------------------------------- pretrained
+@dataclass(frozen=True)
+class PretrainedCommand:
+    """A task's canonical command as the shipped distiller was trained on it.
+
+    Attributes:
+        task_id: the library task.
+        text: the command (the task's first training command).
+        embedding: ``(embed_dim,)`` float32 pooled MiniLM embedding.
+        tokens: ``(n_tokens, embed_dim)`` float32 token embeddings (``"tokens"`` encoder).
+        token_mask: ``(n_tokens,)`` bool, all True.
+    """
+
+    task_id: str
+    text: str
+    embedding: np.ndarray
+    tokens: np.ndarray
+    token_mask: np.ndarray
+
+
+def pretrained_path(name: str = "distiller") -> Path:
+    """The folder of a model shipped with the package (``extract/pretrained/<name>``).
+
+    Examples:
+        >>> (pretrained_path() / "config.json").is_file()
+        True
+    """
+    from importlib import resources
+
+    path = Path(str(resources.files("teamdfa.extract").joinpath("pretrained", name)))
+    if not (path / "config.json").is_file():
+        raise CheckpointError(path, f"no pretrained model {name!r} shipped with teamdfa")
+    return path
+
+
+def load_pretrained(name: str = "distiller", *, device: str | torch.device = "cpu") -> Distiller:
+    """The shipped distiller (built-in library vocabulary), in eval mode.
+
+    Examples:
+        >>> model = load_pretrained()
+        >>> model.parameter_count() <= 160_000
+        True
+    """
+    return load_model(pretrained_path(name), device=device).eval()
+
+
+def pretrained_commands(
+    name: str = "distiller", *, path: str | Path | None = None
+) -> dict[str, PretrainedCommand]:
+    """``{task id: PretrainedCommand}``: the embeddings of each task's canonical command
+    stored beside the shipped weights (so using the model needs no MiniLM); ``path``
+    reads a folder written by :func:`package_pretrained` instead of a shipped one."""
+    from safetensors.numpy import load
+
+    path = pretrained_path(name) if path is None else Path(path)
+    origin = read_checkpoint_json(path, ORIGIN_FILE)
+    arrays = load((path / COMMANDS_FILE).read_bytes())
+    out = {}
+    for i, (task_id, text) in enumerate(zip(origin["task_ids"], origin["commands"], strict=True)):
+        mask = arrays["token_mask"][i].astype(bool)
+        out[task_id] = PretrainedCommand(
+            task_id=task_id,
+            text=text,
+            embedding=arrays["embedding"][i],
+            tokens=arrays["tokens"][i][mask],
+            token_mask=mask[mask],
+        )
+    return out
+
+
+def package_pretrained(
+    model_dir: str | Path,
+    dataset_dir: str | Path,
+    destination: str | Path,
+    *,
+    origin: dict[str, Any],
+) -> Path:
+    """Copy a trained model folder (weights, config, metrics) to ``destination`` and add
+    ``commands.safetensors`` (each task's first training command, from the dataset) and
+    ``ORIGIN.json`` (``origin`` plus the task ids, commands and the dataset's hash)."""
+    import hashlib
+    import json
+    import shutil
+
+    from safetensors.numpy import save
+
+    from .dataset import TENSOR_FILE, load_dataset
+
+    data = load_dataset(dataset_dir)
+    model_dir, destination = Path(model_dir), Path(destination)
+    destination.mkdir(parents=True, exist_ok=True)
+    for name in ("weights.safetensors", "config.json", "metrics.json"):
+        shutil.copyfile(model_dir / name, destination / name)
+    first = [int(data.train_commands(t)[0]) for t in range(data.n_tasks)]
+    arrays = {"embedding": np.ascontiguousarray(data.command_embeddings[first])}
+    if data.command_tokens is not None:
+        arrays["tokens"] = np.ascontiguousarray(data.command_tokens[first])
+        arrays["token_mask"] = data.command_token_mask[first].astype(np.uint8)
+    (destination / COMMANDS_FILE).write_bytes(save(arrays))
+    record = dict(origin)
+    record.update(
+        task_ids=list(data.task_ids),
+        commands=[data.command_texts[c] for c in first],
+        dataset=str(dataset_dir),
+        dataset_tensor_sha256=hashlib.sha256(
+            (Path(dataset_dir) / TENSOR_FILE).read_bytes()
+        ).hexdigest(),
+        dataset_config=data.manifest.get("config"),
+        embedder=data.manifest.get("embedder"),
+    )
+    (destination / ORIGIN_FILE).write_text(json.dumps(record, indent=2) + "\n")
+    return destination
+
+
 # ----------------------------------------------------------------------- helpers
 def _learning_rate(cfg: TrainConfig, step: int) -> float:
     warmup = max(1, round(cfg.warmup_fraction * cfg.steps))
@@ -355,6 +523,26 @@ def _learning_rate(cfg: TrainConfig, step: int) -> float:
     progress = min(1.0, (step - warmup) / max(1, cfg.steps - warmup))
     floor = cfg.lr * cfg.final_lr_fraction
     return floor + (cfg.lr - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def _attractor_terms(model: Distiller, inputs, projected, hidden, target: float):
+    """``(mean(1 - x_k^2) + mean(1 - n_k^2), mean(relu(|J_k v|^2 - target^2)))`` over a
+    batch: ``inputs (B, T, n_events)``, ``projected (B, command_dim)``, ``hidden (B, T,
+    hidden)``; ``J_k v`` by a finite difference along a random unit ``v`` per step."""
+    batch, steps, _ = inputs.shape
+    step_inputs = torch.cat([inputs, projected.unsqueeze(1).expand(batch, steps, -1)], dim=-1)
+    start = model.initial_state.expand(batch, 1, -1)
+    previous = torch.cat([start, hidden[:, :-1]], dim=1)
+    _, update, candidate = model.gates(step_inputs, previous)
+    unsaturated = (1 - hidden.pow(2)).mean() + (1 - candidate.pow(2)).mean()
+    direction = torch.randn_like(previous)
+    direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    eps = 1e-2
+    _, update_moved, candidate_moved = model.gates(step_inputs, previous + eps * direction)
+    moved = (1 - update_moved) * candidate_moved + update_moved * (previous + eps * direction)
+    here = (1 - update) * candidate + update * previous
+    gain = ((moved - here) / eps).pow(2).sum(-1)
+    return unsaturated, torch.relu(gain - target**2).mean()
 
 
 def _fresh_walks(cfg, data: Dataset, rng, step, train_commands):

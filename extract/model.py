@@ -12,8 +12,9 @@ Command encoders (``DistillerConfig.command_encoder``):
 
 * ``"mlp"``: ``c = MLP(E)`` on the pooled sentence embedding (the paper's);
 * ``"tokens"``: an order-aware encoder over token-level embeddings: tokens are projected,
-  run through a small bidirectional GRU, mean-pooled, concatenated with the pooled
-  embedding and fed to the same MLP (word order survives, which pooling nearly erases).
+  run through a small bidirectional GRU (on the real tokens only: padding-invariant),
+  mean-pooled, concatenated with the pooled embedding and fed to the same MLP (word order
+  survives, which pooling nearly erases).
 
 Examples:
     >>> import torch
@@ -118,11 +119,53 @@ class Distiller(nn.Module):
         if self.config.command_encoder == "tokens":
             if tokens is None or token_mask is None:
                 raise ValueError("the 'tokens' command encoder needs tokens and token_mask")
-            out, _ = self.token_gru(torch.tanh(self.token_projection(tokens)))
-            weights = token_mask.to(out.dtype).unsqueeze(-1)
-            pooled = (out * weights).sum(1) / weights.sum(1).clamp_min(1.0)
-            features = torch.cat([command, pooled], dim=-1)
+            features = torch.cat([command, self.pool_tokens(tokens, token_mask)], dim=-1)
         return self.command_mlp(features)
+
+    def pool_tokens(self, tokens: torch.Tensor, token_mask: torch.Tensor) -> torch.Tensor:
+        """The ``"tokens"`` encoder's order-aware features: ``tokens (B, T, embed_dim)``,
+        ``token_mask (B, T)`` bool (real tokens first) -> ``(B, 2 * token_dim)``.
+
+        The bidirectional GRU runs on each command's real tokens only (packed), so the
+        result does not depend on how much padding follows them: a command padded to 32
+        tokens in a dataset and the same command embedded alone (as the verifier does)
+        give the same features.
+        """
+        lengths = token_mask.sum(1).clamp_min(1)
+        # No slicing to the longest command: a Python int taken from the data would be
+        # frozen into an exported (traced) graph; padding costs little at these lengths.
+        steps = tokens.shape[1]
+        projected = torch.tanh(self.token_projection(tokens))
+        packed = nn.utils.rnn.pack_padded_sequence(
+            projected, lengths.cpu(), batch_first=True, enforce_sorted=False
+        )
+        out, _ = self.token_gru(packed)
+        out, _ = nn.utils.rnn.pad_packed_sequence(out, batch_first=True, total_length=steps)
+        weights = token_mask.to(out.dtype).unsqueeze(-1)
+        return (out * weights).sum(1) / weights.sum(1).clamp_min(1.0)
+
+    def gates(
+        self, inputs: torch.Tensor, previous: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The GRU's gates at given steps (as :class:`torch.nn.GRU` computes them).
+
+        Args:
+            inputs: ``(..., n_events + command_dim)`` step inputs ``[p_k ; c]``.
+            previous: ``(..., hidden)`` states ``x_{k-1}`` before those steps.
+
+        Returns:
+            ``(reset, update, candidate)``, each ``(..., hidden)``: ``r_k``, ``z_k`` and
+            ``n_k``, with ``x_k = (1 - z_k) * n_k + z_k * x_{k-1}``.
+        """
+        gru = self.gru
+        gi = nn.functional.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0)
+        gh = nn.functional.linear(previous, gru.weight_hh_l0, gru.bias_hh_l0)
+        i_r, i_z, i_n = gi.chunk(3, dim=-1)
+        h_r, h_z, h_n = gh.chunk(3, dim=-1)
+        reset = torch.sigmoid(i_r + h_r)
+        update = torch.sigmoid(i_z + h_z)
+        candidate = torch.tanh(i_n + reset * h_n)
+        return reset, update, candidate
 
     def forward(
         self,

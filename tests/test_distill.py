@@ -231,3 +231,97 @@ def test_cli_subprocess_smoke():
         check=False,
     )
     assert done.returncode == 0 and "--resume" in done.stdout
+
+
+# ------------------------------------------------------------------ second distiller pass
+def _token_model(seed=0):
+    from teamdfa.extract.model import Distiller, DistillerConfig
+
+    torch.manual_seed(seed)
+    cfg = DistillerConfig(
+        events=("a", "b", "No event"),
+        subtasks=("s0", "s1"),
+        embed_dim=6,
+        hidden=10,
+        command_hidden=(8,),
+        command_dim=4,
+        command_encoder="tokens",
+        token_dim=5,
+    )
+    return Distiller(cfg).double()
+
+
+@pytest.mark.parametrize("padding", [0, 1, 7])
+def test_token_encoder_ignores_padding(padding):
+    """A command padded (as in a dataset) and alone (as the verifier embeds it) encode alike."""
+    model = _token_model()
+    rng = np.random.default_rng(padding)
+    lengths = [3, 5, 1]
+    real = [torch.as_tensor(rng.standard_normal((n, 6))) for n in lengths]
+    width = max(lengths) + padding
+    tokens = torch.zeros(3, width, 6, dtype=torch.float64)
+    mask = torch.zeros(3, width, dtype=torch.bool)
+    for i, t in enumerate(real):
+        tokens[i, : len(t)] = t
+        mask[i, : len(t)] = True
+    command = torch.as_tensor(rng.standard_normal((3, 6)))
+    batched = model.encode_command(command, tokens, mask)
+    for i, t in enumerate(real):
+        alone = model.encode_command(command[i : i + 1], t[None], torch.ones(1, len(t), dtype=bool))
+        torch.testing.assert_close(batched[i : i + 1], alone, rtol=1e-12, atol=1e-12)
+
+
+def test_gates_reproduce_the_gru_step():
+    """``x_k = (1 - z_k) n_k + z_k x_{k-1}`` with the gates recomputed from the weights."""
+    model = _token_model(1)
+    events = model.one_hot(torch.tensor([[2, 0, 1, 1, 0]]))
+    projected = torch.randn(1, 4, dtype=torch.float64)
+    _, hidden = model(events, None, projected=projected)
+    inputs = torch.cat([events, projected[:, None].expand(1, 5, 4)], dim=-1)
+    previous = torch.cat([model.initial_state.expand(1, 1, -1), hidden[:, :-1]], dim=1)
+    _, update, candidate = model.gates(inputs, previous)
+    torch.testing.assert_close((1 - update) * candidate + update * previous, hidden)
+
+
+def test_saturation_penalty_saturates_hidden_states(data, trained):
+    """The certification-oriented option: hidden states end nearer the cube's corners."""
+    cfg = TrainConfig(**{**FAST.__dict__, "saturation_weight": 0.5, "patience": 99})
+    saturated = train(cfg, data, model_config=model_config_for(data, **SHAPE))
+    rows = data.indices("test")
+
+    def unsaturation(model):
+        with torch.no_grad():
+            _, hidden = model(
+                model.one_hot(torch.as_tensor(data.events[rows])),
+                torch.as_tensor(data.command_embeddings[data.command[rows]]),
+            )
+        return float((1 - hidden.pow(2)).mean())
+
+    assert unsaturation(saturated.model) < 0.5 * unsaturation(trained.model)
+    report = evaluate(saturated.model, data, EvalConfig(long_factors=(3,), threads=1))
+    assert report.splits["test"]["seq_acc"] == 1.0
+    assert saturated.cpu_s > 0 and "cpu_s" in saturated.history[-1]
+
+
+def test_contraction_term_is_the_jacobian_gain():
+    """The finite-difference gain matches |J v|^2 from autograd (v drawn with the same seed)."""
+    from teamdfa.extract.distill import _attractor_terms
+
+    model = _token_model(2)
+    events = model.one_hot(torch.tensor([[2, 0, 1]]))
+    projected = torch.randn(1, 4, dtype=torch.float64)
+    _, hidden = model(events, None, projected=projected)
+    torch.manual_seed(5)
+    _, gain = _attractor_terms(model, events, projected, hidden, target=0.0)
+    torch.manual_seed(5)
+    previous = torch.cat([model.initial_state.expand(1, 1, -1), hidden[:, :-1]], dim=1)
+    direction = torch.randn_like(previous)
+    direction = direction / direction.norm(dim=-1, keepdim=True)
+    inputs = torch.cat([events, projected[:, None].expand(1, 3, 4)], dim=-1)
+
+    def cell(x):
+        _, z, n = model.gates(inputs, x)
+        return (1 - z) * n + z * x
+
+    _, jv = torch.func.jvp(cell, (previous,), (direction,))
+    torch.testing.assert_close(gain, jv.pow(2).sum(-1).mean(), rtol=0.05, atol=1e-4)

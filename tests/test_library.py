@@ -286,3 +286,16 @@ def test_search_rescue_constraints():
     )
     either = LIBRARY["sar/either"].role_dfa("carrier")
     assert either.run_labels(["Target 2 found"])[-1] == "Lift target 2"
+
+
+@pytest.mark.parametrize("task", load_library(), ids=lambda t: t.id)
+def test_training_commands_are_many_and_not_edits_of_the_held_out_ones(task):
+    """The held-out paraphrases stay a robustness test: at least 38 training commands per
+    task, none a near-copy (character similarity >= 0.9) of a held-out one."""
+    import difflib
+
+    assert len(task.commands) >= 38
+    for held in task.held_out:
+        for text in task.commands:
+            ratio = difflib.SequenceMatcher(None, text.lower(), held.lower()).ratio()
+            assert ratio < 0.9, (task.id, text, held)

@@ -70,7 +70,7 @@ __all__ = [
 ]
 
 #: Version of the built-in library; bump it whenever a spec or a command changes.
-LIBRARY_VERSION = "1.0.0"
+LIBRARY_VERSION = "1.1.0"
 
 #: The four search-and-rescue DFA families of the paper (Table "search-and-rescue").
 SAR_FAMILIES = ("either", "1-first", "2-first", "mutex")
@@ -96,7 +96,7 @@ def load_library() -> TaskLibrary:
     Examples:
         >>> library = load_library()
         >>> library.version, len(library) > 20
-        ('1.0.0', True)
+        ('1.1.0', True)
         >>> library["T4"].dfa.run_labels(["Green", "Spotted enemy"])
         ('Find mission flag', 'Defend wide formation', 'Defend tight formation')
     """
