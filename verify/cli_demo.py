@@ -5,8 +5,9 @@ Stages, each also its own subcommand (run here in-process with the same argument
 1. ``library``: the built-in task library, every spec written as JSON and DOT;
 2. ``dataset``: ``teamdfa dataset build`` (random walks + MiniLM embeddings);
 3. ``distill``: ``teamdfa distill`` with a time budget (a fresh GRU, from scratch);
-4. ``verify``: ``teamdfa verify`` of the fresh GRU against every task spec, and of the
-   shipped pretrained GRU when the package has one (the verdict tables);
+4. ``verify``: ``teamdfa verify`` of the fresh GRU against the task specs (one task per
+   family by default, ``--all-tasks`` for the library), and of the shipped pretrained GRU
+   when the package has one (the verdict tables);
 5. ``team``: the shipped team policy with the safety filter on retrieve-the-flag with a
    ``Flag lost`` disruption and on search-and-rescue (when a shipped policy exists);
 6. ``report``: ``README.md`` in the output folder linking every table and picture.
@@ -28,7 +29,11 @@ from typing import Any
 
 from .cli import EXIT_BAD_INPUT, EXIT_OK, CommandError, emit
 
-__all__ = ["register", "run_demo"]
+__all__ = ["DEFAULT_TASKS", "register", "run_demo"]
+
+#: One task per family: verifying all 27 against a GRU that is not exact takes 10-50 s
+#: a task (extraction explores a state space that never closes), too long for a demo.
+DEFAULT_TASKS = ("T2", "multi-room", "retrieve-flag/blue", "retrieve-flag/blue-green", "sar/either")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -45,8 +50,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--task", action="append", default=None, metavar="ID",
-        help="verify only these library tasks (repeatable; default: all)",
+        help=f"verify these library tasks (repeatable; default: one per family, "
+        f"{', '.join(DEFAULT_TASKS)})",
     )  # fmt: skip
+    parser.add_argument("--all-tasks", action="store_true", help="verify every library task")
     parser.add_argument(
         "--no-shipped", action="store_true", help="do not verify the shipped pretrained GRU"
     )
@@ -62,7 +69,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         samples=args.samples,
         depth=args.depth,
         embedder=args.embedder,
-        tasks=args.task,
+        tasks=None if args.all_tasks else (args.task or list(DEFAULT_TASKS)),
         shipped=not args.no_shipped,
         force=args.force,
         progress=not args.no_progress,
