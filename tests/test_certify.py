@@ -332,3 +332,26 @@ def test_certify_for_cli(tmp_path):
     assert "not certified" in text and "1/2 certified" in text
     assert len(report.written) == 1
     assert check_certificate(next(iter(report.written.values())), model, spec=SPEC).valid
+
+
+def test_token_features_are_the_models_own_encoder():
+    """The command features the certificate bounds are what the model computes, padding
+    included (a private copy of the encoder once drifted from it)."""
+    import torch
+    from teamdfa.extract.model import Distiller, DistillerConfig
+    from teamdfa.verify.certify import _mlp_features
+
+    torch.manual_seed(0)
+    config = DistillerConfig(events=("a", "No event"), subtasks=("s0", "s1"), embed_dim=6,
+                             hidden=8, command_hidden=(8,), command_dim=4,
+                             command_encoder="tokens", token_dim=3)  # fmt: skip
+    model = Distiller(config).to(torch.float64)
+    rng = np.random.default_rng(0)
+    embedding, tokens = rng.normal(size=6), rng.normal(size=(7, 6))
+    mask = np.arange(7) < 4  # three padding tokens after four real ones
+    features, slack = _mlp_features(model, embedding, tokens, mask)
+    with torch.no_grad():
+        pooled = model.pool_tokens(torch.as_tensor(tokens)[None], torch.as_tensor(mask)[None])
+    want = np.concatenate([embedding, pooled[0].numpy()])
+    np.testing.assert_allclose(features, want, rtol=0, atol=1e-12)
+    assert (slack >= 0).all()

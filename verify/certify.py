@@ -1160,9 +1160,8 @@ def _mlp_features(model, embedding, tokens, token_mask):
     with torch.no_grad():
         t = torch.as_tensor(np.asarray(tokens), dtype=torch.float64)[None]
         mask = torch.as_tensor(np.asarray(token_mask), dtype=torch.bool)[None]
-        out, _ = model64.token_gru(torch.tanh(model64.token_projection(t)))
-        weights = mask.to(out.dtype).unsqueeze(-1)
-        pooled = ((out * weights).sum(1) / weights.sum(1).clamp_min(1.0))[0].numpy()
+        # The model's own encoder, so the certificate is about the function it computes.
+        pooled = model64.pool_tokens(t, mask)[0].numpy()
     features = np.concatenate([embedding, pooled])
     # The pooled token features are computed by torch in float64, outside the sound
     # propagation: a generous box (1e-9 relative) covers their rounding.
