@@ -21,7 +21,7 @@ from typing import Any
 
 from teamdfa.automata.errors import SpecError
 
-__all__ = ["CommandError", "emit", "main"]
+__all__ = ["BAD_INPUT_ERRORS", "CommandError", "emit", "is_bad_input", "main"]
 
 #: Modules that register subcommands, in help order. Each is imported only when
 #: the CLI starts, and must not import heavy packages (torch, cvxpy) at module top.
@@ -41,6 +41,35 @@ EXIT_OK, EXIT_MISMATCH, EXIT_BAD_INPUT = 0, 1, 2
 
 class CommandError(Exception):
     """Bad input found by a command: printed as one line, exit code 2."""
+
+
+#: The components' bad-input errors (each names the offending file, item or value):
+#: printed as one line with exit code 2 by whichever command raises them. Named, not
+#: imported, so the CLI starts without loading torch; any other exception is a bug and
+#: keeps its traceback.
+BAD_INPUT_ERRORS = frozenset(
+    {
+        "teamdfa.extract.checkpoint.CheckpointError",
+        "teamdfa.extract.dataset.DatasetError",
+        "teamdfa.extract.sul.ExtractionError",
+        "teamdfa.extract.compile.CompileError",
+        "teamdfa.extract.lmm.LMMError",
+        "teamdfa.verify.checks.VerifyError",
+        "teamdfa.verify.certify.CertificateError",
+        "teamdfa.envs.base.EnvConfigError",
+        "teamdfa.policies.safety.SafetyError",
+        "teamdfa.policies.mappo.TrainError",
+        "teamdfa.policies.rollout.RolloutError",
+        "teamdfa.policies.export.ExportError",
+    }
+)
+
+
+def is_bad_input(error: BaseException) -> bool:
+    """Whether ``error`` is one of the components' bad-input errors (or a subclass)."""
+    if isinstance(error, (SpecError, CommandError)):
+        return True
+    return any(f"{k.__module__}.{k.__qualname__}" in BAD_INPUT_ERRORS for k in type(error).__mro__)
 
 
 def emit(args: argparse.Namespace, text: str | Callable[[], str], data: Any) -> None:
@@ -82,8 +111,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_INPUT if exit_.code not in (0, None) else EXIT_OK
     try:
         return int(args.handler(args))
-    except (SpecError, CommandError) as error:
-        print(f"teamdfa: error: {error}", file=sys.stderr)
+    except Exception as error:
+        if not is_bad_input(error):
+            raise
+        print(f"teamdfa: error: {' '.join(str(error).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except FileNotFoundError as error:
         print(f"teamdfa: error: no such file: {error.filename}", file=sys.stderr)
