@@ -25,6 +25,8 @@ spec hashes, seeds, commands, config, a sha256 of the tensor file).
 
 Examples:
     >>> from teamdfa.automata.dfa import DFA
+
+from .cache import atomic_write_bytes
     >>> dfa = DFA.from_dict({"find": {"Blue": "goal"}, "goal": {}},
     ...                     events=["Blue", "No event"], initial="find")
     >>> spec = TaskSpec("t0", dfa, commands=("find blue", "get the blue flag"),
@@ -43,7 +45,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +52,7 @@ from typing import Any, Protocol
 
 import numpy as np
 from teamdfa.automata.dfa import DFA
+from teamdfa.extract.cache import atomic_write_bytes
 
 __all__ = [
     "NO_EVENT",
@@ -573,8 +575,8 @@ def save_dataset(data: Dataset, directory: str | os.PathLike) -> Path:
     manifest = dict(data.manifest)
     manifest["tensor_sha256"] = hashlib.sha256(blob).hexdigest()
     manifest["counts"] = data.split_counts()
-    _atomic_write(directory / TENSOR_FILE, blob)
-    _atomic_write(directory / MANIFEST_FILE, json.dumps(manifest, indent=2).encode())
+    atomic_write_bytes(directory / TENSOR_FILE, blob)
+    atomic_write_bytes(directory / MANIFEST_FILE, json.dumps(manifest, indent=2).encode())
     return directory
 
 
@@ -639,18 +641,6 @@ def dataset_config_from_manifest(manifest: Mapping[str, Any]) -> DatasetConfig:
     """The :class:`DatasetConfig` a manifest was built with."""
     known = {f.name for f in dataclasses.fields(DatasetConfig)}
     return DatasetConfig(**{k: v for k, v in manifest.get("config", {}).items() if k in known})
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 class _ToyEmbedder:
