@@ -122,7 +122,7 @@ def run_demo(
             [
                 "distill", str(dataset), "-o", str(folder), "--encoder", "tokens",
                 "--hidden", "128", "--command-hidden", "96", "--command-dim", "32",
-                "--threads", "2", "--time-limit", str(distill_seconds),
+                "--threads", "1", "--time-limit", str(distill_seconds),
                 "--plot", str(folder / "rollouts.png"), *quiet,
             ]
         ),
@@ -239,8 +239,24 @@ def _write_report(root: Path, summary: dict[str, Any]) -> dict[str, Any]:
     ]
     distill = summary.get("distill", {})
     if distill:
-        lines += ["## Fresh distiller", "", "```", json.dumps(distill, indent=2)[:4000], "```", ""]
-        lines += ["![rollouts](distill/rollouts.png)", ""]
+        evaluation, train = distill.get("eval", {}), distill.get("train", {})
+        splits = evaluation.get("splits", {})
+        lines += [
+            "## Fresh distiller",
+            "",
+            f"{evaluation.get('parameters')} parameters, {train.get('steps')} steps in "
+            f"{train.get('wall_s', 0):.0f} s (full metrics: `distill/metrics.json`).",
+            "",
+            "| split | step accuracy | sequence accuracy |",
+            "|---|---|---|",
+            *(
+                f"| {name} | {split.get('step_acc', 0):.4f} | {split.get('seq_acc', 0):.4f} |"
+                for name, split in splits.items()
+            ),
+            "",
+            "![rollouts](distill/rollouts.png)",
+            "",
+        ]
     for name, verdict in summary.get("verify", {}).items():
         lines += [
             f"## Verification of the {name} GRU",
