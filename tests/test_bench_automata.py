@@ -1,22 +1,10 @@
 """The automata benchmark's ``--quick`` mode runs in-process and prints its table."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "automata.py"
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("teamdfa_bench_automata", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+from tests.benchmarks import load_bench
 
 
 def test_quick_benchmark_prints_the_table(capsys):
-    bench = _load()
+    bench = load_bench("automata")
     assert bench.main(["--quick"]) == 0
     out = capsys.readouterr().out
     assert "minimize random 1,000" in out and "equivalence random 1,000" in out
@@ -30,7 +18,7 @@ def test_quick_benchmark_prints_the_table(capsys):
 
 
 def test_workloads_are_what_they_claim():
-    bench = _load()
+    bench = load_bench("automata")
     from teamdfa.automata.search import equivalent
 
     a, b = bench.build(bench.Case("equivalence", "random", 300))

@@ -1,14 +1,10 @@
 """The distiller benchmark's --quick mode runs and reports sane rows."""
 
-import importlib.util
-from pathlib import Path
+from tests.benchmarks import load_bench
 
 
 def test_bench_distill_quick(capsys):
-    path = Path(__file__).resolve().parents[1] / "bench" / "distill.py"
-    spec = importlib.util.spec_from_file_location("bench_distill", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_bench("distill")
     rows = module.run(["--quick"])
     assert "ratio" in capsys.readouterr().out
     by_method = {row["method"].split(" (")[0]: row for row in rows}

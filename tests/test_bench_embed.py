@@ -1,22 +1,10 @@
 """The embedding benchmark's ``--quick`` mode runs in-process and prints its table."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "embed.py"
-
-
-def _load_bench():
-    spec = importlib.util.spec_from_file_location("bench_embed", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while being built
-    spec.loader.exec_module(module)
-    return module
+from tests.benchmarks import load_bench
 
 
 def test_quick_benchmark_runs_and_reports_every_variant(capsys):
-    bench = _load_bench()
+    bench = load_bench("embed")
     assert bench.main(["--quick", "--sentences", "16"]) == 0
     out = capsys.readouterr().out
     assert "MiniLM import + load" in out
@@ -32,7 +20,7 @@ def test_quick_benchmark_runs_and_reports_every_variant(capsys):
 
 
 def test_generated_commands_are_distinct_and_seeded():
-    bench = _load_bench()
+    bench = load_bench("embed")
     texts = bench.commands(50, seed=3)
     assert len(set(texts)) == 50 and texts == bench.commands(50, seed=3)
     assert all(t[0].isupper() and t.endswith(".") for t in texts)

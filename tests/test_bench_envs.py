@@ -2,22 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
-
-def _load_bench():
-    path = Path(__file__).resolve().parent.parent / "bench" / "envs.py"
-    spec = importlib.util.spec_from_file_location("teamdfa_bench_envs", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+from tests.benchmarks import load_bench
 
 
 def test_bench_envs_quick(capsys):
-    bench = _load_bench()
+    bench = load_bench("envs")
     rows = bench.main(["--quick", "--n-envs", "8", "--no-vmas"])
     printed = capsys.readouterr().out
     assert "robot-steps/s" in printed and "unavailable" in printed
@@ -29,6 +18,6 @@ def test_bench_envs_quick(capsys):
 
 
 def test_bench_envs_vmas_peer_is_measured_or_reported(capsys):
-    bench = _load_bench()
+    bench = load_bench("envs")
     row = bench.bench_vmas(4, 4, 2)
     assert row is None or row.robot_steps_per_cpu_s > 0

@@ -1,27 +1,18 @@
 """The extraction benchmark's --quick mode runs in-process and every variant is exact."""
 
 import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
 import torch
+
+from tests.benchmarks import load_bench
 
 torch.set_num_threads(1)
 HAVE_AALPY = importlib.util.find_spec("aalpy") is not None
 
 
-def _bench():
-    path = Path(__file__).resolve().parents[1] / "bench" / "extract.py"
-    spec = importlib.util.spec_from_file_location("bench_extract", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_quick_mode_runs(capsys):
-    bench = _bench()
+    bench = load_bench("extract")
     assert bench.main(["--quick"]) == 0
     out = capsys.readouterr().out
     assert "ours-lstar" in out
@@ -33,7 +24,7 @@ def test_quick_mode_runs(capsys):
 
 @pytest.mark.skipif(not HAVE_AALPY, reason="AALpy (the peer) is in the 'bench' extra")
 def test_every_variant_is_exact_on_small_random_dfas():
-    bench = _bench()
+    bench = load_bench("extract")
     rows = bench.run(n_random=3, aalpy_random=3, library=False)
     assert {r.variant for r in rows} >= {"ours-lstar", "ours-cluster", "aalpy-lstar", "aalpy-kv"}
     assert all(r.exact == r.n_tasks for r in rows)

@@ -3,28 +3,16 @@
 Runtime about 5 s.
 """
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
+
+from tests.benchmarks import load_bench
 
 pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "inference.py"
-
-
-def _load_bench():
-    spec = importlib.util.spec_from_file_location("bench_inference", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while being built
-    spec.loader.exec_module(module)
-    return module
-
 
 def test_quick_benchmark_reports_every_variant_with_ratios(capsys):
-    bench = _load_bench()
+    bench = load_bench("inference")
     assert bench.main(["--quick", "--steps", "20", "--sizes", "3", "12"]) == 0
     out = capsys.readouterr().out
     for variant in ("torch-eager", "torch-jit", "onnxruntime", "numpy", "target:", "vs eager"):
@@ -33,7 +21,7 @@ def test_quick_benchmark_reports_every_variant_with_ratios(capsys):
 
 
 def test_rows_are_positive_per_size_and_variant(tmp_path):
-    bench = _load_bench()
+    bench = load_bench("inference")
     rows = bench.run(sizes=(4,), steps=10, variants=("onnxruntime",), export_dir=str(tmp_path))
     assert [(r.variant, r.n_robots) for r in rows] == [("onnxruntime", 4)]
     assert 0 < rows[0].median_us <= rows[0].p95_us

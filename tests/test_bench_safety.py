@@ -1,24 +1,12 @@
 """The safety-filter benchmark's ``--quick`` mode runs in-process and prints its table."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "safety.py"
-
-
-def _load_bench():
-    spec = importlib.util.spec_from_file_location("bench_safety", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while being built
-    spec.loader.exec_module(module)
-    return module
+from tests.benchmarks import load_bench
 
 
 def test_quick_benchmark_runs_and_reports_every_variant(capsys):
-    bench = _load_bench()
+    bench = load_bench("safety")
     assert bench.main(["--quick", "--steps", "8"]) == 0
     out = capsys.readouterr().out
     for variant in ("ours-central", "ours-decentral", "cvxpy-param", "osqp-rebuild"):
@@ -29,7 +17,7 @@ def test_quick_benchmark_runs_and_reports_every_variant(capsys):
 
 
 def test_recorded_scene_is_collision_free():
-    bench = _load_bench()
+    bench = load_bench("safety")
     frames = bench.record_scene(12, 60)
     for positions, _ in frames:
         i, j = np.triu_indices(len(positions), 1)

@@ -6,8 +6,6 @@ import pkgutil
 
 import pytest
 
-
-
 SUBPACKAGES = ["automata", "extract", "verify", "policies", "envs"]
 
 
