@@ -99,6 +99,6 @@ def cmd_extract(args: argparse.Namespace) -> int:
 
 
 def _embedder(kind: str, dim: int):
-    from .embed import HashingEmbedder, MiniLMEmbedder
+    from .embed import embedder_for_model
 
-    return HashingEmbedder(dim=dim) if kind == "hashing" else MiniLMEmbedder()
+    return embedder_for_model(kind, dim)

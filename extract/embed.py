@@ -59,6 +59,7 @@ __all__ = [
     "TokenEmbedder",
     "TokenEmbeddings",
     "embed_tokens",
+    "embedder_for_model",
     "force_offline",
 ]
 
@@ -75,6 +76,24 @@ OFFLINE_FLAGS = {
 
 class EmbedError(RuntimeError):
     """An embedder could not be loaded or used; the message names the problem."""
+
+
+def embedder_for_model(kind: str, dim: int, cache: str | os.PathLike[str] = "") -> Embedder:
+    """The command embedder a model with ``dim``-dimensional command inputs is run with.
+
+    ``kind`` is ``"minilm"`` (optionally behind a :class:`CachedEmbedder` at ``cache``) or
+    ``"hashing"`` (test/dev only). Raises :class:`EmbedError` when MiniLM's dimension is not
+    the model's: the model was trained with another embedder.
+    """
+    if kind == "hashing":
+        return HashingEmbedder(dim=dim)
+    embedder = MiniLMEmbedder()
+    if embedder.dim != dim:
+        raise EmbedError(
+            f"the model expects {dim}-dimensional commands, MiniLM gives {embedder.dim}: "
+            "use the embedder the model was trained with"
+        )
+    return CachedEmbedder(embedder, cache) if cache else embedder
 
 
 # ------------------------------------------------------------------ protocols

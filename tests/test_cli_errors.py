@@ -40,3 +40,22 @@ def test_corrupted_checkpoint_is_one_line_and_exit_2(argv, tmp_path, capsys):
     assert code == 2
     assert err.startswith("teamdfa: error: ") and "\n" not in err
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("command", ["extract", "verify"])
+def test_embedder_of_the_wrong_dimension_is_one_line_and_exit_2(command, tmp_path, capsys):
+    """A model whose commands are not MiniLM-sized, run with MiniLM, is named as such."""
+    pytest.importorskip("torch")
+    from teamdfa.automata.library import load_library
+    from teamdfa.extract.checkpoint import save_model
+    from teamdfa.extract.compile import compile_dfa
+
+    model = save_model(compile_dfa(load_library()["T2"].dfa, embed_dim=16), tmp_path / "m")
+    argv = {
+        "extract": ["extract", str(model), "--command", "find the blue flag"],
+        "verify": ["verify", str(model), "builtin", "--task", "T2", "--cache", ""],
+    }[command]
+    assert main([*argv, "--embedder", "minilm"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("teamdfa: error: ") and "\n" not in err
+    assert "16-dimensional" in err

@@ -54,6 +54,7 @@ BAD_INPUT_ERRORS = frozenset(
         "teamdfa.extract.sul.ExtractionError",
         "teamdfa.extract.compile.CompileError",
         "teamdfa.extract.lmm.LMMError",
+        "teamdfa.extract.embed.EmbedError",
         "teamdfa.verify.checks.VerifyError",
         "teamdfa.verify.certify.CertificateError",
         "teamdfa.envs.base.EnvConfigError",

@@ -195,14 +195,6 @@ def _task_id(task) -> str:
 
 
 def _embedder(kind: str, cache: str, dim: int):
-    from teamdfa.extract.embed import CachedEmbedder, HashingEmbedder, MiniLMEmbedder
+    from teamdfa.extract.embed import embedder_for_model
 
-    if kind == "hashing":
-        return HashingEmbedder(dim=dim)
-    embedder = MiniLMEmbedder()
-    if embedder.dim != dim:
-        raise CommandError(
-            f"the model expects {dim}-dimensional commands, MiniLM gives "
-            f"{embedder.dim}: use the embedder the model was trained with"
-        )
-    return CachedEmbedder(embedder, cache) if cache else embedder
+    return embedder_for_model(kind, dim, cache)
