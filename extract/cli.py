@@ -64,6 +64,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--contraction-weight", type=float, default=None, help="one-step Jacobian gain penalty"
     )
     distill.add_argument("--contraction-target", type=float, default=None)
+    distill.add_argument(
+        "--attractor-weight", type=float, default=None, help="per-state hidden spread penalty"
+    )
+    distill.add_argument("--mine-every", type=int, default=None, help="hard-example mining")
+    distill.add_argument("--mine-walks", type=int, default=None, help="walks per mining round")
+    distill.add_argument("--hard-batch-size", type=int, default=None, help="mined rows per batch")
+    distill.add_argument(
+        "--burn-in", type=int, default=None, help="longest no-gradient prefix of fresh walks"
+    )
+    distill.add_argument(
+        "--init", default=None, metavar="MODEL", help="fine-tune: start from MODEL's weights"
+    )
     distill.add_argument("--saturation-warmup", type=float, default=None, help="ramp fraction")
     distill.add_argument("--curriculum", type=float, default=None, help="curriculum fraction")
     distill.add_argument("--warmup", type=float, default=None, help="lr warmup fraction")
@@ -164,6 +176,11 @@ def _distill(args: argparse.Namespace) -> int:
                 "saturation_warmup_fraction": args.saturation_warmup,
                 "contraction_weight": args.contraction_weight,
                 "contraction_target": args.contraction_target,
+                "attractor_weight": args.attractor_weight,
+                "mine_every": args.mine_every,
+                "mine_walks": args.mine_walks,
+                "hard_batch_size": args.hard_batch_size,
+                "burn_in": args.burn_in,
                 "curriculum_fraction": args.curriculum,
                 "warmup_fraction": args.warmup,
                 "eval_every": args.eval_every,
@@ -199,6 +216,7 @@ def _distill(args: argparse.Namespace) -> int:
                 model_config=model_config_for(data, **shape),
                 output=args.output,
                 resume=args.resume,
+                init=args.init,
             )
             model = result.model
     except (CheckpointError, DatasetError) as error:

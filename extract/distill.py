@@ -54,7 +54,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -147,8 +147,31 @@ class TrainConfig:
     contraction_target: float = 0.3
     """Gains below this are not penalised."""
     saturation_warmup_fraction: float = 0.3
-    """The saturation and contraction penalties ramp up linearly over this fraction of
-    ``steps`` (first learn the automata, then saturate them)."""
+    """The saturation, contraction and attractor penalties ramp up linearly over this
+    fraction of ``steps`` (first learn the automata, then saturate them)."""
+    attractor_weight: float = 0.0
+    """Weight of an attractor penalty: the mean squared distance of each visited hidden
+    state to the minibatch mean of the hidden states in the same (task, spec state), over
+    every command and history that led there. It collapses each automaton state to a
+    point, so extraction closes at a fine merge distance and the boxes of a certificate
+    stay small (0 disables)."""
+    mine_every: int = 0
+    """Hard-example mining: every this many steps, run the model (no gradient) on
+    ``mine_walks`` fresh random walks of the current curriculum length, with a random
+    share of relevant events, and keep the sequences it gets wrong in a buffer that every
+    later minibatch draws ``hard_batch_size`` rows from (0 disables). Early stopping then
+    also needs the last round to find no wrong walk."""
+    mine_walks: int = 2048
+    """Walks run per mining round."""
+    hard_batch_size: int = 32
+    """Rows per minibatch drawn from the hard-example buffer (once it is not empty)."""
+    hard_buffer_size: int = 4096
+    """The buffer keeps at most this many sequences (oldest dropped first)."""
+    burn_in: int = 0
+    """Fresh and mined walks start after a random prefix of up to this many steps, run
+    without gradient, so training sees the hidden states the model reaches after long
+    histories (drift shows after hundreds of steps, far beyond what backpropagation
+    through time can afford on a CPU); 0 disables."""
     eval_every: int = 100
     """Validate every this many steps."""
     val_long_factor: int = 10
@@ -206,6 +229,7 @@ def train(
     model_config: DistillerConfig | None = None,
     output: str | Path | None = None,
     resume: bool = False,
+    init: str | Path | None = None,
     should_stop: Callable[[int], bool] | None = None,
 ) -> TrainResult:
     """Train a distiller on ``data``; see the module docstring.
@@ -218,6 +242,8 @@ def train(
         output: folder for checkpoints and the final model (weights + config.json).
         resume: continue from ``output``'s resume checkpoint (same step, optimizer,
             RNG state: the run continues as if uninterrupted).
+        init: fine-tune: start from this model folder's weights (and shape) with a fresh
+            optimizer and schedule (ignored with ``resume``).
         should_stop: called after every step with the step count; True saves a checkpoint
             and returns (an interrupt). SIGINT does the same.
     """
@@ -238,6 +264,8 @@ def train(
         saved_train = read_checkpoint_json(output).get("train", {})
         if saved_train.get("seed", cfg.seed) != cfg.seed:
             raise CheckpointError(output, "resume with a different seed than the checkpoint")
+    elif init is not None:
+        model = load_model(init, device=device)
     else:
         model = Distiller(model_config or model_config_for(data)).to(device)
     _check_vocabulary(model.config, data)
@@ -255,7 +283,13 @@ def train(
                     "no task probe in the resume state: resume it "
                     "with task_loss_weight=0, as it was trained",
                 )
-            task_probe.load_state_dict({k.removeprefix("probe."): v for k, v in state.aux.items()})
+            task_probe.load_state_dict(
+                {
+                    k.removeprefix("probe."): v
+                    for k, v in state.aux.items()
+                    if k.startswith("probe.")
+                }
+            )
         optimizer.load_state_dict(state.optimizer)
         rng.bit_generator.state = state.numpy_rng
         torch.set_rng_state(state.torch_rng)
@@ -270,6 +304,10 @@ def train(
     train_rows = data.indices("train")
     train_commands = _command_table(data)
     val_batches = _validation_batches(cfg, data)
+    tensors = (commands, tokens, token_mask)
+    hard = _HardBuffer(cfg.hard_buffer_size)
+    if resume:
+        hard = _HardBuffer.from_aux(cfg.hard_buffer_size, state.aux)
 
     stop_requested = threading.Event()
     restore_sigint = _install_sigint(stop_requested)
@@ -277,6 +315,7 @@ def train(
     started = time.perf_counter()
     started_cpu = time.process_time()
     step, stopped_early, interrupted = start_step, False, False
+    last_mined = 0  # wrong walks in the last mining round (early stop needs 0)
     val_acc = val_long_acc = float(history[-1]["val_seq"]) if history else 0.0
     if history:
         val_long_acc = float(history[-1].get("val_long_seq", val_acc))
@@ -287,44 +326,57 @@ def train(
             for group in optimizer.param_groups:
                 group["lr"] = _learning_rate(cfg, step)
 
-            # --- minibatch: D's train split + fresh curriculum walks
+            # --- minibatch: D's train split + fresh curriculum walks + mined hard walks
             mb_rows = rng.choice(train_rows, size=min(cfg.batch_size, len(train_rows)))
+            mb_events = data.events[mb_rows].astype(np.int64)
             parts = [
-                (
-                    data.events[mb_rows].astype(np.int64),
+                _Batch(
+                    mb_events,
                     data.subtasks[mb_rows].astype(np.int64),
-                    np.ones(data.events[mb_rows].shape, dtype=bool),
+                    np.ones(mb_events.shape, dtype=bool),
                     data.command[mb_rows].astype(np.int64),
                     data.task[mb_rows].astype(np.int64),
+                    data.walk.run(data.task[mb_rows], mb_events)[0],
+                    np.zeros((len(mb_rows), 0), dtype=np.int64),
+                    np.zeros((len(mb_rows), 0), dtype=bool),
                 )
             ]
             if cfg.fresh_batch_size > 0:
                 parts.append(_fresh_walks(cfg, data, rng, step, train_commands))
+            if cfg.mine_every > 0 and step % cfg.mine_every == 0:
+                mined = _mine(cfg, model, data, rng, step, train_commands, tensors)
+                last_mined = len(mined.task)
+                hard.add(mined)
+                model.train()
+            if cfg.hard_batch_size > 0 and len(hard):
+                parts.append(hard.sample(rng, cfg.hard_batch_size))
 
-            # --- loss: cross-entropy over every step (+ optional stability / saturation)
+            # --- loss: cross-entropy over every step (+ optional penalties)
             loss = torch.zeros((), device=device)
             ramp = min(1.0, step / max(1.0, cfg.saturation_warmup_fraction * cfg.steps))
             saturation, contraction = cfg.saturation_weight * ramp, cfg.contraction_weight * ramp
+            attractor = cfg.attractor_weight * ramp
             n_correct_seq = n_seq = 0
-            for mb_events, mb_targets, mb_keep, mb_command, mb_task in parts:
+            for part in parts:
                 mb_command_vec = _augment_commands(
-                    cfg, data, rng, commands, mb_command, mb_task, train_commands
+                    cfg, data, rng, commands, part.command, part.task, train_commands
                 )
-                inputs = model.one_hot(torch.as_tensor(mb_events, device=device))
-                inputs = inputs * torch.as_tensor(mb_keep, device=device).unsqueeze(-1)
+                inputs = model.one_hot(torch.as_tensor(part.events, device=device))
+                inputs = inputs * torch.as_tensor(part.keep, device=device).unsqueeze(-1)
                 mb_projected = model.encode_command(
                     mb_command_vec,
-                    None if tokens is None else tokens[mb_command],
-                    None if token_mask is None else token_mask[mb_command],
+                    None if tokens is None else tokens[part.command],
+                    None if token_mask is None else token_mask[part.command],
                 )
-                logits, hidden = model(inputs, None, projected=mb_projected)
-                targets = torch.as_tensor(mb_targets, device=device)
+                start = _after_prefix(model, part, mb_projected.detach())
+                logits, hidden = model(inputs, None, start, projected=mb_projected)
+                targets = torch.as_tensor(part.targets, device=device)
                 weight = targets.numel() / _total_steps(parts)
                 loss = loss + weight * nn.functional.cross_entropy(
                     logits.reshape(-1, logits.shape[-1]), targets.reshape(-1)
                 )
                 if cfg.task_loss_weight > 0:
-                    mb_task_t = torch.as_tensor(mb_task, device=device)
+                    mb_task_t = torch.as_tensor(part.task, device=device)
                     loss = loss + cfg.task_loss_weight * nn.functional.cross_entropy(
                         task_probe(mb_projected), mb_task_t
                     ) / len(parts)
@@ -337,6 +389,9 @@ def train(
                         model, inputs, mb_projected, hidden, cfg.contraction_target
                     )
                     loss = loss + weight * (saturation * unsaturated + contraction * gain)
+                if attractor > 0:
+                    groups = part.task[:, None] * data.walk.table.shape[1] + part.states
+                    loss = loss + weight * attractor * _spread(hidden, groups)
                 with torch.no_grad():
                     n_correct_seq += int((logits.argmax(-1) == targets).all(1).sum())
                     n_seq += targets.shape[0]
@@ -353,7 +408,8 @@ def train(
             if step % cfg.eval_every == 0 or step == cfg.steps:
                 val_acc, val_long_acc = _validate(model, val_batches, commands, tokens, token_mask)
                 model.train()
-                good_streak = good_streak + 1 if min(val_acc, val_long_acc) == 1.0 else 0
+                clean = min(val_acc, val_long_acc) == 1.0 and last_mined == 0
+                good_streak = good_streak + 1 if clean else 0
                 history.append(
                     {
                         "step": step,
@@ -361,11 +417,13 @@ def train(
                         "lr": _learning_rate(cfg, step - 1),
                         "val_seq": val_acc,
                         "val_long_seq": val_long_acc,
+                        "mined_wrong": last_mined,
+                        "hard_buffer": len(hard),
                         "elapsed_s": time.perf_counter() - started,
                         "cpu_s": time.process_time() - started_cpu,
                     }
                 )
-                bar.note(f"val {val_acc:.4f} long {val_long_acc:.4f}")
+                bar.note(f"val {val_acc:.4f} long {val_long_acc:.4f} mined {last_mined}")
                 if good_streak >= cfg.patience:
                     stopped_early = True
                     break
@@ -374,7 +432,9 @@ def train(
             over_time = cfg.time_limit_s > 0 and time.perf_counter() - started > cfg.time_limit_s
             stop = stop_requested.is_set() or (should_stop is not None and should_stop(step))
             if output is not None and (step % cfg.checkpoint_every == 0 or stop or over_time):
-                _save(output, model, optimizer, rng, cfg, step, history, good_streak, task_probe)
+                _save(
+                    output, model, optimizer, rng, cfg, step, history, good_streak, task_probe, hard
+                )
             if stop or over_time:
                 interrupted = stop
                 break
@@ -384,7 +444,7 @@ def train(
         torch.set_num_threads(previous_threads)
     model.eval()
     if output is not None:
-        _save(output, model, optimizer, rng, cfg, step, history, good_streak, task_probe)
+        _save(output, model, optimizer, rng, cfg, step, history, good_streak, task_probe, hard)
     return TrainResult(
         model=model,
         steps=step,
@@ -545,26 +605,151 @@ def _attractor_terms(model: Distiller, inputs, projected, hidden, target: float)
     return unsaturated, torch.relu(gain - target**2).mean()
 
 
-def _fresh_walks(cfg, data: Dataset, rng, step, train_commands):
-    """A curriculum batch: ``(events, targets, keep, command, task)`` numpy arrays."""
+class _Batch(NamedTuple):
+    """One minibatch part, numpy arrays: ``events``, ``targets``, ``keep``, ``states``
+    ``(B, T)``; ``command``, ``task`` ``(B,)``."""
+
+    events: np.ndarray
+    targets: np.ndarray
+    keep: np.ndarray
+    command: np.ndarray
+    task: np.ndarray
+    states: np.ndarray
+    prefix: np.ndarray
+    """``(B, P)`` events run before ``events`` without gradient (``P`` may be 0)."""
+    prefix_keep: np.ndarray
+
+
+def _fresh_walks(cfg, data: Dataset, rng, step, train_commands, *, n=None, relevant=None):
+    """A curriculum batch of ``n`` walks (default ``fresh_batch_size``) whose length grows
+    with ``step``; ``relevant``: share of relevant events (default: the dataset's)."""
     ramp = min(1.0, step / max(1.0, cfg.curriculum_fraction * cfg.steps))
     longest = max(data.length, round(data.length + ramp * (cfg.max_length - data.length)))
     length = int(rng.integers(data.length, longest + 1))
-    n = cfg.fresh_batch_size
+    n = cfg.fresh_batch_size if n is None else n
+    if relevant is None:
+        relevant = float(data.manifest["config"].get("relevant_fraction", 0.5))
     task = rng.integers(0, data.n_tasks, size=n)
+    prefix = int(rng.integers(0, cfg.burn_in + 1)) if cfg.burn_in > 0 else 0
     events = random_walks(
         data.walk,
         task,
         n,
-        length,
+        prefix + length,
         no_event=data.no_event,
         rng=rng,
-        relevant_fraction=float(data.manifest["config"].get("relevant_fraction", 0.5)),
+        relevant_fraction=relevant,
     )
     keep = rng.random(events.shape) >= cfg.event_drop_prob
     keep[:, 0] = True
-    _, targets = data.walk.run(task, events, keep)
-    return events, targets, keep, _pick_commands(rng, train_commands, task), task
+    states, targets = data.walk.run(task, events, keep)
+    command = _pick_commands(rng, train_commands, task)
+    tail = slice(prefix, None)
+    return _Batch(
+        events[:, tail],
+        targets[:, tail],
+        keep[:, tail],
+        command,
+        task,
+        states[:, tail],
+        events[:, :prefix],
+        keep[:, :prefix],
+    )
+
+
+@torch.no_grad()
+def _after_prefix(model: Distiller, part: _Batch, projected: torch.Tensor):
+    """The hidden state after ``part.prefix`` (``None``: no prefix, start at ``x_init``)."""
+    if part.prefix.shape[1] == 0:
+        return None
+    device = projected.device
+    inputs = model.one_hot(torch.as_tensor(part.prefix, device=device))
+    inputs = inputs * torch.as_tensor(part.prefix_keep, device=device).unsqueeze(-1)
+    return model(inputs, None, projected=projected)[1][:, -1]
+
+
+@torch.no_grad()
+def _mine(cfg, model: Distiller, data: Dataset, rng, step, train_commands, tensors) -> _Batch:
+    """The walks of one mining round that ``model`` gets wrong (any step)."""
+    commands, tokens, token_mask = tensors
+    walks = _fresh_walks(
+        cfg,
+        data,
+        rng,
+        step,
+        train_commands,
+        n=cfg.mine_walks,
+        relevant=float(rng.uniform(0.1, 0.9)),
+    )
+    model.eval()
+    device = commands.device
+    command = torch.as_tensor(walks.command, device=device)
+    projected = model.encode_command(
+        commands[command],
+        None if tokens is None else tokens[command],
+        None if token_mask is None else token_mask[command],
+    )
+    inputs = model.one_hot(torch.as_tensor(walks.events, device=device))
+    inputs = inputs * torch.as_tensor(walks.keep, device=device).unsqueeze(-1)
+    logits, _ = model(inputs, None, _after_prefix(model, walks, projected), projected=projected)
+    wrong = (logits.argmax(-1).cpu().numpy() != walks.targets).any(1)
+    return _Batch(*(field[wrong] for field in walks))
+
+
+class _HardBuffer:
+    """Mined sequences, in chunks of one length each; oldest chunks dropped first."""
+
+    FIELDS = _Batch._fields
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.chunks: list[_Batch] = []
+
+    def __len__(self) -> int:
+        return sum(len(c.task) for c in self.chunks)
+
+    def add(self, batch: _Batch) -> None:
+        if len(batch.task) == 0 or self.capacity <= 0:
+            return
+        self.chunks.append(_Batch(*(f[: self.capacity] for f in batch)))
+        while len(self) > self.capacity:
+            self.chunks.pop(0)
+
+    def sample(self, rng, n: int) -> _Batch:
+        sizes = np.array([len(c.task) for c in self.chunks], dtype=np.float64)
+        chunk = self.chunks[int(rng.choice(len(sizes), p=sizes / sizes.sum()))]
+        rows = rng.integers(0, len(chunk.task), size=n)
+        return _Batch(*(f[rows] for f in chunk))
+
+    def to_aux(self) -> dict[str, torch.Tensor]:
+        return {
+            f"hard.{i}.{name}": torch.from_numpy(np.ascontiguousarray(value))
+            for i, chunk in enumerate(self.chunks)
+            for name, value in zip(self.FIELDS, chunk, strict=True)
+        }
+
+    @classmethod
+    def from_aux(cls, capacity: int, aux: dict[str, torch.Tensor]) -> _HardBuffer:
+        buffer = cls(capacity)
+        n_chunks = len({k.split(".")[1] for k in aux if k.startswith("hard.")})
+        for i in range(n_chunks):
+            fields = [aux[f"hard.{i}.{f}"].numpy() for f in cls.FIELDS]
+            buffer.chunks.append(_Batch(*fields))
+        return buffer
+
+
+def _spread(hidden: torch.Tensor, groups: np.ndarray) -> torch.Tensor:
+    """Mean squared distance of ``hidden (B, T, H)`` rows to their group's mean; ``groups
+    (B, T)`` int ids."""
+    flat = hidden.reshape(-1, hidden.shape[-1])
+    _, inverse = np.unique(groups.reshape(-1), return_inverse=True)
+    index = torch.as_tensor(inverse, device=hidden.device)
+    n_groups = int(inverse.max()) + 1
+    sums = torch.zeros(n_groups, flat.shape[1], dtype=flat.dtype, device=flat.device)
+    sums = sums.index_add(0, index, flat)
+    counts = torch.bincount(index, minlength=n_groups).to(flat.dtype).unsqueeze(1)
+    means = sums / counts
+    return (flat - means[index]).pow(2).sum(-1).mean()
 
 
 def _pick_commands(rng, train_commands, task: np.ndarray) -> np.ndarray:
@@ -597,7 +782,7 @@ def _command_table(data: Dataset) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _total_steps(parts) -> int:
-    return sum(p[1].size for p in parts)
+    return sum(p.targets.size for p in parts)
 
 
 def _validation_batches(cfg: TrainConfig, data: Dataset):
@@ -646,7 +831,7 @@ def _validate(model, batches, commands, tokens, token_mask) -> tuple[float, floa
     return scores.get("val", 1.0), scores.get("val_long", 1.0)
 
 
-def _save(output, model, optimizer, rng, cfg, step, history, good_streak, probe) -> None:
+def _save(output, model, optimizer, rng, cfg, step, history, good_streak, probe, hard) -> None:
     save_model(model, output, train_config=cfg)
     save_training_state(
         output,
@@ -654,7 +839,7 @@ def _save(output, model, optimizer, rng, cfg, step, history, good_streak, probe)
         optimizer=optimizer,
         numpy_rng=rng,
         extra={"history": history, "good_streak": good_streak},
-        aux={f"probe.{k}": v for k, v in probe.state_dict().items()},
+        aux={f"probe.{k}": v for k, v in probe.state_dict().items()} | hard.to_aux(),
     )
 
 

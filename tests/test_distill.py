@@ -325,3 +325,122 @@ def test_contraction_term_is_the_jacobian_gain():
 
     _, jv = torch.func.jvp(cell, (previous,), (direction,))
     torch.testing.assert_close(gain, jv.pow(2).sum(-1).mean(), rtol=0.05, atol=1e-4)
+
+
+def test_attractor_penalty_collapses_each_state_to_a_point(data, trained):
+    """Hidden states of one (task, spec state) end much closer together, accuracy kept."""
+    from teamdfa.extract.distill import _spread
+
+    cfg = TrainConfig(**{**FAST.__dict__, "attractor_weight": 0.5, "patience": 99})
+    tight = train(cfg, data, model_config=model_config_for(data, **SHAPE))
+    rows = data.indices("test")
+    states, _ = data.walk.run(data.task[rows], data.events[rows])
+    groups = data.task[rows][:, None] * data.walk.table.shape[1] + states
+
+    def spread(model):
+        with torch.no_grad():
+            _, hidden = model(
+                model.one_hot(torch.as_tensor(data.events[rows])),
+                torch.as_tensor(data.command_embeddings[data.command[rows]]),
+            )
+        return float(_spread(hidden, groups))
+
+    assert spread(tight.model) < 0.25 * spread(trained.model)
+    report = evaluate(tight.model, data, EvalConfig(long_factors=(3,), threads=1))
+    assert report.splits["test"]["seq_acc"] == 1.0
+
+
+def test_spread_is_the_within_group_variance():
+    from teamdfa.extract.distill import _spread
+
+    hidden = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [5.0, 5.0]]])
+    groups = np.array([[3, 3, 9]])
+    assert float(_spread(hidden, groups)) == pytest.approx((1 + 1 + 0) / 3)
+
+
+def test_mining_keeps_exactly_the_walks_the_model_gets_wrong(data):
+    """An untrained model: the mined walks are wrong somewhere, the rest right everywhere;
+    the buffer survives a checkpoint round trip."""
+    from teamdfa.extract.distill import _command_table, _HardBuffer, _mine
+
+    model = train(
+        TrainConfig(**{**FAST.__dict__, "steps": 1}),
+        data,
+        model_config=model_config_for(data, **SHAPE),
+    ).model
+    cfg = TrainConfig(**{**FAST.__dict__, "mine_walks": 64, "event_drop_prob": 0.0})
+    rng = np.random.default_rng(0)
+    tensors = (torch.as_tensor(data.command_embeddings), None, None)
+    mined = _mine(cfg, model, data, rng, 0, _command_table(data), tensors)
+    assert 0 < len(mined.task) <= 64
+    with torch.no_grad():
+        logits, _ = model(
+            model.one_hot(torch.as_tensor(mined.events)),
+            tensors[0][torch.as_tensor(mined.command)],
+        )
+    assert (logits.argmax(-1).numpy() != mined.targets).any(1).all()
+    buffer = _HardBuffer(capacity=len(mined.task) + 5)
+    buffer.add(mined)
+    buffer.add(mined)  # over capacity: the oldest chunk goes
+    assert len(buffer) == len(mined.task)
+    again = _HardBuffer.from_aux(buffer.capacity, buffer.to_aux())
+    sample = again.sample(np.random.default_rng(1), 7)
+    assert sample.events.shape == (7, mined.events.shape[1])
+
+
+def test_fine_tune_with_mining_from_the_cli(tmp_path, data, trained):
+    """`--init` starts from a model's weights; mining runs and is logged in the history."""
+    from teamdfa.extract.checkpoint import save_model
+
+    save_dataset(data, tmp_path / "ds")
+    save_model(trained.model, tmp_path / "base")
+    code = main(
+        [
+            "distill",
+            str(tmp_path / "ds"),
+            "-o",
+            str(tmp_path / "ft"),
+            "--init",
+            str(tmp_path / "base"),
+            "--steps",
+            "40",
+            "--eval-every",
+            "20",
+            "--mine-every",
+            "10",
+            "--mine-walks",
+            "32",
+            "--hard-batch-size",
+            "8",
+            "--attractor-weight",
+            "0.1",
+            "--threads",
+            "1",
+            "--no-progress",
+            "--json",
+        ]
+    )
+    assert code == 0
+    history = json.loads((tmp_path / "ft" / "metrics.json").read_text())["train"]["history"]
+    assert {"mined_wrong", "hard_buffer"} <= set(history[-1])
+    assert history[0]["val_seq"] == 1.0  # started from the trained weights, not from scratch
+
+
+def test_burn_in_walks_continue_from_the_prefix(data):
+    """A burn-in walk's targets and states continue the spec run of its prefix."""
+    from teamdfa.extract.distill import _command_table, _fresh_walks
+
+    cfg = TrainConfig(**{**FAST.__dict__, "burn_in": 30, "event_drop_prob": 0.0})
+    rng = np.random.default_rng(3)
+    batch = _fresh_walks(cfg, data, rng, 0, _command_table(data), n=16)
+    assert batch.prefix.shape[1] > 0 or batch.prefix.shape == (16, 0)
+    full = np.concatenate([batch.prefix, batch.events], axis=1)
+    states, targets = data.walk.run(batch.task, full)
+    assert (states[:, batch.prefix.shape[1] :] == batch.states).all()
+    assert (targets[:, batch.prefix.shape[1] :] == batch.targets).all()
+    result = train(
+        TrainConfig(**{**FAST.__dict__, "steps": 30, "burn_in": 40, "mine_every": 10}),
+        data,
+        model_config=model_config_for(data, **SHAPE),
+    )
+    assert result.steps == 30 and np.isfinite(result.history[-1]["loss"])
