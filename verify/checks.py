@@ -126,8 +126,12 @@ class VerifyConfig:
     relevant_weight: float = 0.5
     """Probability that a random letter is drawn among the letters that move the spec
     somewhere (else uniformly among all letters); 0 gives uniform letters."""
-    extraction: Literal["cluster", "lstar", "none"] = "cluster"
-    """Extraction method for the equivalence check, or ``"none"`` to skip it."""
+    extraction: Literal["cluster", "lstar", "none"] = "lstar"
+    """Extraction method for the equivalence check, or ``"none"`` to skip it. ``"lstar"``
+    (the default) needs only the GRU's decoded labels, so it stays exact on trained GRUs
+    whose hidden states drift within a state (clustering's exploration then does not
+    close at a fine merge distance and misses deep states); ``"cluster"`` reads the
+    hidden geometry (purity, conflicts) and suits near-discrete GRUs."""
     extraction_options: tuple[tuple[str, Any], ...] = ()
     """Extra keyword arguments for ``extract_dfa`` as ``(name, value)`` pairs."""
     train_length: int = 20

@@ -18,7 +18,7 @@ Examples:
     >>> args = parser.parse_args(["verify", "runs/m", "builtin", "--depth", "3",
     ...                           "--samples", "500"])
     >>> args.depth, args.samples, args.method, args.handler is cmd_verify
-    (3, 500, 'cluster', True)
+    (3, 500, 'lstar', True)
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--method",
         choices=["cluster", "lstar", "none"],
-        default="cluster",
+        default="lstar",
         help="extraction method of the equivalence check",
     )
     parser.add_argument("--train-length", type=int, default=20, help="training length K")
