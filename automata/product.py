@@ -1,17 +1,24 @@
 """Reachable products of DFAs: the one helper behind ``&``, ``|``, ``^``, ``-`` and ``compose``.
 
 Algorithm: breadth-first exploration of the synchronous product from the tuple of
-initial states, layer by layer. A product state ``(q_1, ..., q_k)`` is encoded
-as one mixed-radix integer code ``sum(q_i * stride_i)``; a layer's successor
-codes are computed for all events at once with numpy, looked up in a visited map
-(a dense array when the code space is small, else an open-addressing hash table
-probed in numpy) and the new ones are numbered in order of first appearance.
-Frontiers of a few states (long chains) are handled by a scalar loop, so deep
-products do not pay numpy's per-call overhead once per layer. The numbering is exactly the one of a FIFO
-breadth-first search that tries events in alphabet order, so product state ``i``
-is the ``i``-th state in shortlex order of its least access word: the same
-exploration gives :mod:`.search` its shortest, lexicographically least
-counterexamples and :func:`.ops.canonical` its numbering.
+initial states. A product state ``(q_1, ..., q_k)`` is encoded as one mixed-radix
+integer code ``sum(q_i * stride_i)``. The FIFO queue is expanded in batches of a
+few thousand states: a batch's successor codes are computed for all events at
+once with numpy (one gather per component, from the component states every found
+state keeps), looked up in a visited map (a dense array when the code space is
+small, else an open-addressing hash table probed in numpy) straight into the
+product table, and the new ones are numbered in order of first appearance.
+Queues of a few states (long chains) are handled by a scalar loop, so deep
+products do not pay numpy's per-call overhead once per layer. The numbering is
+exactly the one of a FIFO breadth-first search that tries events in alphabet
+order, so product state ``i`` is the ``i``-th state in shortlex order of its
+least access word: the same exploration gives :mod:`.search` its shortest,
+lexicographically least counterexamples and :func:`.ops.canonical` its numbering.
+
+The product's state names and labels (tuples of the components') and its
+accepting set are lazy (:class:`~.dfa.TupleNames`, :class:`~.dfa.IndexSet`):
+equal to, hashing and printing like the tuples and the frozenset, and built on
+first use, since a million small tuples cost more than the exploration.
 
 Alphabets are aligned by name: the product's events are the union of the
 operands' events in order of first appearance, and an event missing from an
@@ -39,7 +46,7 @@ from typing import Literal
 
 import numpy as np
 
-from .dfa import DFA, gc_paused
+from .dfa import DFA, IndexSet, TupleNames
 from .errors import SpecError
 
 __all__ = ["Accept", "Exploration", "align", "compose", "explore", "product"]
@@ -52,6 +59,12 @@ _DENSE_LIMIT = 1 << 24
 _SCALAR_FRONTIER = 256
 #: Stop predicates are evaluated on batches of at least this many scalar-found states.
 _STOP_BATCH = 4096
+#: The vectorized search expands batches of about this many ``state x event`` successors.
+_BATCH_SUCCESSORS = 1 << 16
+#: Successor tables with at most this many entries in all are widened to int64 codes.
+_INT64_TABLES = 1 << 21
+#: A dense search allocates its product table for at most this many bytes up front.
+_PREALLOCATE_BYTES = 1 << 28
 
 
 def product(
@@ -92,21 +105,25 @@ def product(
             raise SpecError(f"product operands must be DFAs, got {type(d).__name__}", item=d)
     events, tables = align(dfas, alphabet=alphabet)
     accept_fn = _acceptance(accept, len(dfas))
-    result = explore(tables, [d.initial for d in dfas])
+    result = explore(tables, [d.initial for d in dfas], parents=False)
     components = result.components([d.n_states for d in dfas])
     masks = [d.accepting_mask()[c] for d, c in zip(dfas, components, strict=True)]
-    accepting = np.flatnonzero(accept_fn(masks))
-    names = _tuples([d.states for d in dfas], components)
+    accepting_mask = np.array(accept_fn(masks), dtype=bool)
+    accepting_mask.setflags(write=False)
+    # Names, labels and the accepting frozenset are built on first use: a million
+    # tuples cost more than the exploration. Product states are distinct tuples
+    # of component states.
+    names = TupleNames._owned([d.states for d in dfas], components, distinct=True)
     if all(d.labels is d.states for d in dfas):
         labels = names
     else:
-        labels = _tuples([d.labels for d in dfas], components)
+        labels = TupleNames._owned([d.labels for d in dfas], components, distinct=False)
     return DFA._unchecked(
         events=events,
         states=names,
         table=result.table,
         initial=0,
-        accepting=frozenset(accepting.tolist()),
+        accepting=IndexSet(accepting_mask),
         labels=labels,
     )
 
@@ -177,24 +194,33 @@ class Exploration:
         strides: the radix of each component.
         table: ``(n, n_events)`` product successor table (rows of states that were
             expanded; complete when ``hit < 0``); ``None`` unless requested.
-        parent: ``(n,)`` index of the state each was first reached from (-1: initial).
-        parent_event: ``(n,)`` event index of that transition (-1: initial).
+        parent: ``(n,)`` index of the state each was first reached from (-1:
+            initial); ``None`` unless requested.
+        parent_event: ``(n,)`` event index of that transition (-1: initial);
+            ``None`` unless requested.
         hit: index of the first state (in BFS order) where ``stop`` held, or -1.
+        states: one ``(n,)`` int64 array per component: the component state of
+            every found state (the decoded ``codes``).
     """
 
     codes: np.ndarray
     strides: tuple[int, ...]
     table: np.ndarray | None
-    parent: np.ndarray
-    parent_event: np.ndarray
+    parent: np.ndarray | None
+    parent_event: np.ndarray | None
     hit: int = -1
+    states: list[np.ndarray] | None = None
 
     def components(self, sizes: Sequence[int]) -> list[np.ndarray]:
-        """Decode the codes into one ``(n,)`` state-index array per component."""
+        """One ``(n,)`` state-index array per component (``sizes``: the components' sizes)."""
+        if self.states is not None:
+            return list(self.states)
         return _decode(self.codes, self.strides, sizes)
 
     def word(self, index: int) -> list[int]:
         """Event indices of the BFS (shortlex-least) word reaching state ``index``."""
+        if self.parent is None or self.parent_event is None:
+            raise SpecError("this exploration did not record parents (explore(parents=False))")
         out = []
         parent, parent_event = self.parent, self.parent_event
         while parent[index] >= 0:
@@ -210,6 +236,7 @@ def explore(
     *,
     stop: Callable[[list[np.ndarray]], np.ndarray] | None = None,
     build_table: bool = True,
+    parents: bool = True,
 ) -> Exploration:
     """Breadth-first search of the product of aligned ``tables`` from ``initials``.
 
@@ -221,9 +248,18 @@ def explore(
             batch of found states; the search ends once a found state satisfies it,
             and ``hit`` is the least such index (shortlex-least access word).
         build_table: whether to record the product's successor table.
+        parents: whether to record each state's BFS parent and event (needed by
+            :meth:`Exploration.word`).
 
     Returns:
         An :class:`Exploration`.
+
+    Examples:
+        >>> found = explore([np.array([[1], [0]]), np.array([[1], [2], [0]])], [0, 0])
+        >>> found.table[:, 0].tolist()
+        [1, 2, 3, 4, 5, 0]
+        >>> [s.tolist() for s in found.states], found.word(3)
+        ([[0, 1, 0, 1, 0, 1], [0, 1, 2, 0, 1, 2]], [0, 0, 0])
     """
     sizes = [int(t.shape[0]) for t in tables]
     n_events = int(tables[0].shape[1])
@@ -234,17 +270,27 @@ def explore(
     strides.reverse()
     if universe >= 1 << 62:
         raise SpecError(f"product of {len(sizes)} DFAs with {sizes} states is too large to explore")
-    search = _Search(tables, tuple(strides), sizes, n_events, universe, stop, build_table)
+    search = _Search(tables, tuple(strides), sizes, n_events, universe, stop, build_table, parents)
     return search.run([int(q) for q in initials])
 
 
 class _Search:
-    """The state of one exploration: growable arrays plus a visited map."""
+    """The state of one exploration: growable arrays plus a visited map.
 
-    def __init__(self, tables, strides, sizes, n_events, universe, stop, build_table):
+    The queue is expanded first in, first out, in batches of about
+    :data:`_BATCH_SUCCESSORS` successors, so that the temporaries stay in cache:
+    a batch's successor codes are one gather per component (from the component
+    states every found state keeps, so nothing is ever decoded twice), their ids
+    one gather from the visited map, written straight into the product table.
+    """
+
+    def __init__(self, tables, strides, sizes, n_events, universe, stop, build_table, parents):
         # Successor tables pre-multiplied by their stride, so a successor code is a
-        # sum of gathers; int32 when the codes fit (half the memory traffic).
-        code_dtype = np.int32 if universe < 1 << 31 else np.int64
+        # sum of gathers. The codes index the visited map, and numpy gathers
+        # convert any index type but int64 first: int64 unless the tables are
+        # big (then int32 when the codes fit: half the memory).
+        small = sum(int(t.size) for t in tables) <= _INT64_TABLES
+        code_dtype = np.int32 if universe < 1 << 31 and not small else np.int64
         self.scaled = [
             np.ascontiguousarray(t, dtype=code_dtype) * code_dtype(s)
             if s != 1
@@ -257,13 +303,23 @@ class _Search:
         self.strides = strides
         self.sizes = sizes
         self.n_events = n_events
+        self.universe = universe
         self.stop = stop
         self.build_table = build_table
+        self.parents = parents
+        self.batch = max(1, _BATCH_SUCCESSORS // max(n_events, 1))
         self.visited = _DenseMap(universe) if universe <= _DENSE_LIMIT else _HashMap()
-        capacity = 1024
+        # A dense search finds at most ``universe`` states: allocate for (up to
+        # 2**20 of) them at once instead of growing by copies; pages of an
+        # np.empty array that are never written cost no memory.
+        dense = isinstance(self.visited, _DenseMap)
+        rows = max(1024, _PREALLOCATE_BYTES // (4 * max(n_events, 1)))
+        capacity = min(universe, 1 << 20, rows) if dense else 1024
         self.codes = np.empty(capacity, dtype=np.int64)
-        self.parent = np.empty(capacity, dtype=np.int64)
-        self.parent_event = np.empty(capacity, dtype=np.int64)
+        # Component states of every found state (one component: the codes themselves).
+        self.comps = [np.empty(capacity, dtype=np.int64) for _ in sizes] if len(sizes) > 1 else []
+        self.parent = np.empty(capacity if parents else 0, dtype=np.int64)
+        self.parent_event = np.empty(capacity if parents else 0, dtype=np.int64)
         self.table = np.empty((capacity if build_table else 0, n_events), dtype=np.int32)
         self.count = 0
         self.scalar_ranges: list[tuple[int, int]] = []
@@ -271,28 +327,56 @@ class _Search:
         self.hit = -1
 
     # ----------------------------------------------------------------- storage
+    def _components(self, lo: int, hi: int) -> list[np.ndarray]:
+        """The component states of found states ``[lo, hi)``."""
+        if not self.comps:
+            return [self.codes[lo:hi]]
+        return [c[lo:hi] for c in self.comps]
+
     def _reserve(self, needed: int) -> None:
         capacity = self.codes.shape[0]
         if needed <= capacity:
             return
         while capacity < needed:
             capacity *= 2
-        for name in ("codes", "parent", "parent_event"):
+        capacity = min(capacity, self.universe)
+        names = ["codes", "parent", "parent_event"] if self.parents else ["codes"]
+        for name in names:
             old = getattr(self, name)
             new = np.empty(capacity, dtype=old.dtype)
             new[: self.count] = old[: self.count]
             setattr(self, name, new)
+        for j, old in enumerate(self.comps):
+            new = np.empty(capacity, dtype=old.dtype)
+            new[: self.count] = old[: self.count]
+            self.comps[j] = new
         if self.build_table:
             new = np.empty((capacity, self.n_events), dtype=np.int32)
             new[: self.table.shape[0]] = self.table[: min(self.table.shape[0], capacity)]
             self.table = new
 
+    def _append(self, codes: np.ndarray) -> None:
+        """Record newly found ``codes`` (already numbered) after the ``count`` found ones."""
+        start, m = self.count, codes.shape[0]
+        self.codes[start : start + m] = codes
+        if self.comps:
+            # code = sum(q_j * stride_j) with q_j < size_j: peel the components off
+            # from the most significant one (integer division by a constant is
+            # cheap; a remainder is not).
+            rest = codes
+            for comp, stride in zip(self.comps[:-1], self.strides[:-1], strict=True):
+                q = rest // stride
+                comp[start : start + m] = q
+                q *= stride
+                rest = rest - q
+            self.comps[-1][start : start + m] = rest
+        self.count = start + m
+
     def _check_stop(self, upto: int) -> bool:
         """Test states ``[checked, upto)`` against ``stop``; True once a hit is known."""
         if self.stop is None or upto <= self.checked:
             return False
-        codes = self.codes[self.checked : upto]
-        mask = np.asarray(self.stop(_decode(codes, self.strides, self.sizes)), dtype=bool)
+        mask = np.asarray(self.stop(self._components(self.checked, upto)), dtype=bool)
         where = np.flatnonzero(mask)
         if where.size:
             self.hit = self.checked + int(where[0])
@@ -304,65 +388,76 @@ class _Search:
     def run(self, initials: list[int]) -> Exploration:
         code = sum(q * s for q, s in zip(initials, self.strides, strict=True))
         self._reserve(1)
-        self.codes[0] = code
-        self.parent[0] = -1
-        self.parent_event[0] = -1
-        self.count = 1
-        self._visit_set(code, 0)
+        if self.parents:
+            self.parent[0] = -1
+            self.parent_event[0] = -1
+        self._append(np.array([code], dtype=np.int64))
+        self.visited.set(code, 0)
         done = 0  # states [0, done) are expanded
         if not self._check_stop(1):
             while done < self.count:
                 if (self.count - done) * self.n_events <= _SCALAR_FRONTIER:
                     done = self._scalar(done)
                 else:
-                    done = self._layer(done, self.count)
+                    done = self._expand(done, min(self.count, done + self.batch))
                 if self.hit >= 0 or self._check_stop(self.count):
                     break
         n = self.count
         table = None
         if self.build_table:
             self._fill_rows(n)
-            table = self.table[:n].copy()
+            table = self.table[:n]
+        states = [c[:n] for c in self.comps] if self.comps else [self.codes[:n]]
+        for array in states:
+            array.setflags(write=False)
         return Exploration(
             codes=self.codes[:n],
             strides=self.strides,
             table=table,
-            parent=self.parent[:n],
-            parent_event=self.parent_event[:n],
+            parent=self.parent[:n] if self.parents else None,
+            parent_event=self.parent_event[:n] if self.parents else None,
             hit=self.hit,
+            states=states,
         )
 
-    def _visit_set(self, code: int, index: int) -> None:
-        self.visited.set(code, index)
-
-    def _layer(self, lo: int, hi: int) -> int:
+    def _expand(self, lo: int, hi: int) -> int:
         """Expand states ``[lo, hi)`` with numpy; returns ``hi``."""
         n_events = self.n_events
-        frontier = self.codes[lo:hi]
-        flat = self._successor_codes(frontier).reshape(-1)
+        # At most one new state per successor: no reallocation within the batch.
+        self._reserve(min(self.count + (hi - lo) * n_events, self.universe))
+        flat = self._successor_codes(self._components(lo, hi)).reshape(-1)
         visited = self.visited
-        ids = visited.lookup(flat)
+        if self.build_table and isinstance(visited, _DenseMap):
+            ids = self.table[lo:hi].reshape(-1)  # the ids go straight into the table
+            visited.lookup_into(flat, ids)
+        else:
+            ids = visited.lookup(flat)
         new_positions = np.flatnonzero(ids < 0)
         if new_positions.size:
             new_codes = flat[new_positions]
             start = self.count
-            # Number new codes by first appearance without sorting: write the
-            # (negative-coded) positions in reverse so the first occurrence is
-            # written last, then keep the occurrences that won.
-            marker = -2 - new_positions
-            visited.assign(new_codes[::-1], marker[::-1])
-            winners = visited.lookup(new_codes) == marker
-            found_codes = new_codes[winners]
-            found_positions = new_positions[winners]
+            # Number new codes by first appearance without sorting: give the j-th
+            # new successor the provisional number start + j and write them in
+            # reverse, so each code keeps the number of its first occurrence; an
+            # occurrence that reads its own number back is the first one.
+            provisional = np.arange(start, start + new_codes.size, dtype=np.int64)
+            visited.assign(new_codes[::-1], provisional[::-1])
+            first = visited.lookup(new_codes) == provisional
+            if first.all():  # no code found twice (the common case): numbers are final
+                found_codes, found_positions = new_codes, new_positions
+                ids[new_positions] = provisional
+            else:
+                found_codes, found_positions = new_codes[first], new_positions[first]
+                m = found_codes.size
+                visited.assign(found_codes, np.arange(start, start + m, dtype=np.int64))
+                ids[new_positions] = visited.lookup(new_codes)
             m = found_codes.size
-            visited.assign(found_codes, np.arange(start, start + m, dtype=np.int64))
-            ids[new_positions] = visited.lookup(new_codes)
-            self._reserve(start + m)
-            self.codes[start : start + m] = found_codes
-            self.parent[start : start + m] = lo + found_positions // n_events
-            self.parent_event[start : start + m] = found_positions % n_events
-            self.count = start + m
-        if self.build_table:
+            if self.parents:
+                rows = found_positions // n_events
+                self.parent[start : start + m] = rows + lo
+                self.parent_event[start : start + m] = found_positions - rows * n_events
+            self._append(found_codes)
+        if self.build_table and not isinstance(visited, _DenseMap):
             self.table[lo:hi] = ids.reshape(hi - lo, n_events)
         return hi
 
@@ -428,40 +523,33 @@ class _Search:
         m = len(codes)
         self._reserve(start + m)
         if m:
-            self.codes[start : start + m] = codes
-            self.parent[start : start + m] = parents
-            self.parent_event[start : start + m] = events
+            if self.parents:
+                self.parent[start : start + m] = parents
+                self.parent_event[start : start + m] = events
+            self._append(np.array(codes, dtype=np.int64))
         if index > lo:
             self.scalar_ranges.append((lo, index))
-        self.count = count
-        self._check_stop(count)
+        self._check_stop(self.count)
         return index
 
-    def _successor_codes(self, frontier: np.ndarray) -> np.ndarray:
-        """``(len(frontier), n_events)`` codes of the successors of the coded states."""
-        if len(self.scaled) == 1:
-            return self.scaled[0][frontier]
-        succ = None
-        for scaled, stride, size in zip(self.scaled, self.strides, self.sizes, strict=True):
-            component = frontier % size if stride == 1 else frontier // stride % size
-            if succ is None:
-                succ = scaled[component]
-            else:
-                succ += scaled[component]
-        return succ
+    def _successor_codes(self, components: list[np.ndarray]) -> np.ndarray:
+        """``(m, n_events)`` int64 codes of the successors of ``m`` states, given by components."""
+        succ = np.take(self.scaled[0], components[0], axis=0)
+        for scaled, states in zip(self.scaled[1:], components[1:], strict=True):
+            succ += np.take(scaled, states, axis=0)
+        # int64 indices: numpy's gathers convert any other index type first.
+        return succ if succ.dtype == np.int64 else succ.astype(np.int64)
 
     def _fill_rows(self, n: int) -> None:
         """Table rows of the states the scalar loop expanded, in one vectorized pass."""
         if not self.scalar_ranges:
             return
-        marks = np.zeros(n + 1, dtype=np.int64)
-        for lo, hi in self.scalar_ranges:
-            marks[lo] += 1
-            marks[hi] -= 1
-        rows = np.flatnonzero(np.cumsum(marks[:n]) > 0)
+        # The ranges are disjoint and increasing (each starts where expansion stood).
+        rows = np.concatenate([np.arange(lo, min(hi, n)) for lo, hi in self.scalar_ranges])
+        columns = self.comps or [self.codes]
         for chunk in range(0, rows.size, 1 << 20):
             index = rows[chunk : chunk + (1 << 20)]
-            succ = self._successor_codes(self.codes[index])
+            succ = self._successor_codes([c[index] for c in columns])
             ids = self.visited.lookup(succ.reshape(-1))
             self.table[index] = ids.reshape(index.size, self.n_events)
 
@@ -474,7 +562,11 @@ class _DenseMap:
         self.view = memoryview(self.values)
 
     def lookup(self, codes: np.ndarray) -> np.ndarray:
-        return self.values[codes]
+        return np.take(self.values, codes)
+
+    def lookup_into(self, codes: np.ndarray, out: np.ndarray) -> None:
+        """``out[:] = lookup(codes)`` (``out``: contiguous ``int32``); codes are in range."""
+        np.take(self.values, codes, out=out, mode="clip")  # "raise" with out= buffers
 
     def assign(self, codes: np.ndarray, values: np.ndarray) -> None:
         self.values[codes] = values  # repeated codes: the last value wins
@@ -637,13 +729,3 @@ def _acceptance(accept: Accept, k: int) -> Callable[[list[np.ndarray]], np.ndarr
     raise SpecError(
         f"accept must be 'and', 'or', 'xor', 'diff' or a callable, got {accept!r}", item=accept
     )
-
-
-def _tuples(columns: Sequence[Sequence], components: Sequence[np.ndarray]) -> tuple:
-    """Tuples ``(columns[0][c0[i]], columns[1][c1[i]], ...)`` for every found state ``i``."""
-    picked = []
-    for column, index in zip(columns, components, strict=True):
-        values = np.fromiter(column, dtype=object, count=len(column))
-        picked.append(values[index].tolist())
-    with gc_paused():
-        return tuple(zip(*picked, strict=True))

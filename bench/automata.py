@@ -21,6 +21,7 @@ Usage::
 
     python bench/automata.py            # full table (several minutes)
     python bench/automata.py --quick    # small sizes, automata-lib only, a few seconds
+    python bench/automata.py --only product   # the product rows only (issue #2 target: 50 ms)
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ import numpy as np
 
 PEERS = ("automata-lib", "dfa", "aalpy")
 N_EVENTS = 8
+#: Issue #2's speed targets (seconds of our time) for the cases that have one.
+TARGETS = {("product", "random", 1_000): 0.050}
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,11 @@ class Case:
     family: str  # "random" | "chain" | "counter"
     n: int
     seed: int = 1
+
+    @property
+    def target(self) -> float | None:
+        """Our time this case must stay within, or None."""
+        return TARGETS.get((self.task, self.family, self.n))
 
     @property
     def title(self) -> str:
@@ -264,7 +272,13 @@ def in_subprocess(
 
 
 # ------------------------------------------------------------------------ main
-def plan(quick: bool) -> list[Case]:
+def plan(quick: bool, only: tuple[str, ...] = ()) -> list[Case]:
+    """The cases of a run, restricted to the tasks in ``only`` when it is not empty."""
+    cases = _plan(quick)
+    return [c for c in cases if c.task in only] if only else cases
+
+
+def _plan(quick: bool) -> list[Case]:
     if quick:
         return [
             Case("minimize", "random", 1_000),
@@ -293,21 +307,30 @@ def format_seconds(value: float) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, a few seconds")
-    parser.add_argument("--peers", default=None, help="comma-separated peers (default: all)")
+    parser.add_argument(
+        "--peers", default=None, help='comma-separated peers (default: all; "": none)'
+    )
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds per peer and case")
     parser.add_argument("--repeats", type=int, default=5, help="repeats (median) for small cases")
     parser.add_argument("--no-memory", action="store_true", help="skip the 1e6 memory run")
     parser.add_argument(
         "--clock", choices=sorted(CLOCKS), default="cpu", help="cpu (default) or wall time"
     )
+    parser.add_argument(
+        "--only", default="", help="comma-separated tasks to run (minimize,product,equivalence)"
+    )
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
         return 0
-    cases = plan(args.quick)
+    only = tuple(t for t in args.only.split(",") if t)
+    unknown = sorted(set(only) - {"minimize", "product", "equivalence"})
+    if unknown:
+        parser.error(f"unknown task(s) in --only: {', '.join(unknown)}")
+    cases = plan(args.quick, only)
     default_peers = ("automata-lib",) if args.quick else PEERS
-    peers = tuple(p for p in (args.peers.split(",") if args.peers else default_peers) if p)
+    peers = tuple(p for p in (default_peers if args.peers is None else args.peers.split(",")) if p)
     rows = []
     for case in cases:
         dfas = build(case)
@@ -338,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
             shown = format_seconds(value) if isinstance(value, float) else value
             print(f"  {peer:<12} {row.case.title:<34} {shown:>10}", flush=True)
     print_table(rows, peers, args.clock)
-    if not args.quick and not args.no_memory:
+    if not args.quick and not args.no_memory and (not only or "minimize" in only):
         (memory,) = in_subprocess("memory", [Case("minimize", "random", 1_000_000)], 1, 600)
         if "error" in memory:
             print(f"memory of minimize random 1,000,000: {memory['error']}")
@@ -353,8 +376,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def print_table(rows: list[Row], peers: tuple[str, ...], clock: str = "cpu") -> None:
-    """The result table: one line per case, our time and each peer's with the ratio."""
-    header = ["case", "ours", *peers]
+    """The result table: one line per case, our time and each peer's with the ratio.
+
+    Cases with a target (:data:`TARGETS`) get a last column: the target, our time
+    divided by it (<= 1: met) and the verdict.
+    """
+    with_targets = any(row.case.target is not None for row in rows)
+    header = ["case", "ours", *peers, *(["target"] if with_targets else [])]
     lines = [header]
     for row in rows:
         cells = [row.case.title, format_seconds(row.ours)]
@@ -364,6 +392,8 @@ def print_table(rows: list[Row], peers: tuple[str, ...], clock: str = "cpu") -> 
                 cells.append(f"{format_seconds(value)} ({value / row.ours:.1f}x)")
             else:
                 cells.append(str(value))
+        if with_targets:
+            cells.append(target_cell(row))
         lines.append(cells)
     widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
     print()
@@ -375,6 +405,15 @@ def print_table(rows: list[Row], peers: tuple[str, ...], clock: str = "cpu") -> 
         print("  ".join(cell.ljust(w) for cell, w in zip(line, widths, strict=True)).rstrip())
         if i == 0:
             print("  ".join("-" * w for w in widths))
+
+
+def target_cell(row: Row) -> str:
+    """``"50.0 ms: 0.82 of it, met"`` for a case with a target, else ``"-"``."""
+    target = row.case.target
+    if target is None:
+        return "-"
+    ratio = row.ours / target
+    return f"{format_seconds(target)}: {ratio:.2f} of it, {'met' if ratio <= 1 else 'missed'}"
 
 
 if __name__ == "__main__":
