@@ -19,38 +19,22 @@ from teamdfa.verify.checks import VerifyConfig, verify_task
 torch.set_num_threads(1)
 
 LIBRARY = load_library()
-#: task id -> why it does not verify under ``CHECK`` (measured when the model was shipped:
-#: 5 of 27 verify). "mismatch": a word on which the GRU is wrong (replayed in float64);
-#: "inconclusive": the coarse extraction's DFA differs from the spec on the word shown but
-#: the GRU agrees with the spec there (the statistical check, off here, finds real
-#: mismatches on these tasks too: the model is ~99.9% right on test walks, not exact).
+#: task id -> why it does not verify under ``CHECK`` (measured with L* extraction, the
+#: verifier's default: 21 of 27 verify). "mismatch": a word on which the GRU is wrong,
+#: replayed in float64. The full ``teamdfa verify`` (1,000 sampled words, depth 3, 10x and
+#: 100x the training length) finds real mismatches on more tasks: the model is ~99.9%
+#: right on random walks, not exact.
 KNOWN_FAILING: dict[str, str] = {
-    "T0": "inconclusive: counterexample ['Red', 'Switch', 'Goal']",
-    "T1": "inconclusive: counterexample ['Green', 'Switch', 'Goal']",
+    "T1": "mismatch: counterexample ['Green', 'Flag lost', 'Flag lost']",
     "T2": "mismatch: counterexample ['Red', 'Green', 'Switch']",
     "T4": "mismatch: counterexample ['Orange switch', 'Found base', 'Orange switch']",
-    "multi-room": "inconclusive: counterexample ['Yellow switch', 'Orange switch', 'Violet switch', 'Goal']",
-    "multi-room/from-room-2": "inconclusive: counterexample ['Orange switch', 'Violet switch', 'Goal']",
-    "retrieve-flag/red": "inconclusive: counterexample ['Red', 'Switch', 'Goal']",
-    "retrieve-flag/green": "inconclusive: counterexample ['Green', 'Switch', 'Goal']",
-    "retrieve-flag/blue": "inconclusive: counterexample ['Blue', 'Switch', 'Goal']",
-    "retrieve-flag/purple": "inconclusive: counterexample ['Purple', 'Switch', 'Goal']",
-    "retrieve-flag/blue-green": "inconclusive: counterexample ['Blue', 'Green', 'Switch', 'Goal']",
-    "retrieve-flag/green-blue": "inconclusive: counterexample ['Green', 'Blue', 'Switch', 'Goal']",
-    "retrieve-flag/purple-red": "inconclusive: counterexample ['Purple', 'Red', 'Switch']",
-    "retrieve-flag/red-purple": "inconclusive: counterexample ['Red', 'Purple', 'Switch']",
-    "retrieve-flag/green-purple": "inconclusive: counterexample ['Green', 'Purple', 'Switch', 'Goal']",
-    "retrieve-flag/purple-green": "inconclusive: counterexample ['Purple', 'Green', 'Switch', 'Goal']",
-    "retrieve-flag/red-green-blue": "inconclusive: counterexample ['Red', 'Green', 'Blue']",
-    "retrieve-flag/blue-green-red": "inconclusive: counterexample ['Blue', 'Green', 'Red']",
-    "sar/either": "inconclusive: counterexample ['Target 1 found', 'Target 2 found', 'Target 1 lifted']",
-    "sar/1-first": "inconclusive: counterexample ['Target 1 found', 'Target 2 found', 'Target 1 lifted']",
+    "retrieve-flag/red-purple": "mismatch: counterexample ['Purple', 'Green', 'Blue']",
+    "sar/1-first": "mismatch: counterexample ['Target 2 found', 'Yellow switch', 'Target 1 lifted']",
     "sar/2-first": "mismatch: counterexample ['Target 2 lifted', 'Target 2 lifted']",
-    "sar/mutex": "inconclusive: counterexample ['Target 1 found', 'Target 1 lifted', 'Target 1 rescued']",
 }
-#: Fast settings (the whole file in < 30 s): extraction merges hidden states closer than
-#: 0.05 (coarser than the verifier's default 1e-3, which is thorough but takes 10-50 s a
-#: task on this model) and a bounded exhaustive check of every word up to length 2. The
+#: Fast settings: L* extraction (its confirming abstraction merges hidden states closer
+#: than 0.05, coarser than the verifier's default 1e-3) and a bounded exhaustive check of
+#: every word up to length 2. The
 #: per-task results of this check and of certification (``certify_task``, 10 s a task)
 #: are in the pretrained folder's ``metrics.json`` under ``"verify"``.
 CHECK = VerifyConfig(
