@@ -6,7 +6,8 @@ batched runner (``n_envs`` copies in one pymunk space, numpy in/out). The peer i
 VMAS's ``navigation`` scenario on CPU (torch, one thread), measured in the same
 run; ``ratio`` is ours over VMAS at the same team size. Rates use this process's
 CPU time (``time.process_time``), i.e. per core, which is robust to other load on
-a shared machine; wall-clock rates and the load average are printed too.
+a shared machine; wall-clock rates and the load average are printed too. Batched
+rates are the median of ``--repeats`` timings (3 by default).
 
     python bench/envs.py            # full run (about a minute)
     python bench/envs.py --quick    # CI smoke (a few seconds)
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import time
 from dataclasses import dataclass
 
@@ -62,8 +64,12 @@ def bench_pettingzoo(name: str, n_robots: int, steps: int) -> Row:
     return Row(name, n_robots, "pettingzoo", cpu, wall)
 
 
-def bench_batched(name: str, n_robots: int, n_envs: int, steps: int) -> Row:
-    """Random actions through the batched runner (one process, one space)."""
+def bench_batched(name: str, n_robots: int, n_envs: int, steps: int, repeats: int = 1) -> Row:
+    """Random actions through the batched runner (one process, one space).
+
+    With ``repeats > 1`` the ``steps`` are timed that many times and the median
+    rate is reported (robust to bursts of load on a shared machine).
+    """
     env = make_batched(name, n_envs=n_envs, seed=0, n_robots=n_robots)
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, (16, n_envs, n_robots, 2))
@@ -74,7 +80,9 @@ def bench_batched(name: str, n_robots: int, n_envs: int, steps: int) -> Row:
             env.step(actions[i % 16])
 
     run(5)
-    cpu, wall = _timed(run, steps, n_envs * n_robots)
+    rates = [_timed(run, steps, n_envs * n_robots) for _ in range(max(1, repeats))]
+    cpu = statistics.median(rate[0] for rate in rates)
+    wall = statistics.median(rate[1] for rate in rates)
     return Row(name, n_robots, f"batched x{n_envs}", cpu, wall)
 
 
@@ -118,11 +126,15 @@ def main(argv: list[str] | None = None) -> list[Row]:
     parser.add_argument("--n-envs", type=int, default=None, help="batched copies (default 256)")
     parser.add_argument("--scenarios", nargs="*", default=list(SCENARIOS))
     parser.add_argument("--no-vmas", action="store_true", help="skip the VMAS peer")
+    parser.add_argument(
+        "--repeats", type=int, default=None, help="batched timings per row, median (default 3)"
+    )
     args = parser.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     n_envs = args.n_envs or (16 if args.quick else 256)
     pz_steps = 30 if args.quick else 1500
     batch_steps = 5 if args.quick else 200
+    repeats = args.repeats or (1 if args.quick else 3)
     vmas_steps = 5 if args.quick else 30
     load_before = os.getloadavg()
     rows: list[Row] = []
@@ -131,7 +143,7 @@ def main(argv: list[str] | None = None) -> list[Row]:
         vmas_rows[n_robots] = None if args.no_vmas else bench_vmas(n_robots, n_envs, vmas_steps)
         for name in args.scenarios:
             rows.append(bench_pettingzoo(name, n_robots, pz_steps))
-            rows.append(bench_batched(name, n_robots, n_envs, batch_steps))
+            rows.append(bench_batched(name, n_robots, n_envs, batch_steps, repeats))
     load_after = os.getloadavg()
     print(
         f"load average before {load_before[0]:.2f}, after {load_after[0]:.2f} "

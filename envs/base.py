@@ -186,6 +186,9 @@ class Scenario:
     points_fields: ClassVar[tuple[str, ...]] = ()
     #: Whether ``_update`` needs the positions before the physics step.
     _needs_previous_pos: ClassVar[bool] = False
+    #: Extra per-robot distance columns a scenario keeps right after ``point_dist``
+    #: (in ``_dist_store``), so one gather can pick from landmarks and these alike.
+    _extra_dist_columns: ClassVar[int] = 0
 
     def __init__(self, config: ArenaConfig, n_envs: int = 1, seed: int | None = None) -> None:
         if not isinstance(config, self.config_class):
@@ -228,7 +231,21 @@ class Scenario:
         )
         self.gate_open = np.zeros((E, len(self.gates)), dtype=bool)
         self.obs = np.zeros((E, N, self.obs_dim), dtype=np.float32)
-        self.events = np.zeros((E, N, len(self.event_names)), dtype=bool)
+        # Events live in rows padded to whole 8-byte words, so "did any event but
+        # "No event" fire" is one masked integer test per word, not a slow numpy
+        # reduction over a short axis. ``events`` is the unpadded view.
+        K = len(self.event_names)
+        words = -(-K // 8)
+        self._event_store = np.zeros((E, N, 8 * words), dtype=bool)
+        self.events = self._event_store[..., :K]
+        self._event_words = self._event_store.view(np.uint64).reshape(E * N, words)
+        other = np.zeros(8 * words, dtype=np.uint8)
+        other[: K - 1] = 0xFF
+        self._other_events = [int(w) for w in other.view(np.uint64)]
+        self._any_event = np.zeros(E * N, dtype=np.uint64)
+        self._no_event = self._event_store[..., K - 1].reshape(E * N)  # a view, not a copy
+        if not np.shares_memory(self._no_event, self._event_store):
+            raise RuntimeError("event storage view was copied")
         self.adjacency = np.zeros((E, N, N), dtype=bool)
         self.step_count = np.zeros(E, dtype=np.int64)
         self.subtask_index = np.zeros((E, N), dtype=np.int64)
@@ -236,14 +253,22 @@ class Scenario:
         self._phi = np.zeros((E, N, len(self.subtasks)))
         self._reward_buffer = np.zeros((E, N, len(self.subtasks)))
         self._flat_rows = np.arange(E * N)
+        self._reward_rows = self._flat_rows * len(self.subtasks)
+        self._reward_index = np.zeros(E * N, dtype=np.int64)
         self._points = self._points_slice()
         n_points = (self._points.stop - self._points.start) // 2
         self._tile = np.tile(np.arange(2), n_points)
         self._rel = np.zeros((E, N, 2 * n_points))
         #: ``(n_envs, n_agents, n_points)`` robot-landmark distances, this step.
-        self.point_dist = np.zeros((E, N, n_points))
+        self._dist_store = np.zeros((E, N, n_points + self._extra_dist_columns))
+        self.point_dist = self._dist_store[..., :n_points]
         self._progress_value = np.zeros(E)
         self._not_self = ~np.eye(N, dtype=bool)
+        # The graph is computed robot-major, (N, N, E), so numpy's inner loops run
+        # over the copies instead of over 2 coordinates or N robots.
+        self._pair_delta = np.zeros((2, N, N, E))
+        self._not_self_t = self._not_self[:, :, None].copy()
+        self._pair_adjacency = np.zeros((N, N, E), dtype=bool)
         self._event_column = {name: i for i, name in enumerate(self.event_names)}
         self._subtask_column = {name: i for i, name in enumerate(self.subtasks)}
         self.reset(seed=None)
@@ -295,30 +320,30 @@ class Scenario:
         """
         cfg = self.config
         E, N = self.n_envs, self.n_agents
-        command = np.asarray(actions, dtype=np.float64)
-        if command.shape != (E, N, 2):
-            command = command.reshape(E, N, 2)
-        scale = command[..., 0] ** 2
-        scale += command[..., 1] ** 2
+        command = np.asarray(actions, dtype=np.float64).reshape(E * N * 2)
+        square = command * command
+        scale = square[0::2] + square[1::2]
         np.maximum(scale, 1.0, out=scale)
         np.sqrt(scale, out=scale)
         np.divide(cfg.max_speed, scale, out=scale)
-        command = command * scale[..., None]
+        command = command * np.repeat(scale, 2)
         previous = self.physics.pos.copy() if self._needs_previous_pos else None
-        self.physics.step(command)
+        self.physics.step(command.reshape(E, N, 2))
         self.step_count += 1
-        self.events[...] = False
+        self._event_store[...] = False
         self._move_points(previous)
         self._sense()
         self._update(previous)
-        np.logical_not(self.events[..., :-1].any(axis=-1), out=self.events[..., -1])
+        self._mark_no_event()
         self.physics.set_gates(self.gate_open)
         self._refresh(sense=False)
         phi = self._potential()
         reward = np.subtract(self._phi, phi, out=self._reward_buffer)
         if cfg.shaping_scale != 1.0:
             reward *= cfg.shaping_scale
-        if cfg.reach_bonus:
+        if cfg.reach_bonus == 1.0:
+            np.add(reward, self._reached(), out=reward)
+        elif cfg.reach_bonus:
             reward += self._reached() * cfg.reach_bonus
         if cfg.step_penalty:
             reward -= cfg.step_penalty
@@ -335,7 +360,7 @@ class Scenario:
             events=self.events.copy(),
             adjacency=self.adjacency.copy(),
             task_reward=task_reward,
-            subtask_reward=self.rewards_for(self.subtask_index),
+            subtask_reward=self._gather_rewards(self.subtask_index),
             terminated=terminated,
             truncated=truncated,
             success=success,
@@ -364,15 +389,21 @@ class Scenario:
         Returns:
             ``(n_envs, n_agents)`` float32 rewards of the last step.
         """
-        index = np.broadcast_to(np.asarray(subtask_index), (self.n_envs, self.n_agents))
+        index = np.asarray(subtask_index)
+        if index.shape != (self.n_envs, self.n_agents):
+            index = np.broadcast_to(index, (self.n_envs, self.n_agents))
+        return self._gather_rewards(index)
+
+    def _gather_rewards(self, index: np.ndarray) -> np.ndarray:
         if index.dtype.kind not in "iu":
             raise EnvConfigError(f"sub-task indices must be integers, got dtype {index.dtype}")
         if index.size and (index.min() < 0 or index.max() >= len(self.subtasks)):
             raise EnvConfigError(
                 f"sub-task index out of range 0..{len(self.subtasks) - 1}: {index.max()}"
             )
-        flat = self._subtask_rewards.reshape(-1, len(self.subtasks))
-        return flat[self._flat_rows, index.reshape(-1)].reshape(self.n_envs, self.n_agents)
+        flat_index = np.add(self._reward_rows, index.reshape(-1), out=self._reward_index)
+        rewards = self._subtask_rewards.reshape(-1).take(flat_index)
+        return rewards.reshape(self.n_envs, self.n_agents)
 
     def set_subtasks(self, subtasks: Any, env_ids: np.ndarray | None = None) -> None:
         """Assign a sub-task to every robot (by index or name; broadcast to the copies).
@@ -415,7 +446,7 @@ class Scenario:
         positions = self._reset_copies(ids)
         self.physics.set_state(ids, positions)
         self.physics.set_gates(self.gate_open)
-        self.events[ids] = False
+        self._event_store[ids] = False
         self.events[ids, :, -1] = True
         self._refresh()
         self._phi[ids] = self._potential()[ids]
@@ -441,17 +472,26 @@ class Scenario:
         if sense:
             self._sense()
         pos = self.physics.pos
-        x, y = pos[..., 0], pos[..., 1]
-        dx = x[:, :, None] - x[:, None, :]
-        dy = y[:, :, None] - y[:, None, :]
-        dx *= dx
-        dy *= dy
-        dx += dy
-        np.less(dx, self.config.comm_radius**2, out=self.adjacency)
-        self.adjacency &= self._not_self
+        robot_major = pos.transpose(2, 1, 0)  # (2, N, E)
+        delta = np.subtract(
+            robot_major[:, :, None, :], robot_major[:, None, :, :], out=self._pair_delta
+        )
+        np.multiply(delta, delta, out=delta)
+        distance = np.add(delta[0], delta[1], out=delta[0])
+        pairs = np.less(distance, self.config.comm_radius**2, out=self._pair_adjacency)
+        pairs &= self._not_self_t
+        np.copyto(self.adjacency, pairs.transpose(2, 0, 1))
         self.obs[..., 0:2] = pos
         self.obs[..., 2:4] = self.physics.vel
         self._observe()
+
+    def _mark_no_event(self) -> None:
+        """Set the ``"No event"`` column exactly where no other event fired."""
+        words = self._event_words
+        any_event = np.bitwise_and(words[:, 0], self._other_events[0], out=self._any_event)
+        for w in range(1, words.shape[1]):
+            any_event |= words[:, w] & self._other_events[w]
+        np.equal(any_event, 0, out=self._no_event)
 
     def _subtask_indices(self, subtasks: Any) -> np.ndarray:
         array = np.asarray(subtasks)

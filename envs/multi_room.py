@@ -104,6 +104,7 @@ class MultiRoom(Scenario):
     name = "multi_room"
     config_class = MultiRoomConfig
     points_fields = ("switches", "doors")
+    _extra_dist_columns = 1  # the distance to the robot's own goal
 
     def _event_names(self):
         return (*(f"{c} switch" for c in self.config.switch_colours), "Goal")
@@ -160,14 +161,23 @@ class MultiRoom(Scenario):
         self._in_goal = np.zeros((E, N), dtype=bool)
         self.points = np.zeros((E, 2 * (R - 1), 2))
         self.points[:, R - 1 :] = self.doors
-        target = np.arange(R - 1)
-        self._switch_room = target
-        self._door_base = (np.arange(E * N) * (R - 1)).reshape(E, N)
-        self._rest_base = (np.arange(E) * R)[:, None]
-        self._rest = np.zeros((E, R, R - 1))
-        self._goal_tail = np.zeros((E, N))
-        self._goal_dist = np.zeros((E, N))
-        self._env_column = np.arange(E)[:, None]
+        # Geodesic distance-to-go, per robot row q = e * N + i, room r and sub-task t
+        # (switch 0..n-1, goal n): dist[q, source[r, t]] + rest[q, r, t], where dist
+        # holds the robot's distances [switches (n), doors (n), own goal] and source
+        # picks the switch itself (r == t, the goal in the last room), else the door
+        # the path leaves the room by. Both tables are gathered by row (q * R + r).
+        n = R - 1
+        r, t = np.arange(R)[:, None], np.arange(R)[None, :]
+        source = np.where(r < t, n + r, n + r - 1)
+        source[r == t] = t.repeat(R, axis=0)[r == t]
+        source[:, n] = np.where(np.arange(R) == n, 2 * n, n + np.arange(R).clip(0, n - 1))
+        rows = np.arange(E * N)[:, None, None] * (2 * n + 1)
+        self._source = (rows + source[None]).reshape(E * N * R, R)
+        self._rest = np.zeros((E, N, R, R))
+        self._room_rows = np.arange(E * N) * R
+        self._room_index = np.zeros(E * N, dtype=np.int64)
+        self._goal_rel = np.zeros((E, N, 2))
+        self._goal_sq = np.zeros((E, N, 2))
         return (width, h), np.array(walls, dtype=float), np.array(gates, dtype=float)
 
     def _reset_copies(self, ids):
@@ -216,14 +226,24 @@ class MultiRoom(Scenario):
         last = np.where(j < target, target - 1, target).clip(0, R - 2)
         hops = np.maximum(np.abs(j - target) - 1, 0) * w
         tail = norm(self.switch_pos[ids][:, None, :, :] - doors[last][None])
-        self._rest[ids] = np.where(j == target, 0.0, hops + tail)
-        self._goal_tail[ids] = norm(self.goal_pos[ids] - doors[R - 2])
+        rest = np.zeros((k, N, R, R))
+        rest[..., : R - 1] = np.where(j == target, 0.0, hops + tail)[:, None]
+        goal_tail = norm(self.goal_pos[ids] - doors[R - 2])  # (k, N)
+        rest[:, :, : R - 1, R - 1] = (R - 2 - np.arange(R - 1)) * w + goal_tail[..., None]
+        self._rest[ids] = rest
         return start
 
+    @property
+    def _goal_dist(self):
+        """``(n_envs, n_agents)`` distance of each robot to its own goal."""
+        return self._dist_store[..., -1]
+
     def _measure(self):
-        goal = self.obs[..., self.observation_layout["goal"]]
-        np.subtract(self.goal_pos, self.physics.pos, out=goal)
-        self._goal_dist = norm(goal)
+        goal = np.subtract(self.goal_pos, self.physics.pos, out=self._goal_rel)
+        self.obs[..., self.observation_layout["goal"]] = goal
+        square = np.multiply(goal, goal, out=self._goal_sq)
+        distance = np.add(square[..., 0], square[..., 1], out=self._dist_store[..., -1])
+        np.sqrt(distance, out=distance)
 
     def _update(self, previous_pos):
         cfg = self.config
@@ -231,7 +251,10 @@ class MultiRoom(Scenario):
         inside = self.point_dist[..., :n] < cfg.switch_radius
         np.logical_and(inside, ~self._in_switch, out=self.events[..., :n])
         self._in_switch = inside
-        self.gate_open |= inside.any(axis=1)
+        # Any robot in the switch region, as a count over robots (numpy's ``any``
+        # over a short middle axis is several times slower than this sum).
+        hits = np.einsum("ent->et", inside.view(np.int8))
+        np.logical_or(self.gate_open, hits, out=self.gate_open)
         in_goal = self._goal_dist < cfg.goal_radius
         np.logical_and(in_goal, ~self._in_goal, out=self.events[..., n])
         self._in_goal = in_goal
@@ -242,24 +265,14 @@ class MultiRoom(Scenario):
     def _potential(self):
         """Geodesic distance through the doors to each switch and to the own goal."""
         cfg = self.config
-        R, w = cfg.n_rooms, cfg.room_width
-        n = R - 1
-        E, N = self.n_envs, self.n_agents
-        room = (self.physics.pos[..., 0] // w).astype(np.int64)
-        np.clip(room, 0, n, out=room)
-        door = self.point_dist[..., n:].reshape(-1)
-        # Distance to the room's right door and left door (clipped at the ends).
-        right = door[self._door_base + np.minimum(room, n - 1)]
-        left = door[self._door_base + np.maximum(room - 1, 0)]
-        phi = np.empty((E, N, R))
-        room3 = room[..., None]
-        via = np.where(room3 < self._switch_room, right[..., None], left[..., None])
-        via += self._rest.reshape(E * R, n)[self._rest_base + room]
-        np.copyto(phi[..., :n], np.where(room3 == self._switch_room, self.point_dist[..., :n], via))
-        via_goal = right + (n - 1 - room) * w
-        via_goal += self._goal_tail
-        phi[..., n] = np.where(room == n, self._goal_dist, via_goal)
-        return phi
+        R = cfg.n_rooms
+        room = np.floor_divide(self.physics.pos[..., 0].reshape(-1), cfg.room_width)
+        np.maximum(room, 0.0, out=room)
+        np.minimum(room, R - 1, out=room)
+        key = np.add(self._room_rows, room, out=self._room_index, casting="unsafe")
+        phi = self._dist_store.reshape(-1).take(self._source.take(key, axis=0))
+        phi += self._rest.reshape(-1, R).take(key, axis=0)
+        return phi.reshape(self.n_envs, self.n_agents, R)
 
     def _reached(self):
         return self.events[..., : len(self.subtasks)]

@@ -95,6 +95,9 @@ class PhysicsBatch:
         index = np.arange(self.n_envs)
         #: ``(n_envs, 2)`` world-frame origin of each copy.
         self.offsets = np.stack([index % columns, index // columns], axis=1) * spacing
+        # Per-robot copy of the offsets, so reading the state subtracts without the
+        # (slow, size-2 innermost) broadcast.
+        self._robot_offsets = np.repeat(self.offsets, self.n_agents, axis=0)
         self.pos = np.zeros((self.n_envs, self.n_agents, 2))
         self.vel = np.zeros((self.n_envs, self.n_agents, 2))
         self.rebuild()
@@ -200,8 +203,8 @@ class PhysicsBatch:
         self.pos[env_ids] = pos
         self.vel[env_ids] = 0.0 if vel is None else vel
         n = self.n_envs * self.n_agents
-        world = self.pos + self.offsets[:, None, :]
-        self._state[:n, self._pos_at : self._pos_at + 2] = world.reshape(n, 2)
+        world = self.pos.reshape(n, 2) + self._robot_offsets
+        self._state[:n, self._pos_at : self._pos_at + 2] = world
         self._state[:n, self._vel_at : self._vel_at + 2] = self.vel.reshape(n, 2)
         # The trailing record is the static body's: it stays at rest at the origin.
         self._state[n:] = 0.0
@@ -209,8 +212,10 @@ class PhysicsBatch:
 
     def set_gates(self, open_mask: np.ndarray) -> None:
         """Open (True) or close (False) gates: ``open_mask`` is ``(n_envs, n_gates)``."""
-        changed = np.argwhere(open_mask != self.gate_open)
-        for e, g in changed:
+        changed = open_mask != self.gate_open
+        if not changed.any():  # the common case: one cheap check per step
+            return
+        for e, g in np.argwhere(changed):
             self._gate_shapes[e][g].sensor = bool(open_mask[e, g])
         self.gate_open[...] = open_mask
 
@@ -226,7 +231,6 @@ class PhysicsBatch:
         n = self.n_envs * self.n_agents
         records = np.frombuffer(self._get_buffer.float_buf(), dtype=np.float64)
         records = records.reshape(-1, self._stride)[:n]
-        shape = (self.n_envs, self.n_agents, 2)
-        pos = records[:, self._pos_at : self._pos_at + 2].reshape(shape)
-        np.subtract(pos, self.offsets[:, None, :], out=self.pos)
-        self.vel[...] = records[:, self._vel_at : self._vel_at + 2].reshape(shape)
+        pos = records[:, self._pos_at : self._pos_at + 2]
+        np.subtract(pos, self._robot_offsets, out=self.pos.reshape(n, 2))
+        np.copyto(self.vel.reshape(n, 2), records[:, self._vel_at : self._vel_at + 2])

@@ -1,21 +1,24 @@
 """The retrieve-the-flag scenario (paper, Sec. V-D, Figs. 1, 6, 7, 8).
 
 An open area holds coloured flags and a switch; a wall with a gated door separates
-the goal region on the right, where every robot has its own goal. A flag is
-*picked* by the first robot that reaches it and then travels with that robot; it is
-*delivered* when its carrier reaches the switch. The gate opens once every flag of
-``task_flags`` has been delivered (several flags make the paper's "series of
-flags"; the order is the task automaton's business, the task reward counts
-milestones in ``task_flags`` order). A ``"Flag lost"`` disruption sends every
-carried flag back to its place: scheduled (``flag_lost_steps``), random
+the goal region on the right, where every robot has its own goal. A flag of
+``task_flags`` is *picked* by the first robot that reaches it and then travels with
+that robot; it is *delivered* when its carrier reaches the switch. The other flags
+are distractors: reaching one fires its event, but it stays in place (a robot that
+carried a distractor to the switch would fire ``"Switch"`` with the gate still shut).
+The gate opens once every flag of ``task_flags`` has been delivered (several flags
+make the paper's "series of flags"; the order is the task automaton's business, the
+task reward counts milestones in ``task_flags`` order). A ``"Flag lost"`` disruption
+sends every carried flag back to its place: scheduled (``flag_lost_steps``), random
 (``flag_lost_prob`` per step) or injected (:meth:`RetrieveFlag.inject_flag_lost`).
 
 Events (per robot): ``"<Colour>"`` when it comes within ``pick_radius`` of that
 flag (wherever the flag is: at its place or with a teammate), ``"Switch"`` when it
-delivers a flag or enters the switch region once a flag was delivered, ``"Flag
-lost"`` (every robot of the copy, in the step of the disruption), ``"Goal"``,
-``"No event"``. Sub-tasks: ``"find <Colour>"`` per flag, ``"go to switch"``,
-``"go to goal"`` (geodesic through the door).
+delivers a flag, or enters the switch region (or, inside it, finds a flag lying
+there) once a flag was delivered, ``"Flag lost"`` (every robot of the copy, in the
+step of the disruption), ``"Goal"``, ``"No event"``. Sub-tasks: ``"find <Colour>"``
+per flag, ``"go to switch"``, ``"go to goal"`` (geodesic through the door). The ``goal`` observation is the next
+waypoint of that geodesic: the door while outside the goal region, the own goal inside.
 
 Examples:
     >>> import numpy as np
@@ -167,6 +170,7 @@ class RetrieveFlag(Scenario):
         self._switch_entered = np.zeros((E, N), dtype=bool)
         self._in_goal = np.zeros((E, N), dtype=bool)
         self._task = np.array([cfg.flags.index(f) for f in cfg.task_flags])
+        self._is_task = np.isin(np.arange(F), self._task)
         self._lost_steps = np.array(sorted(set(cfg.flag_lost_steps)), dtype=np.int64)
         self._inject = np.zeros(E, dtype=bool)
         self.points = np.zeros((E, F + 2, 2))
@@ -176,6 +180,15 @@ class RetrieveFlag(Scenario):
         # Delivered flags sit around the switch, one slot each, so all stay visible.
         angle = 2 * np.pi * np.arange(F) / F
         self._slot = 0.6 * cfg.switch_radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+        self._slot_pos = np.zeros((E, F, 2))  # switch_pos + slot, per episode
+        # Flat indices for the hot path: robot row of each flag's carrier is
+        # ``_flag_rows + carrier``; the (e, carrier, f) cell of ``carrying`` is
+        # ``_carry_base + carrier * F``.
+        self._flag_rows = np.repeat(np.arange(E) * N, F)
+        self._carry_base = (np.arange(E)[:, None] * N * F + np.arange(F)).reshape(-1)
+        self._flag_status = np.zeros((E, 2 * F), dtype=bool)  # carried, delivered
+        self._carrying = np.zeros(E * N * F, dtype=bool)
+        self._goal_rel = np.zeros((E, N, 2))
         return (W, H), np.array(walls, dtype=float), np.array(gates, dtype=float)
 
     def inject_flag_lost(self, env_ids=None) -> None:
@@ -185,16 +198,54 @@ class RetrieveFlag(Scenario):
         else:
             self._inject[np.asarray(env_ids, dtype=np.int64)] = True
 
+    def stage_flags(self, env_ids, state, carrier) -> np.ndarray:
+        """Start copies ``env_ids`` mid-task: their flags in ``state``, carried by ``carrier``.
+
+        For training segments that begin in a later sub-task (a flag already carried, or
+        delivered and the gate open). The gate, the observations and the reward baselines
+        follow, so the first step's rewards measure only that step's progress.
+
+        Args:
+            env_ids: ``(k,)`` copies to stage (typically just reset).
+            state: ``(k, n_flags)`` ``FLAG_AT_HOME``, ``FLAG_CARRIED`` or ``FLAG_DELIVERED``.
+            carrier: ``(k, n_flags)`` robot carrying each carried flag (ignored otherwise).
+
+        Returns:
+            ``(n_envs, n_agents, obs_dim)`` observations of every copy.
+        """
+        ids = np.asarray(env_ids, dtype=np.int64)
+        state = np.asarray(state, dtype=np.int8)
+        carrier = np.asarray(carrier, dtype=np.int64)
+        if state.shape != (len(ids), len(self.config.flags)) or carrier.shape != state.shape:
+            raise EnvConfigError(
+                f"stage_flags needs state and carrier of shape {(len(ids), len(self.config.flags))}"
+            )
+        if not np.isin(state, (FLAG_AT_HOME, FLAG_CARRIED, FLAG_DELIVERED)).all():
+            raise EnvConfigError(f"stage_flags: unknown flag state in {np.unique(state)}")
+        if ((state == FLAG_CARRIED) & ((carrier < 0) | (carrier >= self.n_agents))).any():
+            raise EnvConfigError(f"stage_flags: a carrier is not a robot 0..{self.n_agents - 1}")
+        self.flag_state[ids] = state
+        self.flag_carrier[ids] = np.where(state == FLAG_CARRIED, carrier, 0)
+        self.gate_open[ids, 0] = (state[:, self._task] == FLAG_DELIVERED).all(axis=1)
+        self.physics.set_gates(self.gate_open)
+        self.points[:, : len(self.config.flags)] = self.flag_positions()
+        self._refresh()
+        F = len(self.config.flags)
+        self._near_flag[ids] = self.point_dist[ids, :, :F] < self.config.pick_radius
+        self._at_switch[ids] = self.point_dist[ids, :, F] < self.config.switch_radius
+        self._phi[ids] = self._potential()[ids]
+        self._progress_value[ids] = self._progress()[ids]
+        return self.obs.copy()
+
     def flag_positions(self) -> np.ndarray:
         """``(n_envs, n_flags, 2)`` where each flag is now (place, carrier, or switch)."""
-        carried = np.take_along_axis(self.physics.pos, self.flag_carrier[..., None], axis=1)
-        state = self.flag_state[..., None]
-        at_switch = self.switch_pos[:, None, :] + self._slot
-        return np.where(
-            state == FLAG_CARRIED,
-            carried,
-            np.where(state == FLAG_DELIVERED, at_switch, self.flag_home),
-        )
+        state = self.flag_state.reshape(-1)
+        rows = np.add(self._flag_rows, self.flag_carrier.reshape(-1))
+        carried = self.physics.pos.reshape(-1, 2).take(rows, axis=0).reshape(-1)
+        delivered = np.repeat(state == FLAG_DELIVERED, 2)
+        out = np.where(delivered, self._slot_pos.reshape(-1), self.flag_home.reshape(-1))
+        np.copyto(out, carried, where=np.repeat(state == FLAG_CARRIED, 2))
+        return out.reshape(self.flag_home.shape)
 
     def _reset_copies(self, ids):
         F, N = len(self.config.flags), self.n_agents
@@ -202,6 +253,7 @@ class RetrieveFlag(Scenario):
         objects, robots = self._draw_cells(k, len(self.open_cells), F + 1, N)
         self.flag_home[ids] = self.open_cells[objects[:, :F]]
         self.switch_pos[ids] = self.open_cells[objects[:, F]]
+        self._slot_pos[ids] = self.switch_pos[ids][:, None, :] + self._slot
         goals, _ = self._draw_cells(k, len(self.goal_cells), N, 0)
         self.goal_pos[ids] = self.goal_cells[goals]
         self.flag_state[ids] = FLAG_AT_HOME
@@ -220,9 +272,17 @@ class RetrieveFlag(Scenario):
             self.points[:, : len(self.config.flags)] = self.flag_positions()
 
     def _measure(self):
-        goal = self.obs[..., self.observation_layout["goal"]]
-        np.subtract(self.goal_pos, self.physics.pos, out=goal)
+        goal = np.subtract(self.goal_pos, self.physics.pos, out=self._goal_rel)
         self._goal_dist = norm(goal)
+        # The goal field is the next waypoint of the geodesic the "go to goal" reward
+        # measures: the door while outside the goal region, the own goal inside. Which
+        # sub-task is current stays the policy's business; steering around the wall toward
+        # a goal seen through it was what learned policies failed at.
+        view = self.obs[..., self.observation_layout["goal"]]
+        view[...] = goal
+        outside = self.physics.pos[..., 0] < self.wall_x
+        if outside.any():
+            view[outside] = (self.door - self.physics.pos)[outside]
 
     def _update(self, previous_pos):
         cfg = self.config
@@ -233,30 +293,42 @@ class RetrieveFlag(Scenario):
         np.logical_and(near, ~self._near_flag, out=events[..., :F])
         self._near_flag = near
         changed = False
-        pick = (state == FLAG_AT_HOME) & near.any(axis=1)
+        # Any robot near each flag, as a count over robots (faster than ``any``).
+        near_any = np.einsum("enf->ef", near.view(np.int8))
+        pick = (state == FLAG_AT_HOME) & self._is_task
+        pick &= near_any > 0
         if pick.any():
             self.flag_carrier[pick] = near.argmax(axis=1)[pick]
             state[pick] = FLAG_CARRIED
             changed = True
         at_switch = self.point_dist[..., F] < cfg.switch_radius
         deliver = state == FLAG_CARRIED
-        deliver &= np.take_along_axis(at_switch, self.flag_carrier, axis=1)
+        carrier_rows = np.add(self._flag_rows, self.flag_carrier.reshape(-1))
+        deliver &= at_switch.reshape(-1).take(carrier_rows).reshape(deliver.shape)
         delivered_by = np.zeros_like(at_switch)
         if deliver.any():
             state[deliver] = FLAG_DELIVERED
             e, f = np.nonzero(deliver)
             delivered_by[e, self.flag_carrier[e, f]] = True
             changed = True
-        switch_on = (state == FLAG_DELIVERED).any(axis=1)
+        delivered = state == FLAG_DELIVERED
+        switch_on = np.einsum("ef->e", delivered.view(np.int8)) > 0
         entered = at_switch & ~self._at_switch
-        events[..., F] = delivered_by | (entered & switch_on[:, None])
+        # A robot inside the switch region that finds a flag lying delivered there sees
+        # the delivery too: without this it would enter the region (event ignored while
+        # it still searches), find the flag, and wait for a "Switch" that never comes.
+        sees = np.einsum("enf,ef->en", events[..., :F].view(np.int8), delivered.view(np.int8))
+        sees = sees > 0
+        events[..., F] = delivered_by | ((entered | sees) & at_switch & switch_on[:, None])
         # The "go to switch" sub-task is done on entering the switch region, with or
         # without a flag (the "Switch" event needs a delivery).
         self._switch_entered = entered
         self._at_switch = at_switch
         lost = self._inject.copy()
         if len(self._lost_steps):
-            lost |= np.isin(self.step_count, self._lost_steps)
+            last = len(self._lost_steps) - 1
+            slot = np.minimum(np.searchsorted(self._lost_steps, self.step_count), last)
+            lost |= self._lost_steps[slot] == self.step_count
         if cfg.flag_lost_prob > 0:
             lost |= self.rng.random(self.n_envs) < cfg.flag_lost_prob
         self._inject[:] = False
@@ -268,7 +340,10 @@ class RetrieveFlag(Scenario):
                 events[hit, :, F + 1] = True
                 self._near_flag[hit] = False  # finding it again fires the flag event again
                 changed = True
-        self.gate_open[:, 0] = (state[:, self._task] == FLAG_DELIVERED).all(axis=1)
+        if len(self._task) == 1:
+            np.equal(state[:, self._task[0]], FLAG_DELIVERED, out=self.gate_open[:, 0])
+        else:
+            self.gate_open[:, 0] = (state[:, self._task] == FLAG_DELIVERED).all(axis=1)
         in_goal = self._goal_dist < cfg.goal_radius
         np.logical_and(in_goal, ~self._in_goal, out=events[..., F + 2])
         self._in_goal = in_goal
@@ -278,13 +353,18 @@ class RetrieveFlag(Scenario):
 
     def _observe(self):
         layout = self.observation_layout
-        N = self.n_agents
+        F = len(self.config.flags)
         obs = self.obs
-        carried = self.flag_state == FLAG_CARRIED
-        obs[..., layout["flags_carried"]] = carried[:, None, :]
-        obs[..., layout["flags_delivered"]] = (self.flag_state == FLAG_DELIVERED)[:, None, :]
-        mine = carried[:, None, :] & (self.flag_carrier[:, None, :] == np.arange(N)[None, :, None])
-        obs[..., layout["carrying"]] = mine
+        status = self._flag_status  # (E, 2F): carried, delivered (adjacent fields)
+        carried = np.equal(self.flag_state, FLAG_CARRIED, out=status[:, :F])
+        np.equal(self.flag_state, FLAG_DELIVERED, out=status[:, F:])
+        start = layout["flags_carried"].start
+        obs[..., start : start + 2 * F] = status[:, None, :]
+        # carrying[e, i, f] = flag f carried by robot i: scatter the carried bits.
+        mine = self._carrying
+        mine[...] = False
+        np.put(mine, self._carry_base + self.flag_carrier.reshape(-1) * F, carried.reshape(-1))
+        obs[..., layout["carrying"]] = mine.reshape(self.n_envs, self.n_agents, F)
         obs[..., layout["gate_open"]] = self.gate_open[:, None, :]
 
     def _potential(self):
@@ -304,6 +384,9 @@ class RetrieveFlag(Scenario):
         return np.concatenate([flags, self._switch_entered[..., None], goal], axis=-1)
 
     def _progress(self):
+        if len(self._task) == 1:  # milestones picked, delivered: the flag state itself
+            state = self.flag_state[:, self._task[0]].astype(np.float64)
+            return state + self._in_goal.sum(axis=1)
         state = self.flag_state[:, self._task]
         milestones = np.stack([state >= FLAG_CARRIED, state == FLAG_DELIVERED], axis=-1)
         prefix = np.cumprod(milestones.reshape(self.n_envs, -1), axis=1).sum(axis=1)

@@ -162,6 +162,10 @@ class SearchRescue(Scenario):
         self._entered = np.zeros((E, N, T), dtype=bool)
         self.points = np.zeros((E, 2 * T, 2))
         self._low = np.full(2, cfg.robot_radius)
+        # Per-copy status rows, [found, lifted, rescued] (adjacent observation fields).
+        self._status = np.zeros((E, 3 * T), dtype=bool)
+        self._progress_weight = np.array([1] * T + [1] * T + [2] * T, dtype=np.int8)
+        self._to_bay = np.zeros((E, T))
         self._high = np.array([W, H]) - cfg.robot_radius
         return (W, H), np.array(walls, dtype=float), np.zeros((0, 4))
 
@@ -196,27 +200,38 @@ class SearchRescue(Scenario):
         # Hidden (not yet found) targets are not observed: zero their relative position.
         targets = self.observation_layout["targets"]
         self.obs[..., targets] *= np.repeat(self.found, 2, axis=1)[:, None, :]
+        # Target-to-bay distances, for rescue and shaping (targets move only before this).
+        self._to_bay = norm(self.target_pos - self.bay_pos)
 
     def _update(self, previous_pos):
         cfg = self.config
         T = cfg.n_targets
         events = self.events
+        S = cfg.scouts  # robots 0..S-1 are the scouts, the others carriers
         distance = self.point_dist[..., :T]  # (E, N, T)
         sense = distance < cfg.sensing_radius
         self._entered = sense & ~self._in_sense
-        events[..., :T] = self._entered & self.is_scout[None, :, None]
+        events[:, :S, :T] = self._entered[:, :S]
         self._in_sense = sense
-        newly_found = (sense & self.is_scout[None, :, None]).any(axis=1) & ~self.found
+        # Counts over robots stand in for ``any``/``sum`` over the short robot axis,
+        # which numpy reduces several times slower.
+        scouts_in = np.einsum("ent->et", sense[:, :S].view(np.int8))
+        newly_found = (scouts_in > 0) & ~self.found
         self.found |= newly_found
-        attached = (distance < cfg.attach_radius) & ~self.is_scout[None, :, None]
+        attached = np.zeros_like(sense)
+        np.less(distance[:, S:], cfg.attach_radius, out=attached[:, S:])
         attached &= (self.found & ~self.rescued)[:, None, :]
         if T > 1:
-            attached &= distance <= distance.min(axis=2, keepdims=True)
-        lifted = attached.sum(axis=1) >= cfg.carriers_to_lift
+            nearest = distance[..., 0].copy()
+            for t in range(1, T):  # over targets, not robots
+                np.minimum(nearest, distance[..., t], out=nearest)
+            attached &= distance <= nearest[..., None]
+        carriers = np.einsum("ent->et", attached.view(np.int8), dtype=np.int64)
+        lifted = carriers >= cfg.carriers_to_lift
         lifting = attached & lifted[:, None, :]
         events[..., T : 2 * T] = lifting & ~self._lifting
         self._lifting = lifting
-        at_bay = norm(self.target_pos - self.bay_pos) < cfg.bay_radius
+        at_bay = self._to_bay < cfg.bay_radius
         rescued_now = lifted & at_bay
         if rescued_now.any():
             self.rescued |= rescued_now
@@ -232,15 +247,23 @@ class SearchRescue(Scenario):
         layout = self.observation_layout
         obs = self.obs
         obs[..., layout["is_scout"]] = self.is_scout[None, :, None]
-        obs[..., layout["found"]] = self.found[:, None, :]
-        obs[..., layout["lifted"]] = self.lifted[:, None, :]
-        obs[..., layout["rescued"]] = self.rescued[:, None, :]
+        start = layout["found"].start  # found, lifted, rescued are adjacent fields
+        obs[..., start : start + 3 * self.config.n_targets] = self._status_rows()[:, None, :]
         obs[..., layout["attached"]] = self.attached
+
+    def _status_rows(self):
+        """``(n_envs, 3 n_targets)`` bool: found, lifted, rescued."""
+        T = self.config.n_targets
+        status = self._status
+        status[:, :T] = self.found
+        status[:, T : 2 * T] = self.lifted
+        status[:, 2 * T :] = self.rescued
+        return status
 
     def _potential(self):
         T = self.config.n_targets
         to_target = self.point_dist[..., :T]  # (E, N, T), true positions (privileged)
-        to_bay = norm(self.target_pos - self.bay_pos)[:, None, :]
+        to_bay = self._to_bay[:, None, :]
         return np.concatenate([to_target, to_target, to_target + to_bay], axis=-1)
 
     def _reached(self):
@@ -248,7 +271,8 @@ class SearchRescue(Scenario):
         return np.concatenate([self._entered, self.events[..., T : 3 * T]], axis=-1)
 
     def _progress(self):
-        milestones = self.found.sum(1) + (self.lifted | self.rescued).sum(1) + self.rescued.sum(1)
+        # found + (lifted or rescued) + rescued; a rescued target is never lifted.
+        milestones = np.einsum("et,t->e", self._status_rows().view(np.int8), self._progress_weight)
         return milestones.astype(np.float64)
 
     def _success(self):

@@ -442,6 +442,46 @@ def test_no_event_fires_exactly_when_nothing_else_does(name):
     assert fired_any
 
 
+def test_no_event_with_event_rows_longer_than_one_word():
+    # 3 targets: 9 events + "No event" span two 8-byte words of the padded event rows.
+    core = make_scenario("search_rescue", n_envs=8, seed=2, n_targets=3, n_robots=6)
+    assert len(core.event_names) == 10
+    rng = np.random.default_rng(2)
+    for step in range(60):
+        result = core.step(rng.uniform(-1, 1, (8, 6, 2)))
+        others = result.events[..., :-1].any(-1)
+        np.testing.assert_array_equal(result.events[..., -1], ~others)
+        # Events in every column, both words included, through the same marker.
+        core.events[...] = rng.random(core.events.shape) < 0.05 * (step % 3)
+        core._mark_no_event()
+        np.testing.assert_array_equal(core.events[..., -1], ~core.events[..., :-1].any(-1))
+    assert core.events[..., 8].any() or core.events[..., :8].any()
+
+
+def test_retrieve_flag_vectorized_bookkeeping_matches_per_flag_reference():
+    core = make_scenario("retrieve_flag", n_envs=6, seed=4, n_robots=4, flag_lost_prob=0.05)
+    layout = core.observation_layout
+    rng = np.random.default_rng(4)
+    F = len(core.config.flags)
+    for step in range(120):
+        if step % 20 == 0:  # stage random flag states so every branch is exercised
+            state = rng.integers(0, 3, (6, F)).astype(np.int8)
+            core.stage_flags(np.arange(6), state, rng.integers(0, 4, (6, F)))
+        result = core.step(rng.uniform(-1, 1, (6, 4, 2)), autoreset=False)
+        positions = core.flag_positions()
+        for e, f in itertools.product(range(6), range(F)):
+            s, r = core.flag_state[e, f], core.flag_carrier[e, f]
+            expected = {
+                FLAG_AT_HOME: core.flag_home[e, f],
+                FLAG_CARRIED: core.pos[e, r],
+                FLAG_DELIVERED: core.switch_pos[e] + core._slot[f],
+            }[int(s)]
+            np.testing.assert_array_equal(positions[e, f], expected)
+            for i in range(4):
+                carrying = result.obs[e, i, layout["carrying"]][f]
+                assert carrying == float(s == FLAG_CARRIED and r == i)
+
+
 def test_autoreset_returns_final_obs_and_fresh_episode():
     core = make_scenario("multi_room", n_envs=3, seed=0, max_steps=5)
     for _ in range(4):
