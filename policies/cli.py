@@ -42,6 +42,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="KEY=VALUE",
         help="scenario config overrides, e.g. n_robots=3",
     )
+    train.add_argument(
+        "--config",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="MAPPOConfig overrides, e.g. gamma=0.9 segment_steps=128 gnn.hidden=32",
+    )
     train.add_argument("-o", "--output", required=True, help="checkpoint and log folder")
     train.add_argument("--no-progress", action="store_true")
     train.set_defaults(handler=_train)
@@ -84,12 +91,40 @@ def _overrides(items: list[str]) -> tuple[tuple[str, object], ...]:
     return tuple(pairs)
 
 
+def _train_config(items: list[str]) -> dict:
+    """``--config KEY=VALUE`` pairs as MAPPOConfig keyword arguments (``gnn.KEY`` nests)."""
+    import dataclasses
+
+    from teamdfa.verify.cli import CommandError
+
+    from .gnn import GNNConfig
+    from .mappo import MAPPOConfig
+
+    fields = {f.name for f in dataclasses.fields(MAPPOConfig)} - {"gnn"}
+    gnn_fields = {f.name for f in dataclasses.fields(GNNConfig)}
+    kwargs: dict = {}
+    gnn: dict = {}
+    for key, value in _overrides(items):
+        if key.startswith("gnn."):
+            name = key[4:]
+            if name not in gnn_fields:
+                raise CommandError(f"--config: unknown GNNConfig field {name!r}")
+            gnn[name] = value
+        elif key in fields:
+            kwargs[key] = value
+        else:
+            raise CommandError(f"--config: unknown MAPPOConfig field {key!r}")
+    if gnn:
+        kwargs["gnn"] = GNNConfig(**gnn)
+    return kwargs
+
+
 def _train(args: argparse.Namespace) -> int:
-    from teamdfa.verify.cli import emit
+    from teamdfa.verify.cli import CommandError, emit
 
     from .mappo import MAPPOConfig, train
 
-    cfg = MAPPOConfig(
+    settings = dict(
         scenario=args.scenario,
         tasks=tuple(args.tasks or ()),
         method=args.method,
@@ -103,6 +138,11 @@ def _train(args: argparse.Namespace) -> int:
         log_dir=args.output,
         progress=not args.no_progress and not args.json,
     )
+    extra = _train_config(args.config)
+    clash = sorted(set(extra) & set(settings))
+    if clash:
+        raise CommandError(f"--config sets {clash}, which have their own flags")
+    cfg = MAPPOConfig(**settings, **extra)
     result = train(cfg)
     last = result.history[-1] if result.history else {}
     data = {

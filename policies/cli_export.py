@@ -5,8 +5,10 @@ policy checkpoint folder (``teamdfa train``; its frozen GRU in ``gru/`` is used 
 policy exported, as if ``--policy`` named it). ``--policy`` names a policy checkpoint
 trained with this GRU: its ``gru/`` weights must equal ``MODEL``'s (compared in float32),
 else the command refuses, since a policy reads the hidden state of *its* GRU. Writes the
-graphs and ``manifest.json`` of :mod:`teamdfa.policies.export` into ``OUT_DIR``, checks
-each in onnxruntime against torch, and prints the files and the measured differences.
+graphs, ``robot_weights.safetensors`` (for the numpy runtime
+:class:`teamdfa.policies.onboard.OnboardRobot`) and ``manifest.json`` of
+:mod:`teamdfa.policies.export` into ``OUT_DIR``, checks each graph in onnxruntime and the
+numpy runtime against torch, and prints the files and the measured differences.
 
 Exit codes: 0 written and checked; 2 bad input (unreadable checkpoint, mismatched policy,
 onnx not installed, a graph that does not match torch).
@@ -102,6 +104,10 @@ def cmd_export(args: argparse.Namespace) -> int:
             diff = result.max_abs_diff.get(graph)
             note = f"  max |ort - torch| {diff:.2e}" if diff is not None else ""
             lines.append(f"  {name:20s} sha256 {digest[:16]}{note}")
+        if "onboard" in result.max_abs_diff:
+            lines.append(
+                f"  numpy onboard runtime vs torch: max diff {result.max_abs_diff['onboard']:.2e}"
+            )
         if result.decomposition_diff is not None:
             lines.append(
                 f"  per-robot graphs vs TeamPolicy.actor: max diff {result.decomposition_diff:.2e}"

@@ -24,6 +24,11 @@ conditioning), which the robot does not have; the message is what it receives. T
 the robots compute exactly :meth:`teamdfa.policies.gnn.TeamPolicy.actor` (checked at every
 export on a random team, and in the tests).
 
+Beside the graphs, ``robot_weights.safetensors`` holds the same weights as float32 numpy
+tensors for :class:`teamdfa.policies.onboard.OnboardRobot`, a fused numpy step with no
+onnxruntime call overhead (the fastest onboard path on one CPU core,
+``bench/inference.py``), checked against torch like the graphs.
+
 A JSON manifest (``manifest.json``) beside the graphs gives an onboard runtime everything
 it needs: every graph's input/output names, shapes and dtypes, the event alphabet, the
 sub-task names, ``x_init`` and the step-0 convention, the policy's observation layout, the
@@ -41,13 +46,18 @@ Examples:
     ...                       hidden=8, command_hidden=(6,), command_dim=3)
     >>> _ = torch.manual_seed(0)
     >>> result = export_onnx(Distiller(cfg), None, tempfile.mkdtemp())
-    >>> sorted(result.files), result.max_abs_diff["gru_step"] <= 1e-5
-    (['command.onnx', 'gru_step.onnx', 'manifest.json'], True)
+    >>> sorted(result.files), max(result.max_abs_diff.values()) <= 1e-5
+    (['command.onnx', 'gru_step.onnx', 'manifest.json', 'robot_weights.safetensors'], True)
     >>> robot = OnnxRobot(result.directory)
     >>> robot.reset(robot.project([0.1, 0.2, 0.3, 0.4]))
     >>> x = robot.step([1.0, 0.0])  # event "a"
     >>> x.shape, robot.subtask in ("s0", "s1")
     ((8,), True)
+    >>> from teamdfa.policies.onboard import OnboardRobot
+    >>> fast = OnboardRobot.from_export(result.directory)  # numpy only
+    >>> fast.reset(robot.projected)
+    >>> bool(abs(fast.step([1.0, 0.0]) - x).max() <= 1e-5)
+    True
 """
 
 from __future__ import annotations
@@ -133,8 +143,9 @@ class ExportResult:
     files: dict[str, str]
     """File name -> sha256 of every file written (graphs and the manifest)."""
     max_abs_diff: dict[str, float] = field(default_factory=dict)
-    """Graph name -> max abs difference onnxruntime vs torch on the random check inputs
-    (empty when the check was off)."""
+    """Graph name -> max abs difference onnxruntime vs torch on the random check inputs,
+    and ``"onboard"`` -> the numpy runtime vs torch on a random team (empty when the check
+    was off)."""
     decomposition_diff: float | None = None
     """Max abs difference between the per-robot policy graphs (in torch) and
     ``TeamPolicy.actor`` on a random team (None without a policy)."""
@@ -227,7 +238,23 @@ def export_onnx(
                 f"the per-robot policy graphs differ from TeamPolicy.actor by {decomposition:.3g} "
                 "on a random team: teamdfa.policies.gnn changed shape; update robot_modules"
             )
-    manifest = _manifest(model, policy, config, graphs, diffs, decomposition, source)
+    # The same weights for the numpy runtime (teamdfa.policies.onboard), checked alike.
+    from safetensors.numpy import save as save_numpy
+
+    from .onboard import WEIGHTS_FILE, onboard_tensors
+
+    tensors = onboard_tensors(model, policy)
+    blobs[WEIGHTS_FILE] = save_numpy(tensors)
+    files[WEIGHTS_FILE] = hashlib.sha256(blobs[WEIGHTS_FILE]).hexdigest()
+    if config.check and NO_EVENT in model.config.events:
+        diffs["onboard"] = _onboard_diff(torch, model, policy, modules, tensors, config.seed)
+        if not diffs["onboard"] <= config.tolerance:
+            raise ExportError(
+                f"the numpy onboard runtime differs from torch by {diffs['onboard']:.3g} on a "
+                f"random team (tolerance {config.tolerance:g})"
+            )
+    weights = {"file": WEIGHTS_FILE, "sha256": files[WEIGHTS_FILE], "tensors": sorted(tensors)}
+    manifest = _manifest(model, policy, config, graphs, diffs, decomposition, source, weights)
     text = json.dumps(manifest, indent=2).encode()
     directory.mkdir(parents=True, exist_ok=True)
     for file_name, blob in blobs.items():
@@ -276,6 +303,10 @@ class OnnxRobot:
         threads: onnxruntime intra-op threads (1: one core per robot).
         max_neighbours: neighbour slots ``K`` of ``robot_act``; fewer neighbours are padded
             and masked out.
+        split_events: several event bits set in one loop step the GRU once per event in
+            alphabet order, as the simulated team does
+            (:class:`teamdfa.policies.rollout.TeamReasoner`; the distiller is trained on
+            one-hot inputs); False feeds the multi-hot vector to one ``gru_step``.
 
     Use: :meth:`project` the command once, :meth:`reset`, then every control loop
     :meth:`step` (GRU, plus the node message when there is a policy), broadcast
@@ -288,7 +319,12 @@ class OnnxRobot:
     """
 
     def __init__(
-        self, directory: str | os.PathLike, *, threads: int = 1, max_neighbours: int = 16
+        self,
+        directory: str | os.PathLike,
+        *,
+        threads: int = 1,
+        max_neighbours: int = 16,
+        split_events: bool = True,
     ) -> None:
         _, ort = _import_onnx()
         directory = Path(directory)
@@ -316,6 +352,8 @@ class OnnxRobot:
             )
         self.has_policy = "robot_act" in self.sessions
         self.max_neighbours = max_neighbours
+        self.split_events = bool(split_events)
+        self._no_event_index = self.events.index(NO_EVENT) if NO_EVENT in self.events else -1
         self.initial_state = np.asarray(gru["initial_state"], np.float32)
         if NO_EVENT not in self.events:
             raise ExportError(f"{path}: the GRU alphabet has no {NO_EVENT!r} (its step 0 input)")
@@ -376,10 +414,18 @@ class OnnxRobot:
         self._stepped = False
 
     def step(self, events: np.ndarray, obs: np.ndarray | None = None) -> np.ndarray:
-        """Step the GRU on ``events (E,)`` (multi-hot over :attr:`events`), and with a
-        policy and ``obs (O,)`` compute this loop's node and message; returns ``x_r (H,)``."""
+        """Step the GRU on ``events (E,)`` (multi-hot over :attr:`events`: once per event
+        with ``split_events``), and with a policy and ``obs (O,)`` compute this loop's node
+        and message; returns ``x_r (H,)``."""
         if self.projected is None:
             raise ExportError("call reset(projected) before step")
+        if self.split_events and np.count_nonzero(events) > 1:
+            from .onboard import _one_hot_steps
+
+            *first, events = _one_hot_steps(events, self._no_event_index)
+            for one_hot in first:
+                self._events[:] = one_hot
+                self._run("gru_step")
         self._events[:] = events
         if self.has_policy and obs is not None:
             self._obs[:] = obs
@@ -518,16 +564,28 @@ def _torch_modules():
     class RobotAct(nn.Module):
         """Phase 2: GATv2 over the robot and its neighbours, then the head.
         ``node, message (B, F)``, ``position (B, 2)``, ``neighbour_messages (B, K, F)``,
-        ``neighbour_positions (B, K, 2)``, ``neighbour_mask (B, K)`` -> ``(B, A)``."""
+        ``neighbour_positions (B, K, 2)``, ``neighbour_mask (B, K)`` [+ ``obs (B, O)`` for
+        a pointer head, ``GNNConfig.target_columns``] -> ``(B, A)``."""
 
         def __init__(self, policy) -> None:
             super().__init__()
             net = policy.actor_net
             self.attention = net.attention
             self.head = net.head
+            self.pointer = _has_pointer(policy)
+            if self.pointer:
+                self.register_buffer("target_index", net.target_index.clone(), persistent=False)
+                self.slowdown = float(net.config.target_slowdown)
 
         def forward(
-            self, node, message, position, neighbour_messages, neighbour_positions, neighbour_mask
+            self,
+            node,
+            message,
+            position,
+            neighbour_messages,
+            neighbour_positions,
+            neighbour_mask,
+            obs=None,
         ):
             attention = self.attention
             slope = attention.negative_slope
@@ -544,7 +602,12 @@ def _torch_modules():
             alpha = torch.softmax(torch.cat([own_score, scores], dim=1), dim=-1)  # self first
             messages = torch.cat([message.unsqueeze(1), others], dim=1)
             aggregated = torch.matmul(alpha.unsqueeze(1), messages).squeeze(1)
-            return self.head(torch.cat([node, nn.functional.elu(aggregated)], dim=-1))
+            out = self.head(torch.cat([node, nn.functional.elu(aggregated)], dim=-1))
+            if not self.pointer:
+                return out
+            from .gnn import point
+
+            return point(out, obs, self.target_index, self.slowdown)
 
     _CLASSES = {
         "command": CommandProjection,
@@ -600,7 +663,14 @@ def _graph_specs(model, policy, config: ExportConfig) -> dict[str, dict]:
             },
             "outputs": {"action_mean": (["batch", A], f32)},
         }
+        if _has_pointer(policy):  # the pointer head reads the targets' relative positions
+            specs["robot_act"]["inputs"]["obs"] = (["batch", obs_dim], f32)
     return specs
+
+
+def _has_pointer(policy) -> bool:
+    """Whether the actor ends in :func:`teamdfa.policies.gnn.point` (a pointer head)."""
+    return bool(getattr(policy.actor_net, "pointer", False))
 
 
 def _example_inputs(torch, spec: dict, batch: int, sizes: Mapping[str, int], rng) -> tuple:
@@ -715,6 +785,7 @@ def _decomposition_diff(torch, model, policy, modules, n_robots: int = 6, seed: 
             )
             pos = torch.cat([position[near], torch.randn(pad, 2, generator=generator)])
             mask = torch.cat([torch.ones(len(near)), torch.zeros(pad)])
+            own = (obs[r : r + 1],) if _has_pointer(policy) else ()
             got.append(
                 modules["robot_act"](
                     node[r : r + 1],
@@ -723,12 +794,71 @@ def _decomposition_diff(torch, model, policy, modules, n_robots: int = 6, seed: 
                     msgs[None],
                     pos[None],
                     mask[None],
+                    *own,
                 )[0]
             )
     return float((torch.stack(got) - expected).abs().max())
 
 
-def _manifest(model, policy, config, graphs, diffs, decomposition, source) -> dict:
+def _onboard_diff(torch, model, policy, modules, tensors, seed: int, n_robots: int = 6) -> float:
+    """Max abs difference: robots running :class:`teamdfa.policies.onboard.OnboardRobot`
+    vs the torch GRU step (hidden state and sub-task logits, from step 0 on) and
+    ``TeamPolicy.actor`` (actions), over three loops of a random team with random
+    (asymmetric) communication graphs and multi-hot events fed as one GRU step."""
+    from .onboard import OnboardConfig, OnboardRobot
+
+    cfg = model.config
+    rng = np.random.default_rng(seed + 2)
+    N, E = n_robots, cfg.n_events
+    description = None
+    if policy is not None:
+        description = {
+            "cond_dim": int(policy.cond_dim),
+            "config": dataclasses.asdict(policy.config),
+        }
+    options = OnboardConfig(max_neighbours=N, split_events=False)
+    robots = [
+        OnboardRobot(tensors, cfg.events, cfg.subtasks, description, options) for _ in range(N)
+    ]
+    projected = rng.normal(size=(N, cfg.command_dim)).astype(np.float32)
+    for robot, command in zip(robots, projected, strict=True):
+        robot.reset(command)
+    step = modules["gru_step"]
+    no_event = np.zeros((N, E), np.float32)
+    no_event[:, cfg.events.index(NO_EVENT)] = 1.0
+    command = torch.as_tensor(projected)
+    with torch.no_grad():
+        start = model.initial_state.detach().float().expand(N, -1)
+        state, _ = step(start, torch.as_tensor(no_event), command)
+    worst = float(np.abs(np.stack([r.hidden for r in robots]) - state.numpy()).max())
+    for _ in range(3):
+        events = (rng.random((N, E)) < 0.3).astype(np.float32)
+        obs = rng.normal(size=(N, policy.obs_dim)).astype(np.float32) if policy else None
+        for r, robot in enumerate(robots):
+            robot.step(events[r], None if obs is None else obs[r])
+        with torch.no_grad():
+            state, logits = step(state, torch.as_tensor(events), command)
+        got = np.stack([r.hidden for r in robots]), np.stack([r.subtask_logits for r in robots])
+        for have, want in zip(got, (state, logits), strict=True):
+            worst = max(worst, float(np.abs(have - want.numpy()).max()))
+        if policy is None:
+            continue
+        adjacency = rng.random((N, N)) < 0.5
+        actions = []
+        for r, robot in enumerate(robots):
+            near = [j for j in range(N) if adjacency[r, j] and j != r]
+            messages = np.array([robots[j].message for j in near], np.float32)
+            positions = np.array([robots[j].position for j in near], np.float32)
+            messages = messages.reshape(len(near), policy.config.hidden)
+            actions.append(robot.act(messages, positions.reshape(len(near), 2)))
+        cond = state[None] if policy.cond_dim else None
+        with torch.no_grad():
+            want = policy.actor(torch.as_tensor(obs)[None], cond, torch.as_tensor(adjacency)[None])
+        worst = max(worst, float(np.abs(np.stack(actions) - want[0][0].numpy()).max()))
+    return worst
+
+
+def _manifest(model, policy, config, graphs, diffs, decomposition, source, weights) -> dict:
     import torch
 
     cfg = model.config
@@ -753,11 +883,17 @@ def _manifest(model, policy, config, graphs, diffs, decomposition, source) -> di
             "config": dataclasses.asdict(cfg),
         },
         "graphs": graphs,
+        "weights": {
+            **weights,
+            "use": "float32 tensors (torch state-dict names) for the numpy runtime "
+            "teamdfa.policies.onboard.OnboardRobot.from_export",
+        },
         "loop": (
             "once per command: projected = command(embedding); reset: hidden = initial_state, "
             "gru_step on 'No event'. Every control loop: robot_update(hidden, events, projected, "
             "obs) -> broadcast (message, position); receive the neighbours' (message, position), "
-            "padded to K with neighbour_mask 0; robot_act(...) -> action_mean"
+            "padded to K with neighbour_mask 0; robot_act(...) -> action_mean (a pointer "
+            "head's robot_act also reads this loop's obs)"
             if policy is not None
             else "once per command: projected = command(embedding); reset: hidden = "
             "initial_state, gru_step on 'No event'; every step: gru_step on the events"
@@ -777,6 +913,9 @@ def _manifest(model, policy, config, graphs, diffs, decomposition, source) -> di
             "node_dim": policy.config.hidden,
             "action_dim": policy.config.action_dim,
             "position_slice": list(policy.config.position_slice),
+            "pointer_target_columns": (
+                list(policy.config.target_columns) if _has_pointer(policy) else []
+            ),
             "log_std": [float(x) for x in policy.log_std.detach().numpy()],
             "weights_sha256": tensor_digest(
                 {k: v for k, v in policy.state_dict().items() if k.startswith("actor_net.")}

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-__all__ = ["DenseGATv2", "GNNConfig", "GNNError", "TeamGNN", "TeamPolicy"]
+__all__ = ["DenseGATv2", "GNNConfig", "GNNError", "TeamGNN", "TeamPolicy", "point"]
 
 
 class GNNError(ValueError):
@@ -77,10 +77,34 @@ class GNNConfig:
     does not crawl where the stochastic one was pushed along by its noise."""
     position_slice: tuple[int, int] = (0, 2)
     """Columns of a robot's observation holding its own position (for edge features)."""
+    actor_ignores: tuple[int, ...] = (2, 3)
+    """Observation columns the actor never reads (its input weights on them are held at
+    zero; the critic still reads them). Default: the robot's own velocity, which is
+    its last command: an actor that reads it learns to repeat itself, and its
+    deterministic mean then decays to a standstill short of the target."""
+
+    target_columns: tuple[int, ...] = ()
+    """First column of every 2-d relative target position in a robot's observation the
+    actor may point at (empty: a plain MLP head). With targets, the actor's mean is
+    ``sum_k softmax(l)_k d_k + u``: attention logits ``l`` and a residual ``u`` from the
+    head, ``d_k`` the direction to target ``k`` (unit length beyond ``target_slowdown``).
+    The actor still picks the target from ``x_r`` (observations list every candidate);
+    what it no longer has to learn from reward is how to steer toward a chosen point."""
+    target_slowdown: float = 0.05
+    """Metres: the pointing direction shrinks linearly inside this distance of a target."""
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "target_columns", tuple(int(i) for i in self.target_columns))
+        if any(i < 0 for i in self.target_columns) or self.target_slowdown <= 0:
+            raise GNNError(
+                f"GNNConfig.target_columns must be >= 0 and target_slowdown > 0: "
+                f"{self.target_columns}, {self.target_slowdown}"
+            )
         object.__setattr__(self, "head_hidden", tuple(int(h) for h in self.head_hidden))
         object.__setattr__(self, "position_slice", tuple(int(i) for i in self.position_slice))
+        object.__setattr__(self, "actor_ignores", tuple(int(i) for i in self.actor_ignores))
+        if any(i < 0 for i in self.actor_ignores):
+            raise GNNError(f"GNNConfig.actor_ignores must be columns >= 0: {self.actor_ignores}")
         for name in ("hidden", "action_dim"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -125,15 +149,27 @@ class DenseGATv2(nn.Module):
         Returns:
             ``(B, N, dim)`` aggregated messages ``m_r``.
         """
-        messages = self.source(h).unsqueeze(1) + self.edge(relative)  # (B, N_r, N_j, dim)
-        scores = self.score(
-            nn.functional.leaky_relu(messages + self.target(h).unsqueeze(2), self.negative_slope)
-        ).squeeze(-1)  # (B, N_r, N_j)
+        # Same maths as Linear layers on (B, N, N, .) tensors, computed as broadcasts: a
+        # matmul with 1 or 2 columns, and a batched 1 x N by N x dim product, were most
+        # of a PPO minibatch's time on one core.
+        messages = self.source(h).unsqueeze(1) + self._edge(relative)  # (B, N_r, N_j, dim)
+        hidden = nn.functional.leaky_relu(
+            messages + self.target(h).unsqueeze(2), self.negative_slope
+        )
+        scores = (hidden * self.score.weight[0]).sum(-1)  # (B, N_r, N_j)
         if adjacency is not None:
             eye = torch.eye(h.shape[1], dtype=torch.bool, device=h.device)
             scores = scores.masked_fill(~(adjacency | eye), float("-inf"))
         alpha = torch.softmax(scores, dim=-1)
-        return torch.einsum("brj,brjd->brd", alpha, messages)
+        return (alpha.unsqueeze(-1) * messages).sum(2)
+
+    def _edge(self, relative: torch.Tensor) -> torch.Tensor:
+        """``self.edge(relative)`` as a sum of broadcasts over the few edge columns."""
+        weight = self.edge.weight  # (dim, edge_dim)
+        out = relative[..., 0:1] * weight[:, 0]
+        for k in range(1, weight.shape[1]):
+            out = out + relative[..., k : k + 1] * weight[:, k]
+        return out
 
 
 class TeamGNN(nn.Module):
@@ -170,8 +206,15 @@ class TeamGNN(nn.Module):
         for size in config.head_hidden:
             layers += [nn.Linear(width, size), nn.Tanh()]
             width = size
-        layers.append(nn.Linear(width, out_dim))
+        self.pointer = bool(config.target_columns) and out_dim == config.action_dim == 2
+        if self.pointer and max(config.target_columns) + 2 > obs_dim:
+            raise GNNError(f"GNNConfig.target_columns {config.target_columns} exceed obs_dim")
+        self.n_targets = len(config.target_columns) if self.pointer else 0
+        layers.append(nn.Linear(width, out_dim + self.n_targets))
         self.head = nn.Sequential(*layers)
+        if self.pointer:
+            columns = torch.tensor([[c, c + 1] for c in config.target_columns])
+            self.register_buffer("target_index", columns.reshape(-1), persistent=False)
 
     def forward(
         self, obs: torch.Tensor, cond: torch.Tensor | None, adjacency: torch.Tensor | None
@@ -191,7 +234,19 @@ class TeamGNN(nn.Module):
         position = obs[..., low:high]
         relative = position.unsqueeze(1) - position.unsqueeze(2)  # [b, r, j] = p_j - p_r
         message = self.attention(h, relative, adjacency)
-        return self.head(torch.cat([h, nn.functional.elu(message)], dim=-1))
+        out = self.head(torch.cat([h, nn.functional.elu(message)], dim=-1))
+        if not self.pointer:
+            return out
+        return point(out, obs, self.target_index, self.config.target_slowdown)
+
+
+def point(out: torch.Tensor, obs: torch.Tensor, target_index: torch.Tensor, slowdown: float):
+    """The pointer head: ``out (..., 2 + K)`` = residual and logits, ``obs (..., obs_dim)``
+    -> ``(..., 2)`` = ``residual + sum_k softmax(logits)_k * d_k``."""
+    targets = obs.index_select(-1, target_index).unflatten(-1, (-1, 2))  # (..., K, 2)
+    length = targets.norm(dim=-1, keepdim=True).clamp_min(slowdown)
+    weights = torch.softmax(out[..., 2:], dim=-1).unsqueeze(-1)
+    return out[..., :2] + (weights * targets / length).sum(-2)
 
 
 class TeamPolicy(nn.Module):
@@ -209,12 +264,29 @@ class TeamPolicy(nn.Module):
         self.obs_dim, self.cond_dim = int(obs_dim), int(cond_dim)
         self.actor_net = TeamGNN(obs_dim, cond_dim, self.config.action_dim, self.config)
         self.critic_net = TeamGNN(obs_dim, cond_dim, 1, self.config)
+        self._ignore_inputs(self.config.actor_ignores)
         self.log_std = nn.Parameter(
             torch.full((self.config.action_dim,), self.config.initial_log_std)
         )
         with torch.no_grad():  # small initial actions: PPO's usual last-layer scaling
             self.actor_net.head[-1].weight.mul_(0.01)
             self.actor_net.head[-1].bias.zero_()
+
+    def _ignore_inputs(self, columns: tuple[int, ...]) -> None:
+        """Zero the actor's input weights on ``columns`` and keep them zero (zero gradient:
+        Adam then never moves them). Kept in the weights themselves, so every consumer of
+        the weights (numpy controller, ONNX export) ignores the columns too."""
+        if not columns:
+            return
+        if max(columns) >= self.obs_dim:
+            raise GNNError(f"GNNConfig.actor_ignores {columns} exceeds obs_dim {self.obs_dim}")
+        net = self.actor_net
+        weight = net.observation.weight if net.film else net.encoder[0].weight
+        mask = torch.ones_like(weight)
+        mask[:, list(columns)] = 0.0
+        with torch.no_grad():
+            weight.mul_(mask)
+        weight.register_hook(lambda grad: grad * mask)
 
     def actor(
         self, obs: torch.Tensor, cond: torch.Tensor | None, adjacency: torch.Tensor | None

@@ -8,10 +8,14 @@ minibatch. The loop follows cleanrl's ``ppo.py`` top to bottom in :func:`train`.
 
 As in the paper, training runs on *short segments of individual sub-tasks with
 randomized sub-task and reward*: every segment samples a task of the scenario, a
-command, and a random event prefix per robot fed to its GRU copy, so robots start in
-random sub-tasks; each robot's reward is the shaped environment reward of the sub-task
-its own GRU copy decodes (:class:`teamdfa.policies.rollout.SubtaskMap`); the GRU copies
-keep stepping on the aggregated events, so a segment also crosses sub-task boundaries.
+command, and a start state of the task automaton per robot (uniform over the
+non-accepting states; the GRU copy is fed a shortest word reaching it), and the scenario
+is staged to match (retrieve-the-flag: the flag carried, or delivered and the gate open),
+so segments of every sub-task, the last one included, are trained on; each robot's reward is the shaped
+environment reward of the sub-task its own GRU copy decodes
+(:class:`teamdfa.policies.rollout.SubtaskMap`) plus ``advance_bonus`` when its automaton
+moves deeper; the GRU copies keep stepping on the aggregated events, so a segment also
+crosses sub-task boundaries.
 One policy thus covers every sub-task of the scenario, and selects its target from
 ``x_r`` alone (observations list every candidate target).
 
@@ -65,6 +69,7 @@ from .rollout import (
     TeamReasoner,
     env_subtask_weights,
     scenario_roles,
+    shortest_words,
     task_env_overrides,
 )
 
@@ -75,6 +80,7 @@ __all__ = [
     "TrainError",
     "TrainResult",
     "load_policy",
+    "target_columns",
     "train",
 ]
 
@@ -116,10 +122,22 @@ class MAPPOConfig:
     """Team frames (copy-steps) to train for."""
     segment_steps: int = 200
     """Length of a training segment (the scenario's ``max_steps`` while training)."""
-    max_prefix: int = 3
-    """Random event prefix length (0..max_prefix) fed to the GRU copies at segment start."""
+    max_prefix: int = 8
+    """Segments start each robot in a non-accepting task-automaton state drawn uniformly
+    from those a word of at most ``max_prefix`` events reaches; its GRU copy is fed that
+    (shortest) word and the scenario is staged to match (``_Setup._stage``). 0: every
+    segment starts at the initial state."""
     independent_subtask_prob: float = 0.5
-    """Probability that a segment draws each robot's prefix independently (else shared)."""
+    """Probability that a segment draws each robot's start state independently (else one
+    state for the whole team)."""
+    pointer_head: bool = False
+    """Give the actor a pointer head over the scenario's candidate targets (every landmark
+    field and the own goal; ``GNNConfig.target_columns``, filled in from the scenario's
+    observation layout when empty). False: a plain MLP head."""
+    advance_bonus: float = 1.0
+    """Reward to a robot when its GRU copy moves to a deeper automaton state (nearer the
+    task's end). It replaces the scenario's per-sub-task ``reach_bonus`` (set to 0 while
+    training), which a robot could farm by leaving and re-entering its target region."""
     train_commands: bool = True
     """Sample the tasks' training paraphrases (False: the canonical command only; forced
     for compiled GRUs, which are exact on the canonical embeddings only)."""
@@ -230,6 +248,14 @@ class TrainResult:
         return trained / self.wall_s if self.wall_s > 0 else 0.0
 
 
+def target_columns(env) -> tuple[int, ...]:
+    """First column of every 2-d target position in ``env``'s observation layout: its
+    landmark fields (``points_fields``) and the own goal, when it has one."""
+    layout = env.observation_layout
+    fields = [*getattr(env, "points_fields", ()), *(["goal"] if "goal" in layout else [])]
+    return tuple(c for name in fields for c in range(layout[name].start, layout[name].stop, 2))
+
+
 def default_tasks(scenario: str) -> tuple[str, ...]:
     """The task ids trained on by default: every library task of the scenario."""
     library = load_library()
@@ -257,6 +283,10 @@ def train(cfg: MAPPOConfig, env_fn: EnvFn | None = None) -> TrainResult:
 
     # ---- tasks, environments, GRU copies
     setup = _Setup(cfg, env_fn)
+    if cfg.pointer_head and not cfg.gnn.target_columns:
+        columns = target_columns(setup.envs.parts[0])
+        cfg = dataclasses.replace(cfg, gnn=dataclasses.replace(cfg.gnn, target_columns=columns))
+        setup.cfg = cfg
     envs, B, N = setup.envs, setup.n_envs, setup.n_agents
     policy = TeamPolicy(envs.obs_dim, setup.cond_dim, cfg.gnn).to(device)
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate, eps=1e-5)
@@ -320,7 +350,7 @@ def train(cfg: MAPPOConfig, env_fn: EnvFn | None = None) -> TrainResult:
                 reward = setup.rewards(result)
                 done = result.terminated | result.truncated
                 truncated = result.truncated & ~result.terminated
-                setup.step_gru(result)
+                reward += setup.step_gru(result)
                 if truncated.any():  # bootstrap the cut-off segment from its last state
                     ids = np.flatnonzero(truncated)
                     final_cond = setup.cond()
@@ -339,7 +369,7 @@ def train(cfg: MAPPOConfig, env_fn: EnvFn | None = None) -> TrainResult:
                     finished_success.extend(result.success[ids].astype(float).tolist())
                     episode_return[ids] = 0
                     setup.reset_copies(ids, rng)
-                obs, adjacency = result.obs, result.adjacency
+                obs, adjacency = setup.observations(result.obs), result.adjacency
 
             # ---- advantages (GAE on denormalized values)
             with torch.no_grad():
@@ -474,6 +504,8 @@ class _Setup:
         self.tasks = tasks
         overrides = dict(cfg.env_overrides)
         overrides["max_steps"] = cfg.segment_steps
+        # The automaton's advance bonus replaces the per-sub-task reach bonus (farmable).
+        overrides.setdefault("reach_bonus", 0.0)
         # Tasks that need different scenario settings (retrieve-the-flag's task_flags)
         # get their own batch of copies; the copies are split evenly over the groups.
         groups: dict[str, list[int]] = {}
@@ -531,11 +563,19 @@ class _Setup:
         )
         self.final_weights = np.stack([_final_weights(cfg.scenario, self.envs) for _ in tasks])
         model_events = self.model.config.events
-        self.prefix_events = [
-            np.array([model_events.index(e) for e in task.relevant_events if e in model_events])
+        #: per task: (state, word of GRU event indices reaching it) for every start state
+        self.start_words = [
+            [
+                (q, np.array([model_events.index(e) for e in word], dtype=np.int64))
+                for q, word in shortest_words(task.dfa, model_events, cfg.max_prefix).items()
+                # Accepting states are reached within segments anyway; starting there
+                # (a reward identical to the last sub-task's, or none) wastes segments.
+                if q not in task.dfa.accepting or q == task.dfa.initial
+            ]
             for task in tasks
         ]
         self.task_index = np.zeros((self.n_envs, self.n_agents), dtype=np.int64)
+        self._restage: np.ndarray | None = None
 
     # ---- resets
     def reset_all(self, seed: int, rng: np.random.Generator):
@@ -545,7 +585,7 @@ class _Setup:
         if self.language_free is not None:
             self.language_free.state = None
         self.reset_copies(np.arange(self.n_envs), rng, first=True)
-        return obs, self.envs.adjacency()
+        return self.observations(obs), self.envs.adjacency()
 
     def reset_copies(self, ids: np.ndarray, rng: np.random.Generator, first: bool = False):
         """New segment in copies ``ids`` (their environments were reset already)."""
@@ -563,12 +603,62 @@ class _Setup:
                 table = self.projected[tasks[i, r]]
                 projected[i, r] = table[rng.integers(len(table))]
         self.reasoner.reset(projected, None if first else ids)
-        words = self._prefixes(tasks, rng)
+        words, deepest = self._prefixes(tasks, rng)
         self.reasoner.advance(words, None if first else ids)
         if self.language_free is not None:
             blank = self.mean_projected.expand(k, N, -1)
             self.language_free.reset(blank, None if first else ids)
             self.language_free.advance(words, None if first else ids)
+        self._stage(ids, words, deepest)
+
+    def observations(self, obs: np.ndarray) -> np.ndarray:
+        """``obs (B, N, obs_dim)`` with the copies staged since the last call refreshed."""
+        if self._restage is not None and len(self._restage):
+            obs = obs.copy()
+            obs[self._restage] = self.envs.current_obs()[self._restage]
+        self._restage = None
+        return obs
+
+    def _stage(self, ids: np.ndarray, words: np.ndarray, deepest: np.ndarray) -> None:
+        """Make the scenario match the start states: retrieve-the-flag's flags replay the
+        word of the robot deepest in its automaton (a found flag is carried by that robot,
+        ``Switch`` delivers the carried flags and opens the gate, ``Flag lost`` drops them).
+        Scenarios without a staging hook start every segment from their reset state."""
+        if self.cfg.scenario != "retrieve_flag" or not hasattr(self.envs.parts[0], "stage_flags"):
+            return
+        from teamdfa.envs.retrieve_flag import FLAG_AT_HOME, FLAG_CARRIED, FLAG_DELIVERED
+
+        events = self.model.config.events
+        staged = []
+        for g, part in enumerate(self.envs.parts):
+            mine = np.flatnonzero(self.copy_group[ids] == g)
+            if not len(mine):
+                continue
+            flags = part.config.flags
+            task_flags = {flags.index(f) for f in part.config.task_flags}
+            state = np.full((len(mine), len(flags)), FLAG_AT_HOME, dtype=np.int8)
+            carrier = np.zeros((len(mine), len(flags)), dtype=np.int64)
+            for row, i in enumerate(mine):
+                robot = int(deepest[i])
+                for code in words[i, robot]:
+                    name = events[code] if code >= 0 else ""
+                    if name in flags and flags.index(name) in task_flags:
+                        f = flags.index(name)
+                        if state[row, f] == FLAG_AT_HOME:
+                            state[row, f], carrier[row, f] = FLAG_CARRIED, robot
+                    elif name == "Switch":
+                        state[row][state[row] == FLAG_CARRIED] = FLAG_DELIVERED
+                    elif name == "Flag lost":
+                        state[row][state[row] == FLAG_CARRIED] = FLAG_AT_HOME
+            moved = (state != FLAG_AT_HOME).any(axis=1)
+            if moved.any():
+                local = ids[mine[moved]] - self.envs.offsets[g]
+                part.stage_flags(local, state[moved], carrier[moved])
+                staged.append(ids[mine[moved]])
+        if staged:
+            new = np.concatenate(staged)
+            old = self._restage if self._restage is not None else np.zeros(0, np.int64)
+            self._restage = np.union1d(old, new)
 
     def _robot_tasks(self, e: int, candidates: list[int], rng) -> np.ndarray:
         if self.cfg.scenario == "multi_room":
@@ -584,26 +674,36 @@ class _Setup:
             return np.array([by_room.get(int(room), candidates[0]) for room in rooms])
         return np.full(self.n_agents, candidates[rng.integers(len(candidates))])
 
-    def _prefixes(self, tasks: np.ndarray, rng) -> np.ndarray:
+    def _prefixes(self, tasks: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
+        """Start-state words ``(k, N, L)`` (``-1`` padded) and the deepest robot ``(k,)``.
+
+        Each robot's start state is uniform over its task's states within ``max_prefix``
+        events; shared (one draw for the team) unless the segment is independent."""
         cfg = self.cfg
         k, N = tasks.shape
         L = max(cfg.max_prefix, 1)
         words = np.full((k, N, L), -1, dtype=np.int64)
+        deepest = np.zeros(k, dtype=np.int64)
         if cfg.max_prefix == 0:
-            return words
+            return words, deepest
         for i in range(k):
             independent = rng.random() < cfg.independent_subtask_prob
-            shared = None
+            shared: int | None = None
+            lengths = np.zeros(N, dtype=np.int64)
             for r in range(N):
-                if shared is not None and not independent:
-                    words[i, r] = shared
-                    continue
-                alphabet = self.prefix_events[tasks[i, r]]
-                length = rng.integers(0, cfg.max_prefix + 1)
-                if length and len(alphabet):
-                    words[i, r, :length] = rng.choice(alphabet, size=length)
-                shared = words[i, r].copy()
-        return words
+                options = self.start_words[tasks[i, r]]
+                same_task = r > 0 and tasks[i, r] == tasks[i, 0]
+                if shared is not None and same_task and not independent:
+                    choice = shared
+                else:
+                    choice = int(rng.integers(len(options)))
+                if r == 0:
+                    shared = choice
+                word = options[choice][1]
+                words[i, r, : len(word)] = word
+                lengths[r] = len(word)
+            deepest[i] = int(np.argmax(lengths))
+        return words, deepest
 
     # ---- per step
     def cond(self) -> torch.Tensor | None:
@@ -612,10 +712,20 @@ class _Setup:
         source = self.language_free if self.language_free is not None else self.reasoner
         return source.state.float()
 
-    def step_gru(self, result) -> None:
+    def step_gru(self, result) -> np.ndarray:
+        """Step the GRU copies on the step's events; returns the ``(B, N)`` advance bonus."""
+        before = self.reasoner.classes().numpy()
         self.reasoner.step(result.events, result.adjacency)
         if self.language_free is not None:
             self.language_free.step(result.events, result.adjacency)
+        if self.cfg.method == "vanilla-rl" or not self.cfg.advance_bonus:
+            return np.zeros((self.n_envs, self.n_agents), dtype=np.float32)
+        after = self.reasoner.classes().numpy()
+        depth = self.map.depth[self.task_index]  # (B, N, n_classes)
+        gain = np.take_along_axis(depth, after[..., None], -1) > np.take_along_axis(
+            depth, before[..., None], -1
+        )
+        return (self.cfg.advance_bonus * gain[..., 0]).astype(np.float32)
 
     def rewards(self, result) -> np.ndarray:
         """``(B, N)`` rewards of the step just taken (before the GRU copies step)."""
@@ -691,6 +801,10 @@ class _Concat:
 
     def subtask_rewards(self) -> np.ndarray:
         return np.concatenate([p.subtask_rewards() for p in self.parts])
+
+    def current_obs(self) -> np.ndarray:
+        """``(B, N, obs_dim)`` the copies' observations now (after any staging)."""
+        return np.concatenate([p.obs for p in self.parts])
 
     def contacts(self) -> np.ndarray:
         """``(B, N)`` robot-robot contacts of each robot now."""
@@ -870,7 +984,7 @@ def load_policy(directory: str | Path) -> LoadedPolicy:
     if data.get("schema") != "teamdfa.policy/1":
         raise TrainError(f"{path}: schema {data.get('schema')!r}, expected 'teamdfa.policy/1'")
     mappo = dict(data["mappo"])
-    mappo["gnn"] = GNNConfig(**mappo["gnn"])
+    mappo["gnn"] = GNNConfig(**{"actor_ignores": (), **mappo["gnn"]})  # older checkpoints
     cfg = MAPPOConfig(**mappo)
     policy = TeamPolicy(data["obs_dim"], data["cond_dim"], cfg.gnn)
     try:

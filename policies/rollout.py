@@ -60,6 +60,7 @@ __all__ = [
     "own_events",
     "rollout_command",
     "run_team",
+    "shortest_words",
     "task_env_overrides",
 ]
 
@@ -215,8 +216,14 @@ class TeamReasoner:
         bits[..., self.no_event] = ~bits.any(axis=-1)
         if self.event_drop > 0:
             bits &= self.rng.random(bits.shape) >= self.event_drop
-        inputs = torch.as_tensor(bits, dtype=self.dtype, device=self.device)
-        self.state = self._cell(inputs, self.state, self.projected)
+        for inputs, active in _one_hot_steps(bits, self.no_event):
+            inputs_t = torch.as_tensor(inputs, dtype=self.dtype, device=self.device)
+            new = self._cell(inputs_t, self.state, self.projected)
+            if active is None:
+                self.state = new
+            else:
+                keep = torch.as_tensor(active, device=self.device).unsqueeze(-1)
+                self.state = torch.where(keep, new, self.state)
         return self.state
 
     @torch.no_grad()
@@ -229,6 +236,31 @@ class TeamReasoner:
         B, N = inputs.shape[:2]
         x = torch.cat([inputs, projected], dim=-1).reshape(B * N, -1)
         return self.cell(x, state.reshape(B * N, -1)).reshape(B, N, -1)
+
+
+def _one_hot_steps(bits: np.ndarray, no_event: int):
+    """Split multi-hot GRU inputs into one-hot steps: ``[(inputs (..., E), active (...) | None)]``.
+
+    A robot that hears several events in one environment step (its own and its
+    neighbours', OR-aggregated) steps its GRU once per event, in the GRU alphabet's order;
+    the others keep their state during the extra steps (``active`` False). The distiller
+    is trained, and a compiled GRU is exact, on one-hot (or all-zero, dropped) inputs
+    only: a multi-hot vector drove compiled GRUs into states of no automaton.
+    """
+    events = bits.copy()
+    events[..., no_event] = False
+    counts = events.sum(axis=-1)
+    if counts.max(initial=0) <= 1:
+        return [(bits, None)]
+    steps = []
+    order = np.cumsum(events, axis=-1)  # rank of each set bit among the robot's events
+    first = bits.copy()
+    first[events] = False
+    first |= events & (order == 1)
+    steps.append((first, None))
+    for k in range(2, int(counts.max()) + 1):
+        steps.append((events & (order == k), counts >= k))
+    return steps
 
 
 # ------------------------------------------------------------------- sub-task mapping
@@ -305,6 +337,9 @@ class SubtaskMap:
     """``(n_tasks, n_agents, n_classes, n_env_subtasks)`` float32."""
     task_ids: tuple[str, ...] = field(default_factory=tuple)
     """Task ids, in the first axis's order."""
+    depth: np.ndarray | None = None
+    """``(n_tasks, n_classes)`` int: events on a shortest path from the task's initial state
+    to the state class ``c`` names (-1 where it names none); rising depth = progress."""
 
     @classmethod
     def build(
@@ -318,13 +353,16 @@ class SubtaskMap:
     ) -> SubtaskMap:
         """Map every ``(task, robot, class)``; ``roles[r]`` picks robot ``r``'s role view."""
         weights = np.zeros((len(tasks), n_agents, len(classes), len(env_subtasks)), np.float32)
+        depth = np.full((len(tasks), len(classes)), -1, dtype=np.int64)
         for t, task in enumerate(tasks):
             names = {str(label): q for q, label in enumerate(task.dfa.labels)}
             names.update({text: q for q, text in enumerate(task.descriptions)})
+            distance = {q: len(w) for q, w in shortest_words(task.dfa).items()}
             for c, name in enumerate(classes):
                 q = names.get(str(name))
                 if q is None:
                     continue
+                depth[t, c] = distance.get(q, -1)
                 for r in range(n_agents):
                     label = task.dfa.labels[q]
                     if task.role_labels:
@@ -334,7 +372,7 @@ class SubtaskMap:
                     weights[t, r, c] = env_subtask_weights(
                         label, task.scenario, env_subtasks, env_config
                     )
-        return cls(weights, tuple(task.id for task in tasks))
+        return cls(weights, tuple(task.id for task in tasks), depth)
 
     def rewards(
         self, subtask_rewards: np.ndarray, task_index: np.ndarray, classes: np.ndarray
@@ -344,6 +382,45 @@ class SubtaskMap:
         agents = np.arange(subtask_rewards.shape[1])[None, :]
         w = self.weights[task_index, agents, classes]  # (B, N, S)
         return np.einsum("bns,bns->bn", w, subtask_rewards).astype(np.float32)
+
+
+def shortest_words(
+    dfa, events: Sequence[str] | None = None, max_length: int | None = None
+) -> dict[int, tuple[str, ...]]:
+    """A shortest event word from ``dfa``'s initial state to every state it reaches.
+
+    Breadth-first over the DFA's events (those in ``events`` when given, never
+    ``"No event"``), in alphabet order, so the words are deterministic; states further
+    than ``max_length`` events are left out.
+
+    Examples:
+        >>> from teamdfa.automata.dfa import DFA
+        >>> d = DFA.from_dict({"a": {"x": "b"}, "b": {"y": "c"}, "c": {}},
+        ...                   events=("x", "y", "No event"), initial="a", accepting={"c"})
+        >>> shortest_words(d)
+        {0: (), 1: ('x',), 2: ('x', 'y')}
+        >>> shortest_words(d, max_length=1)
+        {0: (), 1: ('x',)}
+    """
+    allowed = [
+        (i, name)
+        for i, name in enumerate(dfa.events)
+        if name != NO_EVENT and (events is None or name in events)
+    ]
+    words: dict[int, tuple[str, ...]] = {int(dfa.initial): ()}
+    frontier = [int(dfa.initial)]
+    while frontier:
+        following = []
+        for q in frontier:
+            if max_length is not None and len(words[q]) >= max_length:
+                continue
+            for i, name in allowed:
+                successor = int(dfa.table[q, i])
+                if successor not in words:
+                    words[successor] = (*words[q], name)
+                    following.append(successor)
+        frontier = following
+    return dict(sorted(words.items()))
 
 
 def task_env_overrides(task: Task) -> dict:
@@ -618,14 +695,30 @@ class RobotController:
         self.head = [(array(m.weight), array(m.bias)) for m in net.head if hasattr(m, "weight")]
         self.low, self.high = net.config.position_slice
         self.gain = float(net.config.action_gain)
+        self.targets = np.array(
+            [[c, c + 1] for c in net.config.target_columns] if net.pointer else [], np.int64
+        ).reshape(-1, 2)
+        self.slowdown = float(net.config.target_slowdown)
         initial = array(model.initial_state) if model.initial_state.numel() else None
         self.x = np.zeros(self.hidden_size, np.float32) if initial is None else initial.copy()
+        self.no_event = model.config.events.index(NO_EVENT)
         no_event = np.zeros(self.n_events, np.float32)
-        no_event[model.config.events.index(NO_EVENT)] = 1.0
+        no_event[self.no_event] = 1.0
         self.step_gru(no_event)
 
     def step_gru(self, bits: np.ndarray) -> np.ndarray:
-        """Step the GRU copy on ``bits (n_model_events,)``; returns ``x_r (hidden,)``."""
+        """Step the GRU copy on ``bits (n_model_events,)``; returns ``x_r (hidden,)``.
+
+        Several events at once step the GRU once per event, in alphabet order (as
+        :meth:`TeamReasoner.step` does).
+        """
+        if np.count_nonzero(bits) > 1:
+            for one_hot, _active in _one_hot_steps(np.asarray(bits) > 0, self.no_event):
+                self._step_one(one_hot.astype(np.float32))
+            return self.x
+        return self._step_one(bits)
+
+    def _step_one(self, bits: np.ndarray) -> np.ndarray:
         H = self.hidden_size
         gi = self.w_events @ bits
         gi += self.b_input
@@ -654,13 +747,21 @@ class RobotController:
             h = np.tanh(self.w_enc @ np.concatenate([obs, cond]) + self.b_enc)
         return h, self.w_src @ h + self.b_src, obs[self.low : self.high]
 
-    def act(self, own: tuple, sources: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    def act(
+        self,
+        own: tuple,
+        sources: np.ndarray,
+        positions: np.ndarray,
+        obs: np.ndarray | None = None,
+    ) -> np.ndarray:
         """The scenario command (``action_gain`` x policy mean) from the messages.
 
         Args:
             own: this robot's :meth:`broadcast` message.
             sources: ``(k, dim)`` the neighbours' ``W_l h_j + b``.
             positions: ``(k, 2)`` the neighbours' positions.
+            obs: ``(obs_dim,)`` this robot's observation (needed by a pointer head,
+                ``GNNConfig.target_columns``).
         """
         h, source, p = own
         messages = np.empty((len(sources) + 1, len(source)), np.float32)
@@ -678,4 +779,12 @@ class RobotController:
             out = w @ out + b
             if k < last:
                 out = np.tanh(out)
+        if len(self.targets):
+            if obs is None:
+                raise RolloutError("this policy points at targets: pass act(..., obs=...)")
+            targets = np.asarray(obs, np.float32)[self.targets]  # (K, 2)
+            length = np.maximum(np.sqrt((targets**2).sum(-1, keepdims=True)), self.slowdown)
+            logits = out[2:]
+            weights = np.exp(logits - logits.max())
+            out = out[:2] + (weights / weights.sum()) @ (targets / length)
         return out * self.gain

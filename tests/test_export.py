@@ -1,7 +1,8 @@
 """ONNX export: graphs check out, onnxruntime matches torch, the robots reproduce the team.
 
 Real onnx / onnxruntime sessions, real (small) distillers and GATv2 policies, and a real
-MAPPO checkpoint for the CLI. Runtime about 20 s on a loaded 2-core machine.
+MAPPO checkpoint for the CLI; the numpy onboard runtime against torch and onnxruntime.
+Runtime about 30 s on a loaded 2-core machine.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ ort = pytest.importorskip("onnxruntime")
 
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
+from safetensors.numpy import load as load_numpy  # noqa: E402
 from teamdfa.automata.library import load_library  # noqa: E402
 from teamdfa.extract.checkpoint import save_model  # noqa: E402
 from teamdfa.extract.compile import compile_dfa  # noqa: E402
@@ -36,6 +38,12 @@ from teamdfa.policies.export import (  # noqa: E402
     tensor_digest,
 )
 from teamdfa.policies.gnn import GNNConfig, TeamPolicy  # noqa: E402
+from teamdfa.policies.onboard import (  # noqa: E402
+    WEIGHTS_FILE,
+    OnboardConfig,
+    OnboardError,
+    OnboardRobot,
+)
 from teamdfa.verify.cli import main  # noqa: E402
 
 torch.set_num_threads(1)
@@ -63,7 +71,7 @@ def _distiller(encoder: str = "mlp", seed: int = 0) -> Distiller:
 
 def _policy(cond_dim: int, seed: int = 0, **gnn) -> TeamPolicy:
     torch.manual_seed(seed)
-    policy = TeamPolicy(OBS_DIM, cond_dim, GNNConfig(hidden=16, head_hidden=(16,), **gnn))
+    policy = TeamPolicy(OBS_DIM, cond_dim, GNNConfig(**{"hidden": 16, "head_hidden": (16,), **gnn}))
     with torch.no_grad():  # undo the 0.01 initial scaling, so differences are visible
         policy.actor_net.head[-1].weight.normal_()
         policy.actor_net.head[-1].bias.normal_()
@@ -88,9 +96,17 @@ def test_export_writes_checked_graphs_and_a_manifest_that_describes_them(exporte
         "gru_step.onnx",
         "robot_update.onnx",
         "robot_act.onnx",
+        WEIGHTS_FILE,
         MANIFEST_FILE,
     }
     manifest = json.loads((folder / MANIFEST_FILE).read_text())
+    weights = load_numpy((folder / WEIGHTS_FILE).read_bytes())
+    assert manifest["weights"]["file"] == WEIGHTS_FILE
+    assert manifest["weights"]["sha256"] == result.files[WEIGHTS_FILE]
+    assert manifest["weights"]["tensors"] == sorted(weights)
+    assert {"gru.weight_hh_l0", "initial_state", "actor_net.head.2.bias"} <= set(weights)
+    assert not any(name.startswith("critic_net.") for name in weights)
+    assert result.max_abs_diff["onboard"] <= 1e-5
     assert manifest["schema"] == "teamdfa.onnx/1" and manifest["opset"] >= 17
     assert manifest["gru"]["events"] == list(EVENTS)
     assert manifest["gru"]["subtasks"] == ["find", "carry", "goal"]
@@ -246,7 +262,7 @@ def test_a_team_of_onboard_runtimes_computes_the_team_policy(exported):
     model, policy, _, folder = exported
     model = model.float()
     N = 5
-    robots = [OnnxRobot(folder, max_neighbours=N + 2) for _ in range(N)]
+    robots = [OnnxRobot(folder, max_neighbours=N + 2, split_events=False) for _ in range(N)]
     rng = np.random.default_rng(11)
     embedding = rng.normal(size=(N, 12)).astype(np.float32)
     for robot, e in zip(robots, embedding, strict=True):
@@ -283,13 +299,17 @@ def test_a_team_of_onboard_runtimes_computes_the_team_policy(exported):
 
 @pytest.mark.parametrize(
     "cond_dim, gnn",
-    [(0, {}), (24, {"film": False}), (24, {"film": False, "cond_hidden": 0})],
-    ids=["unconditioned", "concat", "concat-raw"],
-)
+    [(0, {}), (24, {"film": False}), (24, {"film": False, "cond_hidden": 0}),
+     (24, {"target_columns": (4, 6)})],
+    ids=["unconditioned", "concat", "concat-raw", "pointer"],
+)  # fmt: skip
 def test_every_policy_variant_exports_and_decomposes(tmp_path, cond_dim, gnn):
     result = export_onnx(_distiller(), _policy(cond_dim, **gnn), tmp_path)
     assert max(result.max_abs_diff.values()) <= 1e-5
     assert result.decomposition_diff <= 1e-5
+    pointer = result.manifest["policy"]["pointer_target_columns"]
+    act_inputs = [i["name"] for i in result.manifest["graphs"]["robot_act"]["inputs"]]
+    assert ("obs" in act_inputs) == bool(pointer) == ("target_columns" in gnn)
     assert result.manifest["policy"]["conditioning"] == (
         "none" if cond_dim == 0 else "gru hidden state"
     )
@@ -298,7 +318,7 @@ def test_every_policy_variant_exports_and_decomposes(tmp_path, cond_dim, gnn):
 def test_gru_only_export_with_token_encoder_matches_torch(tmp_path):
     model = _distiller("tokens")
     result = export_onnx(model, None, tmp_path, ExportConfig(check_token_length=9))
-    assert set(result.max_abs_diff) == {"command", "gru_step"}
+    assert set(result.max_abs_diff) == {"command", "gru_step", "onboard"}
     assert max(result.max_abs_diff.values()) <= 1e-5
     rng = np.random.default_rng(0)
     embedding = rng.normal(size=(3, 12)).astype(np.float32)
@@ -361,6 +381,248 @@ def test_bad_inputs_raise_one_clear_error(tmp_path):
             export_onnx(_distiller(), None, tmp_path, ExportConfig(exporter="dynamo"))
 
 
+# ------------------------------------------------------------ numpy onboard runtime
+def _team_loop(robots, events, obs, adjacency, feature_dim=16):
+    """Every robot steps, broadcasts, then acts on its neighbours' messages."""
+    for r, robot in enumerate(robots):
+        robot.step(events[r], obs[r])
+    actions = []
+    for r, robot in enumerate(robots):
+        near = [j for j in range(len(robots)) if adjacency[r, j] and j != r]
+        messages = np.array([robots[j].message for j in near]).reshape(len(near), feature_dim)
+        positions = np.array([robots[j].position for j in near]).reshape(len(near), 2)
+        actions.append(robot.act(messages, positions))
+    return np.stack(actions)
+
+
+@pytest.mark.parametrize("n_robots", [1, 3, 6, 12])
+def test_onboard_robots_compute_the_team_policy_at_every_team_size(exported, n_robots):
+    """The numpy runtime, loaded from the export folder: GRU copies and actions equal the
+    distiller's GRU and TeamPolicy.actor on the whole team, to 1e-5."""
+    model, policy, _, folder = exported
+    options = OnboardConfig(max_neighbours=n_robots, split_events=False)
+    robots = [OnboardRobot.from_export(folder, options) for _ in range(n_robots)]
+    rng = np.random.default_rng(n_robots)
+    projected = rng.normal(size=(n_robots, 6)).astype(np.float32)
+    for robot, command in zip(robots, projected, strict=True):
+        robot.reset(command)
+    P = torch.as_tensor(projected)
+    with torch.no_grad():
+        no_event = torch.zeros(n_robots, 1, len(EVENTS))
+        no_event[..., EVENTS.index("No event")] = 1.0
+        state = model.float()(no_event, None, projected=P)[1][:, 0]
+    assert np.abs(np.stack([r.hidden for r in robots]) - state.numpy()).max() <= 1e-5
+    for _ in range(3):
+        events = (rng.random((n_robots, len(EVENTS))) < 0.3).astype(np.float32)
+        obs = (rng.normal(size=(n_robots, OBS_DIM)) * 3).astype(np.float32)
+        adjacency = rng.random((n_robots, n_robots)) < 0.6
+        actions = _team_loop(robots, events, obs, adjacency)
+        with torch.no_grad():
+            logits, state = model(torch.as_tensor(events)[:, None], None, state, projected=P)
+            state, logits = state[:, 0], logits[:, 0]
+            team, _ = policy.actor(
+                torch.as_tensor(obs)[None], state[None], torch.as_tensor(adjacency)[None]
+            )
+        assert np.abs(np.stack([r.hidden for r in robots]) - state.numpy()).max() <= 1e-5
+        logits_np = np.stack([r.subtask_logits for r in robots])
+        assert np.abs(logits_np - logits.numpy()).max() <= 1e-5
+        assert np.abs(actions - team[0].numpy()).max() <= 1e-5
+        assert float(team.abs().max()) > 1e-2  # not trivially equal
+        assert [r.subtask for r in robots] == [model.config.subtasks[c] for c in logits.argmax(-1)]
+
+
+@pytest.mark.parametrize(
+    "cond_dim, gnn",
+    [(0, {}), (24, {"film": False}), (24, {"film": False, "cond_hidden": 0}),
+     (24, {"cond_hidden": 0}), (24, {"head_hidden": (16, 8, 4), "position_slice": (3, 5)}),
+     (24, {"target_columns": (4, 6), "target_slowdown": 0.5}),
+     (0, {"target_columns": (0, 4, 7), "film": False})],
+    ids=["unconditioned", "concat", "concat-raw", "film-raw", "deep-head", "pointer",
+         "pointer-unconditioned"],
+)  # fmt: skip
+def test_onboard_runtime_covers_every_policy_variant(cond_dim, gnn):
+    model = _distiller(seed=3)
+    policy = _policy(cond_dim, seed=4, **gnn)
+    n_robots = 5
+    robots = [
+        OnboardRobot.from_torch(model, policy, OnboardConfig(split_events=False))
+        for _ in range(n_robots)
+    ]
+    rng = np.random.default_rng(11)
+    projected = rng.normal(size=(n_robots, 6)).astype(np.float32)
+    for robot, command in zip(robots, projected, strict=True):
+        robot.reset(command)
+    P = torch.as_tensor(projected)
+    with torch.no_grad():
+        no_event = torch.zeros(n_robots, 1, len(EVENTS))
+        no_event[..., -1] = 1.0
+        state = model(no_event, None, projected=P)[1][:, 0]
+    for _ in range(2):
+        events = (rng.random((n_robots, len(EVENTS))) < 0.3).astype(np.float32)
+        obs = rng.normal(size=(n_robots, OBS_DIM)).astype(np.float32)
+        adjacency = rng.random((n_robots, n_robots)) < 0.5
+        actions = _team_loop(robots, events, obs, adjacency)
+        with torch.no_grad():
+            state = model(torch.as_tensor(events)[:, None], None, state, projected=P)[1][:, 0]
+            cond = state[None] if cond_dim else None
+            team, _ = policy.actor(
+                torch.as_tensor(obs)[None], cond, torch.as_tensor(adjacency)[None]
+            )
+        assert np.abs(actions - team[0].numpy()).max() <= 1e-5
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    neighbours=st.integers(0, 9),
+    scale=st.sampled_from([1.0, 30.0, 1e3, -1e3]),
+    masked=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_onboard_attention_matches_the_exported_graph_for_any_neighbourhood(
+    exported, neighbours, scale, masked, seed
+):
+    """Any neighbour count and mask, and scores far outside exp's range (the softmax's
+    exact fallback): the numpy act equals torch's robot_act module (in float64, to float32
+    rounding of the inputs' magnitude)."""
+    model, policy, _, folder = exported
+    robot = _ONBOARD.setdefault(str(folder), OnboardRobot.from_export(folder))
+    act = robot_modules(model.float(), policy)["robot_act"].double()
+    rng = np.random.default_rng(seed)
+    robot.reset(rng.normal(size=6))
+    robot.step(np.eye(len(EVENTS), dtype=np.float32)[1], rng.normal(size=OBS_DIM))
+    messages = (rng.normal(size=(neighbours, 16)) * scale).astype(np.float32)
+    positions = rng.normal(size=(neighbours, 2)).astype(np.float32)
+    mask = (rng.random(neighbours) < 0.5).astype(np.float32) if masked else None
+    got = robot.act(messages, positions, mask)
+    inputs = (robot.node, robot.message, robot.position, messages, positions,
+              np.ones(neighbours, np.float32) if mask is None else mask)  # fmt: skip
+    with torch.no_grad():
+        want = act(*(torch.as_tensor(v, dtype=torch.float64)[None] for v in inputs))[0].numpy()
+    assert np.all(np.isfinite(got))
+    magnitude = max(1.0, float(np.abs(want).max()), float(np.abs(messages).max(initial=0.0)))
+    assert np.abs(got - want).max() <= 1e-5 * magnitude
+
+
+_ONBOARD: dict = {}
+
+
+@pytest.mark.parametrize("pointer", [False, True], ids=["mlp-head", "pointer-head"])
+def test_onboard_and_onnx_robots_agree_step_by_step(exported, tmp_path, pointer):
+    _, _, _, folder = exported
+    if pointer:  # the pointer head's robot_act also reads the step's observation
+        folder = export_onnx(_distiller(), _policy(24, target_columns=(4, 6)), tmp_path).directory
+    onnx_robot = OnnxRobot(folder, max_neighbours=4, split_events=False)
+    fast = OnboardRobot.from_export(folder, OnboardConfig(max_neighbours=4, split_events=False))
+    rng = np.random.default_rng(5)
+    projected = onnx_robot.project(rng.normal(size=12))
+    onnx_robot.reset(projected)
+    fast.reset(projected)
+    for _ in range(5):
+        events = (rng.random(len(EVENTS)) < 0.4).astype(np.float32)
+        obs = rng.normal(size=OBS_DIM).astype(np.float32)
+        assert np.abs(onnx_robot.step(events, obs) - fast.step(events, obs)).max() <= 1e-5
+        assert np.abs(onnx_robot.message - fast.message).max() <= 1e-5
+        assert np.array_equal(onnx_robot.position, fast.position)
+        messages, positions = rng.normal(size=(3, 16)), rng.normal(size=(3, 2))
+        want = onnx_robot.act(messages, positions)
+        assert np.abs(want - fast.act(messages, positions)).max() <= 1e-5
+        assert onnx_robot.subtask == fast.subtask
+
+
+def test_onboard_runtimes_step_multi_hot_events_as_the_simulated_team_does(tmp_path):
+    """Several events heard in one loop step the GRU once per event in alphabet order,
+    exactly like teamdfa.policies.rollout.TeamReasoner (the GRU is trained on one-hot)."""
+    from teamdfa.policies.rollout import TeamReasoner
+
+    model = _distiller(seed=5)
+    export_onnx(model, None, tmp_path, ExportConfig(check=False))
+    robots = [OnboardRobot.from_torch(model) for _ in range(3)] + [OnnxRobot(tmp_path)]
+    reasoner = TeamReasoner(model, EVENTS)
+    rng = np.random.default_rng(2)
+    projected = rng.normal(size=(3, 6)).astype(np.float32)
+    for robot, command in zip(robots, [*projected, projected[0]], strict=True):
+        robot.reset(command)  # the OnnxRobot is a second robot 0
+    reasoner.reset(torch.as_tensor(projected)[None])
+    alone = np.zeros((1, 3, 3), dtype=bool)  # nobody hears anybody: own events only
+    words = [[0, 1], [1, 2, 3], [4], [], [0, 3]]  # robot 0; robots 1, 2 shifted
+    for word in words:
+        events = np.zeros((1, 3, len(EVENTS)), dtype=bool)
+        for r in range(3):
+            events[0, r, [(e + r) % 4 for e in word]] = True
+        state = reasoner.step(events, alone)[0].numpy()
+        state = np.concatenate([state, state[:1]])
+        for r, robot in enumerate(robots):
+            bits = events[0, r % 3].astype(np.float32)
+            if not bits.any():
+                bits[EVENTS.index("No event")] = 1.0
+            robot.step(bits)
+        assert np.abs(np.stack([r.hidden for r in robots]) - state).max() <= 1e-5
+    # ... which is not what one multi-hot step gives.
+    raw = OnboardRobot.from_torch(model, config=OnboardConfig(split_events=False))
+    split = OnboardRobot.from_torch(model)
+    for robot in (raw, split):
+        robot.reset(projected[0])
+        robot.step(np.array([1, 1, 1, 0, 0], np.float32))
+    assert np.abs(raw.hidden - split.hidden).max() > 1e-3
+
+
+def test_onboard_runtime_on_a_compiled_task_follows_the_automaton_from_the_export(tmp_path):
+    task = load_library()["retrieve-flag/purple"]
+    model = compile_dfa(task.dfa, embed_dim=16)  # float64, exported in float32
+    result = export_onnx(model, None, tmp_path)
+    assert result.max_abs_diff["onboard"] <= 1e-5
+    robot = OnboardRobot.from_export(tmp_path)
+    robot.reset(OnnxRobot(tmp_path).project(np.zeros(16)))
+    word = ["Purple", "Flag lost", "Red", "Purple", "No event", "Switch", "Goal"]
+    trace = [robot.subtask]
+    for event in word:
+        bits = np.zeros(len(robot.events), np.float32)
+        bits[robot.events.index(event)] = 1.0
+        robot.step(bits)
+        trace.append(robot.subtask)
+    assert tuple(trace) == tuple(str(x) for x in task.dfa.run_labels(word))
+    with pytest.raises(OnboardError, match="no policy"):
+        robot.act(np.zeros((1, 4)), np.zeros((1, 2)))
+    with pytest.raises(OnboardError, match="no policy"):
+        robot.message  # noqa: B018
+
+
+def test_onboard_runtime_refuses_bad_weights_and_inputs(exported, tmp_path):
+    model, _, _, folder = exported
+    with pytest.raises(OnboardError, match="missing export manifest"):
+        OnboardRobot.from_export(tmp_path)
+    export_onnx(_distiller(), None, tmp_path / "gru", ExportConfig(check=False))
+    path = tmp_path / "gru" / WEIGHTS_FILE
+    path.write_bytes(path.read_bytes()[:-1] + b"\0")
+    with pytest.raises(OnboardError, match=r"robot_weights\.safetensors: sha256 differs"):
+        OnboardRobot.from_export(tmp_path / "gru")
+    with pytest.raises(OnboardError, match=r"size 7.*size 24"):
+        OnboardRobot.from_torch(model, _policy(7))
+    with pytest.raises(OnboardError, match="max_neighbours"):
+        OnboardConfig(max_neighbours=-1)
+    robot = OnboardRobot.from_export(folder, OnboardConfig(max_neighbours=2))
+    with pytest.raises(OnboardError, match="reset"):
+        robot.step(np.zeros(len(EVENTS)))
+    with pytest.raises(OnboardError, match="projected command of size 5, expected 6"):
+        robot.reset(np.zeros(5))
+    robot.reset(np.zeros(6))
+    with pytest.raises(OnboardError, match="before act"):
+        robot.act(np.zeros((1, 16)), np.zeros((1, 2)))
+    with pytest.raises(OnboardError, match="4 event bits, expected 5"):
+        robot.step(np.zeros(4), np.zeros(OBS_DIM))
+    with pytest.raises(OnboardError, match="observation of size 3, expected 9"):
+        robot.step(np.eye(5)[0], np.zeros(3))
+    robot.step(np.eye(5)[0], np.zeros(OBS_DIM))
+    with pytest.raises(OnboardError, match="3 neighbours, but max_neighbours is 2"):
+        robot.act(np.zeros((3, 16)), np.zeros((3, 2)))
+    with pytest.raises(OnboardError, match=r"messages must be \(2, 16\)"):
+        robot.act(np.zeros((2, 15)), np.zeros((2, 2)))
+    with pytest.raises(OnboardError, match="2 neighbour messages but 1 positions"):
+        robot.act(np.zeros((2, 16)), np.zeros((1, 2)))
+    before = robot.act(np.ones((2, 16)), np.ones((2, 2)))  # still usable after errors
+    assert np.array_equal(before, robot.act(np.ones((2, 16)), np.ones((2, 2))))
+
+
 # ---------------------------------------------------------------------------- CLI
 @pytest.fixture(scope="module")
 def policy_checkpoint(tmp_path_factory):
@@ -391,15 +653,22 @@ def test_cli_exports_a_policy_checkpoint(policy_checkpoint, tmp_path, capsys):
                  "--onnx", "-o", str(out), "--json"])  # fmt: skip
     assert code == 0
     report = json.loads(capsys.readouterr().out)
-    assert set(report["files"]) >= {"robot_update.onnx", "robot_act.onnx", MANIFEST_FILE}
-    assert max(report["max_abs_diff"].values()) <= 1e-5
+    assert set(report["files"]) >= {"robot_update.onnx", "robot_act.onnx", MANIFEST_FILE,
+                                    WEIGHTS_FILE}  # fmt: skip
+    assert max(report["max_abs_diff"].values()) <= 1e-5 and "onboard" in report["max_abs_diff"]
     manifest = json.loads((out / MANIFEST_FILE).read_text())
     assert manifest["source"]["policy"] == str(policy_checkpoint)
     # A policy folder as MODEL exports its own GRU and policy, identically.
     assert main(["export", str(policy_checkpoint), "--onnx", "-o", str(tmp_path / "again")]) == 0
     again = json.loads((tmp_path / "again" / MANIFEST_FILE).read_text())
     assert again["graphs"]["robot_act"]["sha256"] == manifest["graphs"]["robot_act"]["sha256"]
-    assert "robot_act.onnx" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "robot_act.onnx" in text and "numpy onboard runtime vs torch" in text
+    # The numpy runtime runs the real trained checkpoint's export.
+    robot = OnboardRobot.from_export(tmp_path / "again")
+    robot.reset(np.zeros(robot.command_dim))
+    robot.step(np.eye(len(robot.events))[robot.no_event], np.zeros(robot.obs_dim))
+    assert np.all(np.isfinite(robot.act(np.zeros((2, robot.node_dim)), np.ones((2, 2)))))
 
 
 def test_cli_refuses_a_policy_trained_with_another_gru(policy_checkpoint, tmp_path, capsys):
