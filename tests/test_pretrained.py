@@ -20,17 +20,15 @@ torch.set_num_threads(1)
 
 LIBRARY = load_library()
 #: task id -> why it does not verify under ``CHECK`` (measured with L* extraction, the
-#: verifier's default: 21 of 27 verify). "mismatch": a word on which the GRU is wrong,
-#: replayed in float64. The full ``teamdfa verify`` (1,000 sampled words, depth 3, 10x and
-#: 100x the training length) finds real mismatches on more tasks: the model is ~99.9%
-#: right on random walks, not exact.
+#: verifier's default: 24 of 27 verify). "mismatch": a word on which the GRU is wrong,
+#: replayed in float64. The full ``teamdfa verify`` (sampled words, 10x and 100x the
+#: training length) finds real mismatches on more tasks (15 of 27 pass L* + depth 2 + 300
+#: sampled words + 4 words at 10x and 100x): the model is ~99.9% right on random walks,
+#: not exact.
 KNOWN_FAILING: dict[str, str] = {
     "T1": "mismatch: counterexample ['Green', 'Flag lost', 'Flag lost']",
-    "T2": "mismatch: counterexample ['Red', 'Green', 'Switch']",
-    "T4": "mismatch: counterexample ['Orange switch', 'Found base', 'Orange switch']",
-    "retrieve-flag/red-purple": "mismatch: counterexample ['Purple', 'Green', 'Blue']",
-    "sar/1-first": "mismatch: counterexample ['Target 2 found', 'Yellow switch', 'Target 1 lifted']",
-    "sar/2-first": "mismatch: counterexample ['Target 2 lifted', 'Target 2 lifted']",
+    "retrieve-flag/purple-green": "mismatch: counterexample ['Blue', 'Orange switch', 'Orange switch']",
+    "retrieve-flag/blue-green-red": "mismatch: counterexample ['Red', 'Green', 'Green']",
 }
 #: Fast settings: L* extraction (its confirming abstraction merges hidden states closer
 #: than 0.05, coarser than the verifier's default 1e-3) and a bounded exhaustive check of
