@@ -343,3 +343,35 @@ def plot_learning_curves(
     figure.savefig(path, dpi=120)
     plt.close(figure)
     return path
+
+
+def plot_team_trajectory(stats, path: str | Path, *, title: str = "") -> Path:
+    """Robot paths of copy 0 of a recorded rollout (``run_team(..., record=True)``) over
+    its last frame, with the events that fired along the way; writes a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if stats.trajectory is None or not stats.frames:
+        raise ValueError("plot_team_trajectory needs a rollout run with record=True")
+    width, height = stats.arena
+    figure, axes = plt.subplots(figsize=(6, 6 * height / width + 0.6))
+    axes.imshow(stats.frames[-1], extent=(0, width, 0, height), origin="upper", alpha=0.55)
+    for robot in range(stats.trajectory.shape[1]):
+        path_xy = stats.trajectory[:, robot]
+        axes.plot(path_xy[:, 0], path_xy[:, 1], lw=1.5, label=f"robot {robot}")
+        axes.plot(*path_xy[0], "o", color="k", ms=4)
+    for step, event in stats.event_log[:12]:
+        x, y = stats.trajectory[min(step, len(stats.trajectory) - 1)].mean(axis=0)
+        axes.annotate(f"{step}: {event}", (x, y), fontsize=7, alpha=0.8)
+    axes.set_xlim(0, width)
+    axes.set_ylim(0, height)
+    axes.set_aspect("equal")
+    axes.legend(fontsize=7, loc="upper right")
+    outcome = "success" if bool(stats.success[0]) else "not done"
+    axes.set_title(f"{title} ({outcome} in {int(stats.steps[0])} steps)", fontsize=9)
+    path = Path(path)
+    figure.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(figure)
+    return path

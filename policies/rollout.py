@@ -474,6 +474,14 @@ class EpisodeStats:
     subtask_trace: list[list[str]] = field(default_factory=list)
     """Decoded sub-task of robot 0 per step, first episode (for plots and demos)."""
     event_counts: np.ndarray | None = None
+    trajectory: np.ndarray | None = None
+    """``(T + 1, n_agents, 2)`` robot positions of copy 0 (``record=True``)."""
+    frames: list[np.ndarray] = field(default_factory=list)
+    """Rendered RGB frames of copy 0, one per step (``record=True``)."""
+    event_log: list[tuple[int, str]] = field(default_factory=list)
+    """``(step, event)`` for every event that fired for some robot in copy 0 (``record``)."""
+    arena: tuple[float, float] | None = None
+    """Width and height of the arena (metres), for plots of ``trajectory``."""
     """``(n_episodes, n_env_events)`` steps in which each event fired for some robot."""
 
     @property
@@ -500,6 +508,7 @@ def run_team(
     safety=None,
     deterministic: bool = True,
     trace: bool = False,
+    record: bool = False,
 ) -> EpisodeStats:
     """Run one episode in every copy of ``env`` with the policy, GRU copies and safety filter.
 
@@ -515,9 +524,14 @@ def run_team(
             through a QP safety filter per team (None: unfiltered).
         deterministic: act with the policy mean.
         trace: record robot 0's decoded sub-tasks in copy 0.
+        record: keep copy 0's positions, its events and a rendered frame per step (the
+            robots coloured by their decoded sub-task).
     """
     B, N = env.n_envs, env.n_agents
     obs = env.reset(seed=seed)
+    positions = [env.pos[0].copy()] if record else []
+    frames: list[np.ndarray] = []
+    event_log: list[tuple[int, str]] = []
     radius = env.config.robot_radius
     if reasoner is not None:
         reasoner.reset(reasoner.project(embeddings))
@@ -546,6 +560,11 @@ def run_team(
         to_command = getattr(policy, "to_command", None)
         action = (to_command(action) if to_command is not None else action).numpy()
         inference_s += time.perf_counter() - start
+        if record:
+            from teamdfa.envs.render import render_scenario
+
+            colours = None if reasoner is None else np.asarray(reasoner.classes()[0])
+            frames.append(render_scenario(env, 0, colours))
         if trace and reasoner is not None:
             subtask_trace[0].append(classes[int(reasoner.classes()[0, 0])])
         norm = np.maximum(np.linalg.norm(action, axis=-1, keepdims=True), 1.0)
@@ -580,6 +599,14 @@ def run_team(
             reasoner.step(result.events, result.adjacency)
         inference_s += time.perf_counter() - start
         obs, adjacency = result.obs, result.adjacency
+        if record and alive[0]:
+            positions.append(env.pos[0].copy())
+            fired = result.events[0].any(axis=0)
+            event_log += [
+                (k + 1, env.event_names[e])
+                for e in np.flatnonzero(fired)
+                if env.event_names[e] != "No event"
+            ]
         if done.all():
             break
     return EpisodeStats(
@@ -590,6 +617,10 @@ def run_team(
         inference_s=inference_s,
         filter_s=filter_s,
         subtask_trace=subtask_trace if trace else [],
+        trajectory=np.stack(positions) if record else None,
+        frames=frames,
+        event_log=event_log,
+        arena=tuple(float(x) for x in env.arena) if record else None,
         event_counts=event_counts,
     )
 
@@ -604,6 +635,8 @@ def rollout_command(
     seed: int = 0,
     safety: bool = True,
     embedder=None,
+    env_overrides: dict | None = None,
+    record: bool = False,
 ) -> EpisodeStats:
     """Run a trained policy checkpoint on a natural-language command.
 
@@ -612,8 +645,11 @@ def rollout_command(
     the GNN policy acts behind the QP safety filter. The scenario and its settings are
     the checkpoint's; the task (which flags matter) is read from the GRU's decoded
     initial sub-task only through the scenario's task library entry that lists this
-    command, else the scenario defaults.
+    command, else the scenario defaults. ``env_overrides`` adds scenario settings (e.g.
+    ``{"flag_lost_prob": 0.005}`` for random disruptions); ``record`` keeps copy 0's
+    trajectory, events and frames (see :func:`run_team`).
     """
+    extra_overrides = dict(env_overrides or {})
     from .mappo import load_policy
 
     loaded = load_policy(checkpoint)
@@ -624,6 +660,7 @@ def rollout_command(
         env_overrides.update(task_env_overrides(task))
     if n_robots is not None:
         env_overrides["n_robots"] = n_robots
+    env_overrides.update(extra_overrides)
     env_overrides["max_steps"] = max(max_steps, 1)
     from teamdfa.envs import make_batched
 
@@ -644,6 +681,7 @@ def rollout_command(
         conditioning=cfg.conditioning_input,
         safety=safety_config,
         trace=True,
+        record=record,
     )
 
 

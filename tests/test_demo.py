@@ -30,3 +30,17 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, capsys):
     assert json.loads(captured.out)["verify"] == summary["verify"]
     assert "running" not in captured.err
     assert captured.err.count("skipped") == len(manifest["stages"])
+
+
+def test_team_stage_rolls_out_the_shipped_policy(tmp_path):
+    """The demo's team stage: the shipped policy, filter on, disruptions, GIF + PNG + JSON."""
+    from teamdfa.verify.cli_demo import _shipped_policy, _team_stage
+
+    policy = _shipped_policy()
+    assert policy is not None, "the package ships a team policy"
+    result = _team_stage(tmp_path, policy, "minilm", episodes=2, steps=40)
+    assert result["episodes"] == 2 and len(result["success"]) == 2
+    assert result["contacts_per_1000"] == 0.0  # the safety filter is on
+    assert result["subtasks_robot0"][0][0] == 0
+    for name in ("episode.gif", "trajectory.png", "team.json"):
+        assert (tmp_path / name).stat().st_size > 0, name

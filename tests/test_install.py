@@ -39,4 +39,8 @@ def test_wheel_contains_the_namespace(tmp_path):
     (wheel,) = tmp_path.glob("teamdfa-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert "teamdfa/automata/dfa.py" in names
+    # the shipped models travel with the package (the demo loads them offline)
+    assert "teamdfa/extract/pretrained/distiller/weights.safetensors" in names
+    assert "teamdfa/policies/pretrained/retrieve-flag/policy.safetensors" in names
+    assert "teamdfa/policies/pretrained/retrieve-flag/gru/weights.safetensors" in names
     assert not any(n.startswith("automata/") for n in names)

@@ -8,8 +8,9 @@ Stages, each also its own subcommand (run here in-process with the same argument
 4. ``verify``: ``teamdfa verify`` of the fresh GRU against the task specs (one task per
    family by default, ``--all-tasks`` for the library), and of the shipped pretrained GRU
    when the package has one (the verdict tables);
-5. ``team``: the shipped team policy with the safety filter on retrieve-the-flag with a
-   ``Flag lost`` disruption and on search-and-rescue (when a shipped policy exists);
+5. ``team``: the shipped team policy with the safety filter on retrieve-the-flag with
+   random ``Flag lost`` disruptions (episode GIF, trajectory PNG, ``team.json``); there is
+   no shipped search-and-rescue policy yet;
 6. ``report``: ``README.md`` in the output folder linking every table and picture.
 
 A stage whose inputs (arguments, upstream outputs, package version) are unchanged is
@@ -154,6 +155,13 @@ def run_demo(
         verdicts[name] = pipe.run(f"verify-{name}", stage_args, verify)
     summary["verify"] = verdicts
 
+    policy = _shipped_policy() if shipped else None
+    if policy is not None:
+        team_args = {"policy": _tree(policy), "episodes": TEAM_EPISODES, **base}
+        summary["team"] = pipe.run(
+            "team", team_args, lambda folder: _team_stage(folder, policy, embedder)
+        )
+
     summary["report"] = pipe.run(
         "report",
         {"stages": {k: v.input_hash for k, v in pipe.records.items()}},
@@ -212,6 +220,74 @@ def _verdict_summary(report: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+#: The team stage: the shipped policy on a library command, random "Flag lost"
+#: disruptions (each step w.p. TEAM_FLAG_LOST_PROB), the safety filter on.
+TEAM_COMMAND = "Find the blue flag, and bring it to the switch."
+TEAM_EPISODES = 8
+TEAM_STEPS = 400
+TEAM_FLAG_LOST_PROB = 0.005
+
+
+def _team_stage(
+    folder: Path,
+    policy: Path,
+    embedder: str,
+    *,
+    episodes: int = TEAM_EPISODES,
+    steps: int = TEAM_STEPS,
+) -> dict[str, Any]:
+    from teamdfa.envs.render import save_episode
+    from teamdfa.policies.evaluate import plot_team_trajectory
+    from teamdfa.policies.rollout import rollout_command
+
+    kwargs = {}
+    if embedder == "hashing":
+        from teamdfa.extract.embed import HashingEmbedder
+
+        kwargs["embedder"] = HashingEmbedder()
+    stats = rollout_command(
+        TEAM_COMMAND,
+        str(policy),
+        n_episodes=episodes,
+        max_steps=steps,
+        seed=0,
+        safety=True,
+        env_overrides={"flag_lost_prob": TEAM_FLAG_LOST_PROB},
+        record=True,
+        **kwargs,
+    )
+    save_episode(stats.frames[::2], folder / "episode.gif", fps=15)
+    plot_team_trajectory(stats, folder / "trajectory.png", title=TEAM_COMMAND)
+    trace = stats.subtask_trace[0] if stats.subtask_trace else []
+    changes = [[k, s] for k, s in enumerate(trace) if k == 0 or s != trace[k - 1]]
+    result = {
+        "command": TEAM_COMMAND,
+        "scenario": "retrieve_flag",
+        "episodes": episodes,
+        "max_steps": steps,
+        "flag_lost_prob": TEAM_FLAG_LOST_PROB,
+        "success_rate": stats.success_rate,
+        "success": stats.success.tolist(),
+        "steps": stats.steps.tolist(),
+        "contacts_per_1000": stats.contacts_per_1000,
+        "events_episode0": [[k, e] for k, e in stats.event_log],
+        "subtasks_robot0": changes,
+        "filter_ms_per_step": 1000 * stats.filter_s / max(int(stats.steps.max()), 1),
+    }
+    (folder / "team.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def _shipped_policy() -> Path | None:
+    from importlib.resources import files
+
+    try:
+        path = Path(str(files("teamdfa.policies") / "pretrained" / "retrieve-flag"))
+    except ModuleNotFoundError:
+        return None
+    return path if (path / "policy.safetensors").exists() else None
+
+
 def _shipped_distiller() -> Path | None:
     from importlib.resources import files
 
@@ -267,6 +343,23 @@ def _write_report(root: Path, summary: dict[str, Any]) -> dict[str, Any]:
         ]
         if verdict.get("failed"):
             lines += ["Not verified: " + ", ".join(map(str, verdict["failed"])), ""]
+    team = summary.get("team")
+    if team:
+        lines += [
+            "## Team rollout (shipped policy, safety filter on)",
+            "",
+            f'Command: "{team["command"]}" on {team["scenario"]} with random `Flag lost` '
+            f"disruptions (p = {team['flag_lost_prob']} per step): success "
+            f"{team['success_rate']:.0%} of {team['episodes']} episodes within "
+            f"{team['max_steps']} steps, {team['contacts_per_1000']:.2f} robot-robot contacts "
+            f"per 1,000 robot-steps, safety filter {team['filter_ms_per_step']:.2f} ms per "
+            f"step (all copies). Details: `team/team.json`.",
+            "",
+            "![trajectory](team/trajectory.png)",
+            "",
+            "![episode](team/episode.gif)",
+            "",
+        ]
     (root / "README.md").write_text("\n".join(lines))
     return {"report": str(root / "README.md")}
 
@@ -275,6 +368,12 @@ def _human(summary: dict[str, Any]) -> str:
     lines = [f"demo report: {summary['output']}/README.md"]
     for name, verdict in summary.get("verify", {}).items():
         lines.append(f"  {name} GRU: {verdict.get('verified')}/{verdict.get('tasks')} verified")
+    team = summary.get("team")
+    if team:
+        lines.append(
+            f"  team ({team['scenario']}, filter on): {team['success_rate']:.0%} success, "
+            f"{team['contacts_per_1000']:.2f} contacts/1000 robot-steps"
+        )
     return "\n".join(lines)
 
 
