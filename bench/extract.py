@@ -10,7 +10,10 @@ Suites (each GRU is a DFA compiled exactly into distiller weights with
 Variants, all on the same GRU in float64:
 
 * ``ours-lstar``: :func:`teamdfa.extract.extraction.extract_dfa` with ``method="lstar"``,
-  equivalence queries against the spec (the information AALpy's oracle has);
+  equivalence queries against the spec (the information AALpy's oracle has); membership
+  answers are predicted by the spec and all confirmed on the GRU in one batched pass per
+  depth (:mod:`teamdfa.extract.lstar`: the same run, queries and GRU steps as on the
+  GRU's answers alone, which the queries and steps columns count);
 * ``ours-lstar+confirm``: the same, and the spec's final verdict confirmed by the
   abstraction oracle (exploring the GRU: the default of ``extract_dfa``);
 * ``ours-cluster``: ``method="cluster"`` (exploration, k-means per label, refinement);
@@ -26,8 +29,9 @@ variant. ``--model DIR --dataset DIR`` instead extracts every task of a trained 
 extractor seeds give one DFA).
 
 Run ``python bench/extract.py`` (library + 1,000 random DFAs; AALpy on a subset, it is
-slow) or ``--quick`` (a few seconds). AALpy is a benchmark-only dependency
-(``pip install aalpy``).
+slow) or ``--quick`` (a few seconds); ``--repeats 3`` reports the median seconds of 3 runs
+of every variant (the machine's load moves single runs). AALpy is a benchmark-only
+dependency (``pip install aalpy``).
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ import argparse
 import importlib.util
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -147,9 +151,16 @@ def run(
     library: bool = True,
     peers: Sequence[str] = ("lstar", "kv"),
     seed: int = 0,
+    repeats: int = 1,
 ) -> list[BenchRow]:
     """All suites and variants; AALpy runs on the first ``aalpy_random`` random DFAs (and
-    the library), ours on those too (for the ratio) and on all ``n_random``."""
+    the library), ours on those too (for the ratio) and on all ``n_random``. With
+    ``repeats > 1`` every variant runs that many times and reports its median seconds."""
+
+    def timed(measure, *args) -> BenchRow:
+        rows = [measure(*args) for _ in range(max(1, repeats))]
+        return replace(rows[0], seconds=float(np.median([r.seconds for r in rows])))
+
     rows: list[BenchRow] = []
     suites = []
     if library:
@@ -163,16 +174,16 @@ def run(
     for name, specs, mode in suites:
         if not specs:
             continue
-        ours = run_ours(name, specs, "lstar")
-        rows += [ours, run_ours(name, specs, "lstar", confirm=True)]
-        rows.append(run_ours(name, specs, "cluster"))
+        ours = timed(run_ours, name, specs, "lstar")
+        rows += [ours, timed(run_ours, name, specs, "lstar", True)]
+        rows.append(timed(run_ours, name, specs, "cluster"))
         if mode == "ours-only":
             continue
         if importlib.util.find_spec("aalpy") is None:
             print("AALpy unavailable (pip install -e .[bench]): peer rows skipped")
             continue
         for peer in peers:
-            row = run_aalpy(name, specs, peer)
+            row = timed(run_aalpy, name, specs, peer)
             rows.append(_with_speedup(row, ours))
     return rows
 
@@ -257,6 +268,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--model", default=None, help="a trained distiller folder")
     parser.add_argument("--dataset", default=None, help="its dataset folder")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=1, help="median seconds of N runs")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.model:
@@ -271,7 +283,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows = run(n_random=4, aalpy_random=4, library=False)
     else:
         rows = run(n_random=args.random, aalpy_random=args.aalpy_random,
-                   library=not args.no_library)  # fmt: skip
+                   library=not args.no_library, repeats=args.repeats)  # fmt: skip
     print(format_table(rows))
     return 0
 

@@ -7,10 +7,11 @@ networks using queries and counterexamples"):
 
 * the observation table has rows = access words ``S`` (pairwise distinct rows, so the
   table is always consistent) and their one-symbol extensions, columns = a prefix-closed
-  set of suffixes; an entry is the GRU's label after ``row + column``. Every membership
-  query of a round goes to the GRU in ONE batched :meth:`GRUSystem.run_words` call (a
-  trie shares prefixes), and answers are cached by word;
-* a counterexample ``w`` is analysed in one batched call too: all ``|w| + 1`` words
+  set of suffixes; an entry is the GRU's label after ``row + column``. Answers live in a
+  trie of words (:class:`_Trie`): a word's hidden state is computed once, from its
+  parent's, so every table cell costs at most one GRU step, and a batch of words costs
+  one batched GRU step per depth (:meth:`GRUSystem.step_labels`);
+* a counterexample ``w`` is analysed in one batch too: all ``|w| + 1`` words
   ``u_i w[i:]`` (``u_i`` the access word of the hypothesis state after ``w[:i]``) are
   asked at once and the suffix at the first output change is added to the columns;
 * equivalence queries go to the spec (:class:`~.sul.SpecOracle`) when one is given, and
@@ -21,6 +22,15 @@ networks using queries and counterexamples"):
   counterexample on which the GRU agrees with the hypothesis is recorded as a spec
   disagreement (the GRU differs from its spec there), never learned from.
 
+Speculative membership queries: with a spec as the oracle, the answers are first
+*predicted* by running the spec, and once the spec has no counterexample left, every word
+asked is run on the GRU at once (one batched step per depth of the trie). L* is
+deterministic given its answers, so when the GRU gave every predicted answer the run is
+exactly the run on the GRU's answers (same tables, hypotheses, counterexamples, queries
+and GRU steps), in a handful of GRU calls instead of a few per round; when it did not,
+learning restarts on the GRU's answers (the computed states are kept). Every answer the
+result rests on is the GRU's, in the GRU's dtype (float64 by default).
+
 Examples:
     >>> from teamdfa.automata.dfa import DFA
     >>> from teamdfa.extract.compile import compile_dfa
@@ -29,16 +39,18 @@ Examples:
     >>> outcome = lstar_extract(GRUSystem(compile_dfa(spec), None, alphabet=["a", "b"]))
     >>> outcome.dfa.n_states, outcome.dfa.run_labels(["a", "a", "b"])
     (3, ('p', 'p', 'q', 'q'))
+    >>> system = GRUSystem(compile_dfa(spec), None, alphabet=["a", "b"])
+    >>> lstar_extract(system, spec=spec).dfa == outcome.dfa  # predicted, then confirmed
+    True
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
 from teamdfa.automata.dfa import DFA, Word
-from teamdfa.automata.minimize import minimize
-from teamdfa.automata.ops import canonical
 from teamdfa.automata.search import find_counterexample
 
 from .cluster import _nearest
@@ -85,7 +97,9 @@ def lstar_extract(
 
     Args:
         system: the GRU for one command; its alphabet is the learned DFA's.
-        spec: answer equivalence queries against this DFA first (labels compared).
+        spec: answer equivalence queries against this DFA first (labels compared); with
+            no custom ``oracle`` and labels that are sub-tasks of the GRU, it also
+            predicts the membership answers, all confirmed on the GRU (module doc).
         oracle: a custom equivalence oracle (instead of the spec / abstraction).
         confirm: when the spec (or custom oracle) finds no counterexample, also ask the
             abstraction oracle, so the result is the GRU's behaviour, not the spec's.
@@ -94,11 +108,38 @@ def lstar_extract(
         max_rows: stop (``converged=False``) once the hypothesis has more states: a GRU
             that drifts on long words is not finite-state and would grow the table forever.
     """
-    learner = _Learner(system)
     abstraction = AbstractionOracle(system, merge_distance=merge_distance, max_states=max_states)
-    primary: EquivalenceOracle | None = oracle
-    if primary is None and spec is not None:
-        primary = SpecOracle(spec)
+    # With the spec as the oracle, membership answers are first predicted by the spec and
+    # then confirmed on the GRU all at once (one batched step per depth of the trie); if
+    # the GRU disagrees anywhere, learning restarts on the GRU's answers (kept in the trie).
+    predict = (
+        oracle is None
+        and spec is not None
+        and {str(x) for x in spec.labels} <= set(system.subtasks)
+    )
+    trie = _Trie(system, predictor=spec if predict else None)
+    while True:
+        learner = _Learner(system, trie)
+        primary: EquivalenceOracle | None = oracle
+        if primary is None and spec is not None:
+            primary = SpecOracle(spec)
+        outcome = _learn(learner, primary, abstraction, confirm, max_rounds, max_rows)
+        if outcome is not None:
+            break
+        # The GRU disagreed with a prediction: learn again from its answers.
+    return outcome
+
+
+def _learn(
+    learner: _Learner,
+    primary: EquivalenceOracle | None,
+    abstraction: AbstractionOracle,
+    confirm: bool,
+    max_rounds: int,
+    max_rows: int,
+) -> LStarOutcome | None:
+    """The L* loop; ``None`` when the trie's predicted answers were not the GRU's."""
+    trie = learner.trie
     outcome = LStarOutcome(dfa=learner.hypothesis(), rounds=0, n_rows=0, n_columns=0)
     used_abstraction = False
     for _ in range(max_rounds):
@@ -107,7 +148,11 @@ def lstar_extract(
         word = None
         if primary is not None:
             word = primary.find_counterexample(hypothesis)
-            if word is not None and not learner.is_counterexample(word, hypothesis):
+            if word is None and not trie.confirm():
+                return None
+            if word is not None and not learner.process_counterexample(word, hypothesis):
+                if not trie.confirm():  # pragma: no cover - predictions follow the spec
+                    return None
                 outcome.spec_disagreements.append(tuple(word))
                 primary = None  # the GRU is not its spec: learn the GRU from now on
                 word = None
@@ -118,15 +163,18 @@ def lstar_extract(
             word = abstraction.find_counterexample(hypothesis)
             if word is None:
                 break
-        learner.process_counterexample(word, hypothesis)
+            if not learner.process_counterexample(word, hypothesis):
+                raise ExtractionError(f"{tuple(word)!r} is not a counterexample for the GRU")
         if len(learner.rows) > max_rows:
             outcome.converged = False
             break
     else:
         outcome.converged = False
-    hypothesis = learner.hypothesis()
-    dfa = minimize(hypothesis, by="labels")
-    outcome.dfa = canonical(dfa.replace(states=tuple(range(dfa.n_states))))
+    if not trie.confirm():
+        return None
+    # Distinct rows are distinguishable and every row is reachable by its access word:
+    # the hypothesis is minimal already; renumber it breadth-first.
+    outcome.dfa = _breadth_first(learner.hypothesis())
     outcome.n_rows = len(learner.rows)
     outcome.n_columns = len(learner.columns)
     if used_abstraction:
@@ -201,24 +249,22 @@ class AbstractionOracle:
             part, _ = _nearest(
                 nxt, nxt_labels, np.stack(protos), np.asarray(proto_label), self.threshold
             )
-            new_frontier: list[int] = []
-            conflicts: list[tuple[int, int]] = []  # (candidate, part)
-            for i in range(len(words)):
-                c = int(part[i])
-                if c < 0:
-                    # New part (later candidates within reach join it).
-                    c = len(protos)
-                    protos.append(nxt[i])
-                    proto_label.append(int(nxt_labels[i]))
-                    proto_state.append(int(q_next[i]))
-                    proto_word.append(words[i])
-                    new_frontier.append(c)
-                    pending = np.flatnonzero(part < 0)
-                    pending = pending[(pending > i) & (nxt_labels[pending] == nxt_labels[i])]
-                    close = ((nxt[pending] - nxt[i]) ** 2).sum(1) <= self.threshold
-                    part[pending[close]] = c
-                elif proto_state[c] != int(q_next[i]):
-                    conflicts.append((i, c))
+            # Candidates no part holds open new parts, greedily in order: the first one
+            # is a prototype and later ones within reach (same label) join it.
+            unassigned = np.flatnonzero(part < 0)
+            leader = _leaders(nxt, nxt_labels, unassigned, self.threshold)
+            leaders = unassigned[leader == unassigned]
+            new_frontier = list(range(len(protos), len(protos) + leaders.size))
+            part[unassigned] = len(protos) + np.searchsorted(leaders, leader)
+            for i in leaders.tolist():
+                protos.append(nxt[i])
+                proto_label.append(int(nxt_labels[i]))
+                proto_state.append(int(q_next[i]))
+                proto_word.append(words[i])
+            # A candidate in a part mapped to another hypothesis state is a conflict.
+            differs = np.asarray(proto_state)[part] != q_next
+            differs[leaders] = False
+            conflicts = [(i, int(part[i])) for i in np.flatnonzero(differs).tolist()]
             if conflicts:
                 found, split = self._resolve(
                     conflicts, words, q_next, proto_word, proto_state, hypothesis,
@@ -290,145 +336,385 @@ class AbstractionOracle:
         return tuple(self.system.events[s] for s in word)
 
 
-class _Learner:
-    """The observation table and its cache of GRU answers."""
+def _breadth_first(d: DFA) -> DFA:
+    """``d`` (every state reachable) with states renumbered ``0..n-1`` in breadth-first
+    order from the initial state, successors in alphabet order (as :func:`canonical`)."""
+    table = d.table.tolist()
+    order = [d.initial]
+    number = {d.initial: 0}
+    for state in order:
+        for succ in table[state]:
+            if succ not in number:
+                number[succ] = len(order)
+                order.append(succ)
+    if len(order) != d.n_states:  # pragma: no cover - hypotheses are reachable by construction
+        raise ExtractionError(f"hypothesis has {d.n_states - len(order)} unreachable states")
+    renumbered = np.array([[number[s] for s in table[q]] for q in order], dtype=np.int64)
+    return DFA._unchecked(
+        events=d.events,
+        states=tuple(range(len(order))),
+        table=renumbered.reshape(len(order), d.n_events),
+        initial=0,
+        accepting=frozenset(),
+        labels=tuple(d.labels[q] for q in order),
+    )
 
-    def __init__(self, system: GRUSystem) -> None:
+
+class _Trie:
+    """Every word whose label is known: a trie of decoded labels (and GRU hidden states).
+
+    Node 0 is the empty word; ``children[node][symbol]`` is the node of ``word + (symbol,)``
+    (``-1``: not computed yet). A word's state is computed once, from its parent's, so
+    every cell of the observation table costs at most one GRU step, and a batch of words
+    costs one batched GRU step per depth. The bookkeeping is plain Python lists: tables
+    hold tens to thousands of cells, where a numpy call costs more than the loop it saves.
+
+    With a ``predictor`` (a spec), labels are *predicted* by running the spec instead of
+    the GRU; :meth:`confirm` then computes every node on the GRU, one batched step per
+    depth of the trie, and replaces the predictions by the GRU's labels.
+    """
+
+    def __init__(self, system: GRUSystem, predictor: DFA | None = None) -> None:
         self.system = system
+        self.n_symbols = len(system.events)
+        self.children: list[list[int]] = [[-1] * self.n_symbols]
+        self.parent: list[int] = [-1]
+        self.symbol: list[int] = [-1]
+        self.depth: list[int] = [0]
+        self.label: list[int] = [0]
+        self.hidden: np.ndarray | None = None
+        self.predicting = predictor is not None
+        system.record_queries(1)  # the empty word's label (the root's)
+        if predictor is None:
+            self.label[0] = self._start_gru()
+        else:
+            self._spec_table, self._spec_class, initial = _aligned_predictor(system, predictor)
+            self.spec_state: list[int] = [initial]
+            self.label[0] = self._spec_class[initial]
+
+    def walk(self, starts: list[int], words: list[tuple[int, ...]]) -> list[list[int]]:
+        """The nodes along many words (``starts[b]`` then one node per symbol of
+        ``words[b]``), computing the missing ones; new words are counted as queries."""
+        size_before = len(self.label)
+        paths = [[start] for start in starts]
+        children = self.children
+        if self.predicting:
+            for path, word in zip(paths, words, strict=True):
+                node = path[0]
+                for symbol in word:
+                    succ = children[node][symbol]
+                    if succ < 0:
+                        succ = self._predict(node, symbol)
+                    path.append(succ)
+                    node = succ
+        else:
+            longest = max(map(len, words), default=0)
+            for t in range(longest):
+                pending: dict[tuple[int, int], list[list[int]]] = {}
+                for path, word in zip(paths, words, strict=True):
+                    if t < len(word):
+                        succ = children[path[-1]][word[t]]
+                        if succ >= 0:
+                            path.append(succ)
+                        else:
+                            pending.setdefault((path[-1], word[t]), []).append(path)
+                if pending:
+                    for waiting, succ in zip(
+                        pending.values(), self._step(list(pending)), strict=True
+                    ):
+                        for path in waiting:
+                            path.append(succ)
+        if len(self.label) > size_before:
+            # A query is a distinct word whose state was not known before.
+            self.system.record_queries(len({p[-1] for p in paths if p[-1] >= size_before}))
+        return paths
+
+    def confirm(self) -> bool:
+        """Compute every node on the GRU (one batched step per depth) and keep the GRU's
+        labels; whether they all equal the predicted ones."""
+        if not self.predicting:
+            return True
+        depth = np.array(self.depth, dtype=np.int64)
+        order = np.argsort(depth, kind="stable")
+        bounds = np.searchsorted(depth[order], np.arange(1, int(depth[order[-1]]) + 2)).tolist()
+        parent = np.array(self.parent, dtype=np.int64)
+        codes = self.system.alphabet_codes[np.array(self.symbol, dtype=np.int64)]
+        labels = np.empty(depth.size, dtype=np.int64)
+        labels[0] = self._start_gru()
+        hidden = self.hidden
+        for lo, hi in itertools.pairwise(bounds):
+            ids = order[lo:hi]
+            hidden[ids], labels[ids] = self.system.step_labels(hidden[parent[ids]], codes[ids])
+        predicted, self.label = self.label, labels.tolist()
+        self.predicting = False
+        return self.label == predicted
+
+    def _start_gru(self) -> int:
+        """Allocate the hidden states (the root's set); returns the root's GRU label."""
+        initial = self.system.initial_hidden()
+        self.hidden = np.empty((max(256, 2 * len(self.parent)), initial.size), dtype=initial.dtype)
+        self.hidden[0] = initial
+        return int(self.system.labels(initial[None])[0])
+
+    def _new(self, parent: int, symbol: int) -> int:
+        node = len(self.parent)
+        self.children[parent][symbol] = node
+        self.children.append([-1] * self.n_symbols)
+        self.parent.append(parent)
+        self.symbol.append(symbol)
+        self.depth.append(self.depth[parent] + 1)
+        return node
+
+    def _predict(self, parent: int, symbol: int) -> int:
+        node = self._new(parent, symbol)
+        state = self._spec_table[self.spec_state[parent]][symbol]
+        self.spec_state.append(state)
+        self.label.append(self._spec_class[state])
+        return node
+
+    def _step(self, pairs: list[tuple[int, int]]) -> list[int]:
+        """New nodes for the (parent, symbol) pairs (all missing): one batched GRU step."""
+        parents = np.array([p for p, _ in pairs], dtype=np.int64)
+        symbols = np.array([a for _, a in pairs], dtype=np.int64)
+        hidden, labels = self.system.step_labels(
+            self.hidden[parents], self.system.alphabet_codes[symbols]
+        )
+        created = [self._new(p, a) for p, a in pairs]
+        end = created[-1] + 1
+        if end > self.hidden.shape[0]:
+            grown = np.empty((2 * end, self.hidden.shape[1]), dtype=self.hidden.dtype)
+            grown[: created[0]] = self.hidden[: created[0]]
+            self.hidden = grown
+        self.hidden[created[0] : end] = hidden
+        self.label.extend(labels.tolist())
+        return created
+
+
+def _leaders(
+    points: np.ndarray, labels: np.ndarray, candidates: np.ndarray, threshold: float
+) -> np.ndarray:
+    """Greedy leader clustering of ``points[candidates]`` (``candidates`` ascending): in
+    order, a candidate not yet taken leads, and takes every later candidate with its label
+    within squared distance ``threshold``. Returns each candidate's leader (an index into
+    ``points``).
+
+    The pairs within reach are found without comparing all pairs: a projection on a unit
+    direction never lengthens a distance, so every such pair lies in a window of the
+    candidates sorted by one projection and agrees within the radius on three more; the
+    pairs left are checked exactly.
+    """
+    leader = candidates.copy()
+    if candidates.size < 2:
+        return leader
+    directions = np.random.default_rng(0).standard_normal((points.shape[1], 4))
+    directions /= np.linalg.norm(directions, axis=0)
+    radius = float(np.sqrt(threshold)) if threshold > 0 else 0.0
+    group_labels = labels[candidates]
+    for value in np.unique(group_labels).tolist():
+        members = np.flatnonzero(group_labels == value)
+        if members.size < 2:
+            continue
+        cloud = points[candidates[members]]
+        neighbours: list[list[int]] = [[] for _ in range(members.size)]
+        for first, second in _close_pairs(cloud, directions, radius, threshold):
+            neighbours[first].append(second)
+        taken = [False] * members.size
+        owner = members.tolist()
+        for k in range(members.size):
+            if taken[k] or not neighbours[k]:
+                continue
+            for j in neighbours[k]:
+                if not taken[j]:
+                    taken[j] = True
+                    owner[j] = members[k]
+        positions = np.asarray(owner, dtype=np.int64)
+        leader[members] = candidates[positions]
+    return leader
+
+
+def _close_pairs(cloud: np.ndarray, directions: np.ndarray, radius: float, threshold: float):
+    """The pairs ``(i, j)``, ``i < j``, of rows of ``cloud`` within squared distance
+    ``threshold`` (``radius`` its square root), as ``(i, j)`` int tuples in ``i`` order."""
+    projected = cloud @ directions  # (m, 4)
+    # Margin for the rounding of the projections.
+    margin = radius * (1 + 1e-9) + 1e-9 * (1.0 + float(np.abs(projected).max()))
+    order = np.argsort(projected[:, 0], kind="stable")
+    ordered = projected[order, 0]
+    ends = np.searchsorted(ordered, ordered + margin, side="right")
+    counts = ends - np.arange(order.size) - 1
+    found_first, found_second = [], []
+    budget = 1 << 20
+    lo = 0
+    while lo < order.size:
+        # A chunk of window starts holding about ``budget`` pairs.
+        hi = int(np.searchsorted(np.cumsum(counts[lo:]), budget, side="right")) + lo + 1
+        hi = min(max(hi, lo + 1), order.size)
+        sizes = counts[lo:hi]
+        total = int(sizes.sum())
+        if total:
+            a = np.repeat(np.arange(lo, hi), sizes)
+            offsets = np.arange(total) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+            i, j = order[a], order[a + 1 + offsets]
+            keep = (np.abs(projected[i, 1:] - projected[j, 1:]) <= margin).all(1)
+            i, j = i[keep], j[keep]
+            i, j = np.minimum(i, j), np.maximum(i, j)
+            # The leader clustering's own test, ``(later - leader) ** 2`` summed.
+            close = ((cloud[j] - cloud[i]) ** 2).sum(1) <= threshold
+            found_first.append(i[close])
+            found_second.append(j[close])
+        lo = hi
+    if not found_first:
+        return []
+    first, second = np.concatenate(found_first), np.concatenate(found_second)
+    by_first = np.lexsort((second, first))
+    return list(zip(first[by_first].tolist(), second[by_first].tolist(), strict=True))
+
+
+def _aligned_predictor(system: GRUSystem, spec: DFA) -> tuple[list[list[int]], list[int], int]:
+    """The spec's table over the system's symbols (symbols the spec lacks self-loop, as in
+    :class:`SpecOracle`), its states' label classes (``-2``: not a sub-task of the GRU)
+    and its initial state."""
+    own = spec._event_lookup()
+    loops = np.arange(spec.n_states, dtype=np.int64)
+    columns = [spec.table[:, own[e]] if e in own else loops for e in system.events]
+    table = np.stack(columns, axis=1).tolist()
+    class_of = {name: c for c, name in enumerate(system.subtasks)}
+    classes = [class_of.get(str(x), -2) for x in spec.labels]
+    return table, classes, spec.initial
+
+
+class _Learner:
+    """The observation table over a trie of answers.
+
+    Rows are access words (trie nodes, pairwise distinct signatures), columns a
+    prefix-closed suffix list; every row and one-symbol extension ("table node") keeps
+    its signature, the labels after ``node + column`` for every column.
+    """
+
+    def __init__(self, system: GRUSystem, trie: _Trie) -> None:
+        self.system = system
+        self.n_symbols = len(system.events)
         self.symbol_index = {e: i for i, e in enumerate(system.events)}
-        self.cache: dict[tuple[int, ...], int] = {}
-        self.rows: list[tuple[int, ...]] = [()]
+        self.trie = trie
+        self.rows: list[int] = [0]  # trie nodes of the access words
         self.columns: list[tuple[int, ...]] = [()]
         self._column_set = {()}
-        self._hidden = system.initial_hidden()[None]  # (n_cached, H)
-        self._hidden_of: dict[tuple[int, ...], int] = {(): 0}
-        self._row_of: dict[tuple[int, ...], int] = {}
+        self._maximal: list[tuple[int, ...]] = [()]  # columns that no column extends
+        self._signature: dict[int, list[int]] = {0: [trie.label[0]]}  # table node -> labels
+        self._expanded = 0  # self.rows[:_expanded] have their extensions in the table
+        self._layout()
         self._stale = True
-
-    # ------------------------------------------------------------------- queries
-    def ask(self, words: list[tuple[int, ...]]) -> None:
-        """Query the uncached words in one batched call; cache every prefix's label.
-
-        Each word continues from the hidden state of its longest cached prefix (kept from
-        earlier rounds), so a prefix is never stepped twice.
-        """
-        missing = list(dict.fromkeys(w for w in words if w not in self.cache))
-        if not missing:
-            return
-        hidden_of = self._hidden_of
-        starts = np.empty(len(missing), dtype=np.int64)
-        remainders = []
-        for row, word in enumerate(missing):
-            k = len(word) - 1
-            while k > 0 and word[:k] not in hidden_of:
-                k -= 1
-            starts[row] = hidden_of.get(word[:k], 0)
-            remainders.append(word[k:])
-        longest = max(len(r) for r in remainders)
-        codes = np.full((len(missing), longest), -1, dtype=np.int64)
-        for row, rest in enumerate(remainders):
-            codes[row, : len(rest)] = self.system.alphabet_codes[list(rest)]
-        used, start_index = np.unique(starts, return_inverse=True)
-        labels, hidden = self.system.run_words(
-            codes, return_hidden=True, start=self._hidden[used], start_index=start_index
-        )
-        labels = labels.tolist()
-        cache = self.cache
-        new_hidden = []
-        for row, (word, rest) in enumerate(zip(missing, remainders, strict=True)):
-            offset = len(word) - len(rest)
-            trace = labels[row]
-            for k in range(len(rest) + 1):
-                prefix = word[: offset + k]
-                cache[prefix] = trace[k]
-                if prefix not in hidden_of:
-                    hidden_of[prefix] = len(self._hidden) + len(new_hidden)
-                    new_hidden.append(hidden[row, k])
-        if new_hidden:
-            self._hidden = np.concatenate([self._hidden, np.stack(new_hidden)])
-
-    def row(self, word: tuple[int, ...]) -> tuple[int, ...]:
-        cache = self.cache
-        return tuple(cache[word + c] for c in self.columns)
+        self._hypothesis: DFA | None = None
 
     # ---------------------------------------------------------------- the table
     def hypothesis(self) -> DFA:
         """Close the table (adding rows) and return its hypothesis DFA."""
         if not self._stale:
             return self._hypothesis
-        n_symbols = len(self.system.events)
-        long_columns = [c for c in self.columns if not any(
-            len(d) > len(c) and d[: len(c)] == c for d in self.columns)]  # fmt: skip
+        children, signature = self.trie.children, self._signature
         while True:
-            extensions = [(*r, a) for r in self.rows for a in range(n_symbols)]
-            self.ask([w + c for w in self.rows + extensions for c in long_columns])
-            self._row_of = {}
-            for index, r in enumerate(self.rows):
-                self._row_of.setdefault(self.row(r), index)
+            if self._expanded < len(self.rows):
+                self._expand(self.rows[self._expanded :])
+                self._expanded = len(self.rows)
+            row_of = {tuple(signature[r]): i for i, r in enumerate(self.rows)}
+            targets = []
             added = False
-            for word in extensions:
-                signature = self.row(word)
-                if signature not in self._row_of:
-                    self._row_of[signature] = len(self.rows)
-                    self.rows.append(word)
-                    added = True
+            for r in list(self.rows):
+                for succ in children[r]:
+                    key = tuple(signature[succ])
+                    row = row_of.get(key)
+                    if row is None:
+                        row = row_of[key] = len(self.rows)
+                        self.rows.append(succ)
+                        added = True
+                    targets.append(row)
             if not added:
                 break
-        table = np.array(
-            [[self._row_of[self.row((*r, a))] for a in range(n_symbols)] for r in self.rows],
-            dtype=np.int64,
-        ).reshape(len(self.rows), n_symbols)
-        subtasks = self.system.subtasks
+        table = np.array(targets, dtype=np.int64).reshape(len(self.rows), self.n_symbols)
+        subtasks, label = self.system.subtasks, self.trie.label
         self._hypothesis = DFA._unchecked(
             events=self.system.events,
             states=tuple(range(len(self.rows))),
             table=table,
             initial=0,
             accepting=frozenset(),
-            labels=tuple(subtasks[self.cache[r]] for r in self.rows),
+            labels=tuple(subtasks[label[r]] for r in self.rows),
         )
         self._stale = False
         return self._hypothesis
 
-    def is_counterexample(self, word: Word, hypothesis: DFA) -> bool:
-        """Whether the GRU's labels along ``word`` differ from the hypothesis's."""
-        symbols = self._symbols(word)
-        self.ask([symbols])
-        return self._first_difference(symbols, hypothesis) is not None
+    def process_counterexample(self, word: Word, hypothesis: DFA) -> bool:
+        """Rivest-Schapire: add the suffix where the outputs of ``u_i w[i:]`` change.
 
-    def process_counterexample(self, word: Word, hypothesis: DFA) -> None:
-        """Rivest-Schapire: add the suffix where the outputs of ``u_i w[i:]`` change."""
+        All ``|w| + 1`` words ``u_i w[i:]`` (``u_i`` the access word of the hypothesis
+        state after ``w[:i]``; ``u_0 w = w``) are asked in one batch. Returns False (and
+        learns nothing) when the answers agree with ``hypothesis`` along ``word``.
+        """
         symbols = self._symbols(word)
-        self.ask([symbols])
-        end = self._first_difference(symbols, hypothesis)
+        table = hypothesis.table.tolist()
+        states = [hypothesis.initial]
+        for symbol in symbols:
+            states.append(table[states[-1]][symbol])
+        starts = [self.rows[q] for q in states]
+        paths = self.trie.walk(starts, [symbols[i:] for i in range(len(symbols) + 1)])
+        label = self.trie.label
+        end = next((k for k, (node, start) in enumerate(zip(paths[0], starts, strict=True))
+                    if label[node] != label[start]), None)  # fmt: skip
         if end is None:
-            raise ExtractionError(f"{tuple(word)!r} is not a counterexample for the GRU")
-        symbols = symbols[:end]
-        states = hypothesis.run_batch(np.asarray(symbols, dtype=np.int64)[None])[0]
-        candidates = [self.rows[int(states[i])] + symbols[i:] for i in range(end + 1)]
-        self.ask(candidates)
-        outputs = [self.cache[w] for w in candidates]
+            return False
+        # o_i: the label after u_i w[i:end]; o_0 != o_end (the hypothesis's label).
+        outputs = [label[paths[i][end - i]] for i in range(end + 1)]
         added = False
         for i in range(end):
             if outputs[i] != outputs[i + 1]:
-                added = self._add_column(symbols[i + 1 :])
+                added = self._add_column(symbols[i + 1 : end])
                 if added:
                     break
         if not added:
             # Cannot happen for a closed table (o_0 != o_end); kept as a safe fallback.
             for i in range(end + 1):
-                added |= self._add_column(symbols[i:])
+                added |= self._add_column(symbols[i:end])
         self._stale = True
+        return True
 
     # ------------------------------------------------------------------ helpers
+    def _layout(self) -> None:
+        """The words ``(symbol,) + maximal column`` asked for a new row, and which word
+        and depth give each column's cell."""
+        where: dict[tuple[int, ...], int] = {}
+        for m, column in enumerate(self._maximal):
+            for k in range(len(column) + 1):
+                where.setdefault(column[:k], m)
+        self._cell_of = [(where[c], len(c) + 1) for c in self.columns]
+
+    def _expand(self, rows: list[int]) -> None:
+        """Put the extensions of ``rows`` in the table: one walk over ``row + symbol +
+        maximal column`` for every row, symbol and maximal column."""
+        maximal, n_maximal = self._maximal, len(self._maximal)
+        words = [(a, *m) for a in range(self.n_symbols) for m in maximal]
+        paths = self.trie.walk([r for r in rows for _ in words], words * len(rows))
+        label, signature, cell_of = self.trie.label, self._signature, self._cell_of
+        for k in range(0, len(paths), n_maximal):
+            node = paths[k][1]
+            if node not in signature:
+                signature[node] = [label[paths[k + m][t]] for m, t in cell_of]
+
     def _add_column(self, suffix: tuple[int, ...]) -> bool:
-        added = False
-        for k in range(1, len(suffix) + 1):
-            if suffix[:k] not in self._column_set:
-                self._column_set.add(suffix[:k])
-                self.columns.append(suffix[:k])
-                added = True
-        return added
+        new = [suffix[:k] for k in range(1, len(suffix) + 1) if suffix[:k] not in self._column_set]
+        if not new:
+            return False
+        for column in new:
+            self._column_set.add(column)
+            self.columns.append(column)
+        # ``suffix`` now ends a chain of columns: it is maximal, its prefixes are not.
+        self._maximal = [c for c in self._maximal if suffix[: len(c)] != c] + [suffix]
+        self._layout()
+        nodes = list(self._signature)
+        paths = self.trie.walk(nodes, [suffix] * len(nodes))
+        label, lengths = self.trie.label, [len(c) for c in new]
+        for node, path in zip(nodes, paths, strict=True):
+            self._signature[node].extend(label[path[k]] for k in lengths)
+        return True
 
     def _symbols(self, word: Word) -> tuple[int, ...]:
         try:
@@ -438,12 +724,3 @@ class _Learner:
                 f"counterexample event {error.args[0]!r} is not in the alphabet "
                 f"{list(self.system.events)}"
             ) from None
-
-    def _first_difference(self, symbols: tuple[int, ...], hypothesis: DFA) -> int | None:
-        """Length of the shortest prefix of ``symbols`` where the labels differ, or None."""
-        states = hypothesis.run_batch(np.asarray(symbols, dtype=np.int64)[None])[0]
-        subtasks = self.system.subtasks
-        for k in range(len(symbols) + 1):
-            if subtasks[self.cache[symbols[:k]]] != str(hypothesis.labels[states[k]]):
-                return k
-        return None

@@ -18,9 +18,10 @@ Step convention (shared with :mod:`teamdfa.extract.model`): the GRU starts from
 :meth:`GRUSystem.initial_hidden`, whose label is the initial sub-task. A word
 ``(w1, ..., wn)`` then gives ``n + 1`` labels, exactly as ``dfa.run_labels(word)``.
 
-Oracles: :class:`SpecOracle` compares a hypothesis with a spec DFA (shortest witness from
-:func:`teamdfa.automata.search.find_counterexample`); :class:`SamplingOracle` runs random
-words on a system and returns the shortest failing prefix found.
+Oracles: :class:`SpecOracle` compares a hypothesis with a spec DFA (the shortlex-least
+witness of :func:`teamdfa.automata.search.find_counterexample`, found by a plain
+breadth-first search of the product for small machines); :class:`SamplingOracle` runs
+random words on a system and returns the shortest failing prefix found.
 
 Examples:
     >>> from teamdfa.automata.dfa import DFA
@@ -43,6 +44,7 @@ Examples:
 from __future__ import annotations
 
 import copy
+import weakref
 from collections.abc import Callable, Hashable, Iterable, Sequence
 from typing import Literal, Protocol, runtime_checkable
 
@@ -263,6 +265,24 @@ class GRUSystem:
         h = self._tensor(hidden).reshape(codes.size, self.hidden_size)
         self._step_count += codes.size
         return self._cell(h, self._gates_of_codes(codes)).cpu().numpy()
+
+    def step_labels(self, hidden: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One step on input codes and the decoded labels after it, in one call:
+        ``hidden (B, H)``, ``codes (B,)`` -> ``(B, H)`` states and ``(B,)`` label indices
+        (as :meth:`step_codes` then :meth:`labels`)."""
+        codes = np.asarray(codes, dtype=np.int64).reshape(-1)
+        h = self._tensor(hidden).reshape(codes.size, self.hidden_size)
+        self._step_count += codes.size
+        h = self._cell(h, self._code_gates[torch.from_numpy(codes)])
+        labels = (h @ self._w_dec + self._b_dec).argmax(-1)
+        if self.device.type != "cpu":
+            h, labels = h.cpu(), labels.cpu()
+        return h.numpy(), labels.numpy()
+
+    def record_queries(self, count: int) -> None:
+        """Count ``count`` words asked through the white-box step API (a learner that
+        steps its words itself reports them here, so :attr:`query_count` stays comparable)."""
+        self._query_count += int(count)
 
     def logits(self, hidden: np.ndarray) -> np.ndarray:
         """``(B, H)`` -> ``(B, S)`` decoder logits."""
@@ -487,6 +507,8 @@ class SpecOracle:
     def find_counterexample(self, hypothesis: DFA) -> Word | None:
         """The shortest word on which ``hypothesis`` and the spec differ, or ``None``."""
         self.query_count += 1
+        if self.by == "labels" and hypothesis.n_states * self.spec.n_states <= _SMALL_PRODUCT:
+            return _label_counterexample(hypothesis, self.spec)
         spec = self.spec
         unknown = [e for e in hypothesis.events if e not in spec.events]
         kept = [e for e in hypothesis.events if e in spec.events]
@@ -501,6 +523,65 @@ class SpecOracle:
             b = spec.replace(labels=tuple(str(x) for x in spec.labels), accepting=frozenset())
             return find_counterexample(a, b, by="labels")
         return find_counterexample(hypothesis, spec, by="language")
+
+
+#: Product sizes (hypothesis states x spec states) searched by the plain breadth-first
+#: search of :func:`_label_counterexample`; larger ones go to the vectorized product search.
+_SMALL_PRODUCT = 40_000
+
+#: Aligned spec tables: id(spec) -> (weak reference, events, table, label ids, label map).
+_ALIGNED: dict[int, tuple] = {}
+
+
+def _label_counterexample(hypothesis: DFA, spec: DFA) -> Word | None:
+    """``find_counterexample`` by labels (as strings, acceptance ignored) of ``hypothesis``
+    and ``spec`` over the hypothesis's events (events the spec lacks self-loop there), by a
+    plain breadth-first search of the product: the same shortlex-least witness, without
+    building product DFAs (an L* round asks one of these per hypothesis)."""
+    events = hypothesis.events
+    table, spec_labels, label_id = _aligned(spec, events)
+    hyp_labels = [label_id.get(str(x), -1) for x in hypothesis.labels]
+    hyp_table = hypothesis.table.tolist()
+    start = (hypothesis.initial, spec.initial)
+    if hyp_labels[start[0]] != spec_labels[start[1]]:
+        return ()
+    parent: dict[tuple[int, int], tuple[tuple[int, int], int] | None] = {start: None}
+    queue = [start]
+    n_events = len(events)
+    for pair in queue:
+        hyp_row, spec_row = hyp_table[pair[0]], table[pair[1]]
+        for e in range(n_events):
+            succ = (hyp_row[e], spec_row[e])
+            if succ in parent:
+                continue
+            parent[succ] = (pair, e)
+            if hyp_labels[succ[0]] != spec_labels[succ[1]]:
+                word = []
+                link = parent[succ]
+                while link is not None:
+                    word.append(events[link[1]])
+                    link = parent[link[0]]
+                return tuple(reversed(word))
+            queue.append(succ)
+    return None
+
+
+def _aligned(spec: DFA, events: tuple[str, ...]) -> tuple[list[list[int]], list[int], dict]:
+    """The spec's table over ``events`` (unknown events self-loop) as lists, its label ids
+    and the label-to-id map (cached per spec object and alphabet)."""
+    cached = _ALIGNED.get(id(spec))
+    if cached is not None and cached[0]() is spec and cached[1] == events:
+        return cached[2], cached[3], cached[4]
+    own = spec._event_lookup()
+    loops = np.arange(spec.n_states, dtype=np.int64)
+    columns = [spec.table[:, own[e]] if e in own else loops for e in events]
+    table = np.stack(columns, axis=1).tolist() if columns else [[] for _ in loops]
+    label_id: dict[str, int] = {}
+    spec_labels = [label_id.setdefault(str(x), len(label_id)) for x in spec.labels]
+    if len(_ALIGNED) >= 64:
+        _ALIGNED.clear()
+    _ALIGNED[id(spec)] = (weakref.ref(spec), events, table, spec_labels, label_id)
+    return table, spec_labels, label_id
 
 
 class SamplingOracle:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
+from hypothesis import strategies as st
 from teamdfa.automata.dfa import DFA
 from teamdfa.automata.io import from_json
 from teamdfa.automata.minimize import minimize
@@ -22,8 +23,8 @@ from teamdfa.extract.extraction import (
     ExtractionError,
     extract_dfa,
 )
-from teamdfa.extract.lstar import AbstractionOracle, lstar_extract
-from teamdfa.extract.sul import NO_EVENT, GRUSystem, SamplingOracle
+from teamdfa.extract.lstar import AbstractionOracle, _leaders, lstar_extract
+from teamdfa.extract.sul import NO_EVENT, GRUSystem, SamplingOracle, SpecOracle
 
 from tests.strategies import dfas
 
@@ -195,3 +196,82 @@ def test_cli_handler_writes_the_dfa(tmp_path, capsys):
     assert report["method"] == "lstar"
     dfa = from_json(out.read_text())
     assert dfa.run_labels(["a", "b", "a"]) == ("p", "q", "p", "q")
+
+
+def _outcome_key(outcome):
+    return (outcome.dfa, outcome.rounds, outcome.n_rows, outcome.n_columns,
+            outcome.spec_disagreements, outcome.converged, outcome.abstraction_closed)  # fmt: skip
+
+
+@pytest.mark.parametrize("confirm", [False, True])
+def test_predicted_answers_give_exactly_the_run_on_the_grus_answers(confirm):
+    # With the spec as oracle, L* predicts membership answers by the spec and confirms them
+    # on the GRU; a custom oracle (the same spec) disables prediction: same run, same counts.
+    calls = {"spec": 0, "oracle": 0}
+    for seed in range(12):
+        spec = _labelled_random_dfa(100 + seed)
+        runs = []
+        for name, kwargs in (("spec", {"spec": spec}), ("oracle", {"oracle": SpecOracle(spec)})):
+            system = GRUSystem(compile_dfa(spec), None, alphabet=(*spec.events, NO_EVENT))
+            step_labels = system.step_labels
+
+            def counted(*args, name=name, step_labels=step_labels):
+                calls[name] += 1
+                return step_labels(*args)
+
+            system.step_labels = counted
+            outcome = lstar_extract(system, confirm=confirm, **kwargs)
+            runs.append((_outcome_key(outcome), system.query_count, system.step_count))
+        assert runs[0] == runs[1], seed
+    # The predicted run steps the GRU once per depth of its trie, not a few times per round.
+    assert calls["spec"] < calls["oracle"]
+
+
+def test_a_wrong_prediction_restarts_on_the_grus_answers():
+    spec = _labelled_random_dfa(11)
+    table = spec.table.copy()
+    table[0, 0] = (table[0, 0] + 1) % spec.n_states
+    gru_dfa = spec.replace(table=table, labels=tuple(f"L{i % 3}" for i in range(spec.n_states)))
+    spec = spec.replace(labels=gru_dfa.labels)
+    assert _label_difference(gru_dfa, spec) is not None
+    model = compile_dfa(gru_dfa)
+    predicted = lstar_extract(GRUSystem(model, None, alphabet=spec.events), spec=spec)
+    plain = lstar_extract(GRUSystem(model, None, alphabet=spec.events), oracle=SpecOracle(spec))
+    assert _outcome_key(predicted) == _outcome_key(plain)
+    assert predicted.spec_disagreements and _label_difference(predicted.dfa, gru_dfa) is None
+
+
+def _reference_leaders(points, labels, candidates, threshold):
+    """The abstraction oracle's greedy leader clustering, one candidate at a time."""
+    part = np.full(points.shape[0], -1)
+    for i in candidates.tolist():
+        if part[i] < 0:
+            part[i] = i
+            pending = [j for j in candidates.tolist() if j > i and part[j] < 0]
+            pending = np.array([j for j in pending if labels[j] == labels[i]], dtype=np.int64)
+            if pending.size:
+                close = ((points[pending] - points[i]) ** 2).sum(1) <= threshold
+                part[pending[close]] = i
+    return part[candidates]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(2, 60), st.integers(1, 8), st.integers(1, 4), st.integers(0, 2**31),
+    st.sampled_from([0.0, 1e-4, 0.01, 0.25, 4.0]), st.booleans(),
+)  # fmt: skip
+def test_leader_clustering_equals_the_one_by_one_loop(n, dim, n_centers, seed, spread, on_grid):
+    rng = np.random.default_rng(seed)
+    centers = rng.normal(size=(n_centers, dim))
+    points = centers[rng.integers(0, n_centers, n)] + spread * rng.normal(size=(n, dim))
+    if on_grid:  # duplicates and pairs exactly at the threshold
+        points = np.round(points, 1)
+    labels = rng.integers(0, 2, n)
+    candidates = np.sort(rng.choice(n, size=int(rng.integers(1, n + 1)), replace=False))
+    threshold = float(rng.choice([0.0, 0.01, 0.04, 1.0]))
+    if on_grid and candidates.size > 1:
+        threshold = float(((points[candidates[0]] - points[candidates[1]]) ** 2).sum())
+    np.testing.assert_array_equal(
+        _leaders(points, labels, candidates, threshold),
+        _reference_leaders(points, labels, candidates, threshold),
+    )

@@ -19,7 +19,7 @@ from teamdfa.extract.sul import (
     SystemUnderLearning,
 )
 
-from tests.strategies import dfas
+from tests.strategies import dfa_pairs, dfas
 
 torch.set_num_threads(1)
 EVENTS = ("a", "b", "c", NO_EVENT)
@@ -182,3 +182,46 @@ def test_sampling_oracle_finds_a_failing_prefix_deterministically():
     assert found is not None and found == again
     assert system.run_labels(found)[-1] != str(wrong.run_labels(found)[-1])
     assert system.run_labels(found)[:-1] == tuple(str(x) for x in wrong.run_labels(found)[:-1])
+
+
+def _generic_label_counterexample(hypothesis: DFA, spec: DFA):
+    """SpecOracle's answer through the product search (the reference for its fast path)."""
+    from teamdfa.automata.ops import restrict
+    from teamdfa.automata.search import find_counterexample
+    from teamdfa.extract.sul import _with_self_loops
+
+    unknown = [e for e in hypothesis.events if e not in spec.events]
+    if unknown:
+        spec = _with_self_loops(spec, unknown)
+    spec = restrict(spec, [e for e in hypothesis.events])
+    a = hypothesis.replace(labels=tuple(str(x) for x in hypothesis.labels), accepting=frozenset())
+    b = spec.replace(labels=tuple(str(x) for x in spec.labels), accepting=frozenset())
+    return find_counterexample(a, b, by="labels")
+
+
+@settings(max_examples=150, deadline=None)
+@given(dfa_pairs(max_states=6, same_alphabet=False, labels=True))
+def test_spec_oracle_fast_search_equals_the_product_search(pair):
+    hypothesis, spec = pair
+    assert SpecOracle(spec).find_counterexample(hypothesis) == _generic_label_counterexample(
+        hypothesis, spec
+    )
+    assert SpecOracle(spec).find_counterexample(spec) is None
+
+
+def test_step_labels_is_one_step_and_its_labels(random_model):
+    model, command = random_model
+    system = GRUSystem(model, command)
+    rng = np.random.default_rng(0)
+    hidden = system.step_codes(
+        np.repeat(system.initial_hidden()[None], 6, 0), rng.integers(0, len(EVENTS), 6)
+    )
+    codes = rng.integers(0, len(EVENTS), 6)
+    steps = system.step_count
+    got_hidden, got_labels = system.step_labels(hidden, codes)
+    assert system.step_count == steps + 6
+    np.testing.assert_array_equal(got_hidden, system.step_codes(hidden, codes))
+    np.testing.assert_array_equal(got_labels, system.labels(got_hidden))
+    queries = system.query_count
+    system.record_queries(3)
+    assert system.query_count == queries + 3
