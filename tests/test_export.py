@@ -342,12 +342,7 @@ def test_onboard_runtime_on_a_compiled_task_follows_the_automaton(tmp_path):
     robot = OnnxRobot(tmp_path)
     robot.reset(robot.project(np.zeros(16)))
     word = ["Purple", "Flag lost", "Red", "Purple", "No event", "Switch", "Goal"]
-    trace = [robot.subtask]
-    for event in word:
-        bits = np.zeros(len(robot.events), np.float32)
-        bits[robot.events.index(event)] = 1.0
-        robot.step(bits)
-        trace.append(robot.subtask)
+    trace = _subtask_trace(robot, word)
     assert tuple(trace) == tuple(str(x) for x in task.dfa.run_labels(word))
     assert len(set(trace)) > 2
     with pytest.raises(ExportError, match="no policy"):
@@ -574,12 +569,7 @@ def test_onboard_runtime_on_a_compiled_task_follows_the_automaton_from_the_expor
     robot = OnboardRobot.from_export(tmp_path)
     robot.reset(OnnxRobot(tmp_path).project(np.zeros(16)))
     word = ["Purple", "Flag lost", "Red", "Purple", "No event", "Switch", "Goal"]
-    trace = [robot.subtask]
-    for event in word:
-        bits = np.zeros(len(robot.events), np.float32)
-        bits[robot.events.index(event)] = 1.0
-        robot.step(bits)
-        trace.append(robot.subtask)
+    trace = _subtask_trace(robot, word)
     assert tuple(trace) == tuple(str(x) for x in task.dfa.run_labels(word))
     with pytest.raises(OnboardError, match="no policy"):
         robot.act(np.zeros((1, 4)), np.zeros((1, 2)))
@@ -696,3 +686,14 @@ def test_cli_module_does_not_import_torch_and_runs_as_a_subprocess(tmp_path):
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert "gru_step.onnx" in done.stdout and (tmp_path / "out" / "gru_step.onnx").is_file()
+
+
+def _subtask_trace(robot, word) -> list[str]:
+    """The robot's decoded sub-task before and after each one-hot event of ``word``."""
+    trace = [robot.subtask]
+    for event in word:
+        bits = np.zeros(len(robot.events), np.float32)
+        bits[robot.events.index(event)] = 1.0
+        robot.step(bits)
+        trace.append(robot.subtask)
+    return trace

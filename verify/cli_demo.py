@@ -279,23 +279,22 @@ def _team_stage(
 
 
 def _shipped_policy() -> Path | None:
-    from importlib.resources import files
-
-    try:
-        path = Path(str(files("teamdfa.policies") / "pretrained" / "retrieve-flag"))
-    except ModuleNotFoundError:
-        return None
-    return path if (path / "policy.safetensors").exists() else None
+    return _packaged("teamdfa.policies", "retrieve-flag", "policy.safetensors")
 
 
 def _shipped_distiller() -> Path | None:
+    return _packaged("teamdfa.extract", "distiller", "weights.safetensors")
+
+
+def _packaged(package: str, name: str, marker: str) -> Path | None:
+    """The folder ``pretrained/<name>`` of an installed package, if it holds ``marker``."""
     from importlib.resources import files
 
     try:
-        path = Path(str(files("teamdfa.extract") / "pretrained" / "distiller"))
+        path = Path(str(files(package) / "pretrained" / name))
     except ModuleNotFoundError:
         return None
-    return path if (path / "weights.safetensors").exists() else None
+    return path if (path / marker).exists() else None
 
 
 def _tree(path: Path) -> str:
