@@ -772,11 +772,13 @@ def _progress(enabled: bool, total: int, what: str) -> Iterator[Callable[[], Non
         yield lambda: None
         return
     try:
+        from rich.console import Console
         from rich.progress import Progress
     except ImportError:
         yield lambda: None
         return
-    with Progress(*Progress.get_default_columns(), transient=True) as bar:
+    columns = Progress.get_default_columns()
+    with Progress(*columns, transient=True, console=Console(stderr=True)) as bar:
         task = bar.add_task(what, total=total)
         yield lambda: bar.advance(task)
 

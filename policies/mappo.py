@@ -1021,6 +1021,7 @@ class _Progress:
     def __init__(self, enabled: bool, total: int, completed: int) -> None:
         self.bar = None
         if enabled:
+            from rich.console import Console
             from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
             self.bar = Progress(
@@ -1028,6 +1029,7 @@ class _Progress:
                 BarColumn(),
                 TextColumn("{task.fields[info]}"),
                 TimeRemainingColumn(),
+                console=Console(stderr=True),
             )
             self.bar.start()
             self.task = self.bar.add_task("train", total=total, completed=completed, info="")

@@ -167,3 +167,11 @@ def test_certify_flag_gates_on_certificates(models, tmp_path, capsys):
     assert main([*bad, "--certify-max-radius", "0"]) == 1
     data = json.loads(capsys.readouterr().out)
     assert data["certification"]["certified"] < len(TASK_IDS)
+
+
+def test_json_stays_parseable_with_the_progress_bar_on(models, capsys):
+    """Progress bars go to stderr: stdout is exactly the JSON report (the demo parses it)."""
+    with_bar = [a for a in FAST if a != "--no-progress"]
+    assert main(["verify", str(models["good"]), *_builtin(*with_bar, "--json")]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["counts"]["verified"] == 2

@@ -1116,9 +1116,11 @@ class _Progress:
 
     def __enter__(self) -> _Progress:
         if self.enabled:
+            from rich.console import Console
             from rich.progress import Progress
 
-            self._bar = Progress(transient=False)
+            # stderr: stdout carries the report (``--json`` output must stay parseable)
+            self._bar = Progress(transient=False, console=Console(stderr=True))
             self._bar.__enter__()
             self._task = self._bar.add_task("verifying", total=self.total)
         return self
