@@ -4,8 +4,10 @@ Each robot embeds the command, steps its own copy of the GRU on the events it an
 neighbours see, and a GATv2 policy reads the GRU state to pick its sub-task's motion,
 behind a QP safety filter. Run with a trained checkpoint (`teamdfa train ... -o DIR`):
     .venv/bin/python examples/03_rollout_from_command.py DIR ["your command"]
-Without one it first trains a small demo policy (a minute or two): expect it to move, not
-to succeed (TEAMDFA_EXAMPLE_QUICK=1: a few seconds, for the tests).
+or with `shipped` for the retrieve-the-flag policy that comes with the package (single-flag
+tasks: it succeeds in about 60% of episodes). Without an argument it first trains a small
+demo policy (a minute or two): expect it to move, not to succeed (TEAMDFA_EXAMPLE_QUICK=1:
+a few seconds, for the tests).
 """
 
 import os
@@ -21,7 +23,11 @@ except ImportError as error:  # the policy layer needs torch, pymunk, osqp (team
 
 quick = os.environ.get("TEAMDFA_EXAMPLE_QUICK") == "1"
 command = sys.argv[2] if len(sys.argv) > 2 else "Find the purple flag, and bring it to the switch."
-if len(sys.argv) > 1:
+if len(sys.argv) > 1 and sys.argv[1] == "shipped":
+    from importlib.resources import files
+
+    checkpoint = str(files("teamdfa.policies") / "pretrained" / "retrieve-flag")
+elif len(sys.argv) > 1:
     checkpoint = sys.argv[1]
 else:
     checkpoint = tempfile.mkdtemp(prefix="teamdfa-demo-policy-")
