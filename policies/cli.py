@@ -207,8 +207,7 @@ def _rollout(args: argparse.Namespace) -> int:
         seed=args.seed,
         safety=not args.no_filter,
     )
-    trace = stats.subtask_trace[0] if stats.subtask_trace else []
-    changes = [(k, s) for k, s in enumerate(trace) if k == 0 or s != trace[k - 1]]
+    changes = stats.subtask_changes()
     data = {
         "success": stats.success.tolist(),
         "steps": stats.steps.tolist(),

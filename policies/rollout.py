@@ -489,6 +489,12 @@ class EpisodeStats:
         """Fraction of successful episodes."""
         return float(np.mean(self.success)) if len(self.success) else 0.0
 
+    def subtask_changes(self) -> list[tuple[int, str]]:
+        """``(step, sub-task)`` where robot 0's decoded sub-task changes (step 0 first),
+        from :attr:`subtask_trace`; empty without a trace."""
+        trace = self.subtask_trace[0] if self.subtask_trace else []
+        return [(k, s) for k, s in enumerate(trace) if k == 0 or s != trace[k - 1]]
+
     @property
     def contacts_per_1000(self) -> float:
         """Robot-robot contacts per 1,000 robot-steps."""
@@ -529,6 +535,8 @@ def run_team(
     """
     B, N = env.n_envs, env.n_agents
     obs = env.reset(seed=seed)
+    if record:
+        from teamdfa.envs.render import render_scenario
     positions = [env.pos[0].copy()] if record else []
     frames: list[np.ndarray] = []
     event_log: list[tuple[int, str]] = []
@@ -561,8 +569,6 @@ def run_team(
         action = (to_command(action) if to_command is not None else action).numpy()
         inference_s += time.perf_counter() - start
         if record:
-            from teamdfa.envs.render import render_scenario
-
             colours = None if reasoner is None else np.asarray(reasoner.classes()[0])
             frames.append(render_scenario(env, 0, colours))
         if trace and reasoner is not None:

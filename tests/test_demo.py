@@ -38,7 +38,7 @@ def test_team_stage_rolls_out_the_shipped_policy(tmp_path):
 
     policy = _shipped_policy()
     assert policy is not None, "the package ships a team policy"
-    result = _team_stage(tmp_path, policy, "minilm", episodes=2, steps=40)
+    result = _team_stage(tmp_path, policy, episodes=2, steps=40)
     assert result["episodes"] == 2 and len(result["success"]) == 2
     assert result["contacts_per_1000"] == 0.0  # the safety filter is on
     assert result["subtasks_robot0"][0][0] == 0

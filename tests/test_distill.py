@@ -433,7 +433,7 @@ def test_burn_in_walks_continue_from_the_prefix(data):
     cfg = TrainConfig(**{**FAST.__dict__, "burn_in": 30, "event_drop_prob": 0.0})
     rng = np.random.default_rng(3)
     batch = _fresh_walks(cfg, data, rng, 0, _command_table(data), n=16)
-    assert batch.prefix.shape[1] > 0 or batch.prefix.shape == (16, 0)
+    assert batch.prefix.shape[0] == 16 and batch.prefix.shape[1] > 0  # seed 3: 21 steps
     full = np.concatenate([batch.prefix, batch.events], axis=1)
     states, targets = data.walk.run(batch.task, full)
     assert (states[:, batch.prefix.shape[1] :] == batch.states).all()

@@ -158,9 +158,7 @@ def run_demo(
     policy = _shipped_policy() if shipped else None
     if policy is not None:
         team_args = {"policy": _tree(policy), "episodes": TEAM_EPISODES, **base}
-        summary["team"] = pipe.run(
-            "team", team_args, lambda folder: _team_stage(folder, policy, embedder)
-        )
+        summary["team"] = pipe.run("team", team_args, lambda folder: _team_stage(folder, policy))
 
     summary["report"] = pipe.run(
         "report",
@@ -231,7 +229,6 @@ TEAM_FLAG_LOST_PROB = 0.005
 def _team_stage(
     folder: Path,
     policy: Path,
-    embedder: str,
     *,
     episodes: int = TEAM_EPISODES,
     steps: int = TEAM_STEPS,
@@ -240,11 +237,8 @@ def _team_stage(
     from teamdfa.policies.evaluate import plot_team_trajectory
     from teamdfa.policies.rollout import rollout_command
 
-    kwargs = {}
-    if embedder == "hashing":
-        from teamdfa.extract.embed import HashingEmbedder
-
-        kwargs["embedder"] = HashingEmbedder()
+    # The policy's own embedder (the one it was trained with), whatever --embedder says:
+    # a 64-dim hashing vector cannot drive a policy trained on 384-dim MiniLM commands.
     stats = rollout_command(
         TEAM_COMMAND,
         str(policy),
@@ -254,12 +248,9 @@ def _team_stage(
         safety=True,
         env_overrides={"flag_lost_prob": TEAM_FLAG_LOST_PROB},
         record=True,
-        **kwargs,
     )
     save_episode(stats.frames[::2], folder / "episode.gif", fps=15)
     plot_team_trajectory(stats, folder / "trajectory.png", title=TEAM_COMMAND)
-    trace = stats.subtask_trace[0] if stats.subtask_trace else []
-    changes = [[k, s] for k, s in enumerate(trace) if k == 0 or s != trace[k - 1]]
     result = {
         "command": TEAM_COMMAND,
         "scenario": "retrieve_flag",
@@ -271,7 +262,7 @@ def _team_stage(
         "steps": stats.steps.tolist(),
         "contacts_per_1000": stats.contacts_per_1000,
         "events_episode0": [[k, e] for k, e in stats.event_log],
-        "subtasks_robot0": changes,
+        "subtasks_robot0": [list(change) for change in stats.subtask_changes()],
         "filter_ms_per_step": 1000 * stats.filter_s / max(int(stats.steps.max()), 1),
     }
     (folder / "team.json").write_text(json.dumps(result, indent=2) + "\n")
