@@ -33,6 +33,7 @@ __all__ = [
     "complement",
     "coreachable",
     "isomorphic",
+    "live_mask",
     "reachable",
     "relabel",
     "rename_events",
@@ -85,7 +86,7 @@ def coreachable(d: DFA, *, sink: StateName = "sink") -> DFA:
         >>> coreachable(d).states
         ('start', 'ok', 'sink')
     """
-    live = _coreachable_mask(d)
+    live = live_mask(d)
     if live.all():
         return d
     dead = np.flatnonzero(~live)
@@ -277,8 +278,14 @@ def _subset(d: DFA, kept: np.ndarray) -> DFA:
     return _renumbered(d, kept, position[d.table[kept]])
 
 
-def _coreachable_mask(d: DFA) -> np.ndarray:
-    """Boolean ``(n_states,)``: True where some word leads to an accepting state."""
+def live_mask(d: DFA) -> np.ndarray:
+    """Boolean ``(n_states,)``: True where some word leads to an accepting state.
+
+    Examples:
+        >>> from teamdfa.automata.dfa import DFA
+        >>> live_mask(DFA.from_table([[1, 2], [1, 1], [2, 2]], ["a", "b"], accepting=[1])).tolist()
+        [True, True, False]
+    """
     live = d.accepting_mask()
     if not live.any():
         return live

@@ -417,6 +417,30 @@ class Scenario:
             index = self._subtask_indices(subtasks)
         self.subtask_index[ids] = np.broadcast_to(index, (len(ids), self.n_agents))
 
+    def stage_events(
+        self, env_ids: Sequence[int] | np.ndarray, words: Sequence[Sequence[str]], robots: Any
+    ) -> np.ndarray:
+        """Start copies mid-task, as if their teams had already seen some events.
+
+        For training segments that begin in a later sub-task (paper, Sec. IV-C): copy
+        ``env_ids[i]`` is put in a state its events ``words[i]`` (event names, in order)
+        lead to, where robot ``robots[i]`` is the one that saw them. Events that cannot
+        take effect (an unknown name, a lift without free carriers) are skipped. The
+        observations, rewards' baselines and event detectors follow, so the next step
+        fires only that step's events.
+
+        Returns:
+            The copies whose state changed (a subset of ``env_ids``); this base scenario
+            has no mid-task state to stage and changes none.
+        """
+        return np.zeros(0, dtype=np.int64)
+
+    def _restaged(self, ids: np.ndarray) -> None:
+        """Observations and reward baselines of copies ``ids`` after their state was staged."""
+        self._refresh()
+        self._phi[ids] = self._potential()[ids]
+        self._progress_value[ids] = self._progress()[ids]
+
     def event_index(self, name: str) -> int:
         """Column of event ``name`` in ``events``."""
         try:

@@ -233,9 +233,32 @@ class RetrieveFlag(Scenario):
         F = len(self.config.flags)
         self._near_flag[ids] = self.point_dist[ids, :, :F] < self.config.pick_radius
         self._at_switch[ids] = self.point_dist[ids, :, F] < self.config.switch_radius
-        self._phi[ids] = self._potential()[ids]
-        self._progress_value[ids] = self._progress()[ids]
+        self._restaged(ids)
         return self.obs.copy()
+
+    def stage_events(self, env_ids, words, robots) -> np.ndarray:
+        """Replay each copy's events on its flags (see :meth:`Scenario.stage_events`): a
+        task flag's event makes robot ``robots[i]`` carry it, ``"Switch"`` delivers the
+        carried flags (the gate opens once every task flag is delivered), ``"Flag lost"``
+        sends them home."""
+        ids = np.asarray(env_ids, dtype=np.int64)
+        flags = self.config.flags
+        task = set(self._task.tolist())
+        state = np.full((len(ids), len(flags)), FLAG_AT_HOME, dtype=np.int8)
+        carrier = np.zeros((len(ids), len(flags)), dtype=np.int64)
+        for row, (word, robot) in enumerate(zip(words, np.asarray(robots), strict=True)):
+            for name in word:
+                f = flags.index(name) if name in flags else -1
+                if f in task and state[row, f] == FLAG_AT_HOME:
+                    state[row, f], carrier[row, f] = FLAG_CARRIED, int(robot)
+                elif name == "Switch":
+                    state[row][state[row] == FLAG_CARRIED] = FLAG_DELIVERED
+                elif name == "Flag lost":
+                    state[row][state[row] == FLAG_CARRIED] = FLAG_AT_HOME
+        moved = (state != FLAG_AT_HOME).any(axis=1)
+        if moved.any():
+            self.stage_flags(ids[moved], state[moved], carrier[moved])
+        return ids[moved]
 
     def flag_positions(self) -> np.ndarray:
         """``(n_envs, n_flags, 2)`` where each flag is now (place, carrier, or switch)."""

@@ -36,7 +36,16 @@ import numpy as np
 from .base import ArenaConfig, EnvConfigError, Scenario, _check_int, _check_positive, norm
 from .render import COLOURS
 
-__all__ = ["SearchRescue", "SearchRescueConfig"]
+__all__ = [
+    "TARGET_FOUND",
+    "TARGET_HIDDEN",
+    "TARGET_LIFTED",
+    "TARGET_RESCUED",
+    "SearchRescue",
+    "SearchRescueConfig",
+]
+
+TARGET_HIDDEN, TARGET_FOUND, TARGET_LIFTED, TARGET_RESCUED = 0, 1, 2, 3
 
 _TARGET_COLOURS = ("Orange", "Magenta", "Cyan", "Brown")
 
@@ -218,16 +227,7 @@ class SearchRescue(Scenario):
         scouts_in = np.einsum("ent->et", sense[:, :S].view(np.int8))
         newly_found = (scouts_in > 0) & ~self.found
         self.found |= newly_found
-        attached = np.zeros_like(sense)
-        np.less(distance[:, S:], cfg.attach_radius, out=attached[:, S:])
-        attached &= (self.found & ~self.rescued)[:, None, :]
-        if T > 1:
-            nearest = distance[..., 0].copy()
-            for t in range(1, T):  # over targets, not robots
-                np.minimum(nearest, distance[..., t], out=nearest)
-            attached &= distance <= nearest[..., None]
-        carriers = np.einsum("ent->et", attached.view(np.int8), dtype=np.int64)
-        lifted = carriers >= cfg.carriers_to_lift
+        attached, lifted = self._attachment(distance)
         lifting = attached & lifted[:, None, :]
         events[..., T : 2 * T] = lifting & ~self._lifting
         self._lifting = lifting
@@ -242,6 +242,106 @@ class SearchRescue(Scenario):
         self.attached = attached
         if newly_found.any():  # reveal the found targets in this step's observation
             self._sense()
+
+    def _attachment(self, distance):
+        """``(attached (E, N, T), lifted (E, T))`` from the robot-target distances: a
+        carrier is attached to its nearest found, unrescued target within reach."""
+        cfg = self.config
+        T, S = cfg.n_targets, cfg.scouts
+        attached = np.zeros(distance.shape, dtype=bool)
+        np.less(distance[:, S:], cfg.attach_radius, out=attached[:, S:])
+        attached &= (self.found & ~self.rescued)[:, None, :]
+        if T > 1:
+            nearest = distance[..., 0].copy()
+            for t in range(1, T):  # over targets, not robots
+                np.minimum(nearest, distance[..., t], out=nearest)
+            attached &= distance <= nearest[..., None]
+        carriers = np.einsum("ent->et", attached.view(np.int8), dtype=np.int64)
+        return attached, carriers >= cfg.carriers_to_lift
+
+    def stage_targets(self, env_ids, status) -> np.ndarray:
+        """Start copies ``env_ids`` mid-task with each target in a given ``status``.
+
+        ``status`` is ``(k, n_targets)``: ``TARGET_HIDDEN``, ``TARGET_FOUND``,
+        ``TARGET_LIFTED`` (the ``carriers_to_lift`` free carriers nearest to it are moved
+        around it and hold it) or ``TARGET_RESCUED`` (it sits on its bay). Observations,
+        event detectors and reward baselines follow, so the next step fires only its own
+        events. Returns ``(n_envs, n_agents, obs_dim)`` observations of every copy.
+
+        Raises:
+            EnvConfigError: a status of the wrong shape or value, or more lifted targets
+                in a copy than its carriers can hold.
+        """
+        cfg = self.config
+        ids = np.asarray(env_ids, dtype=np.int64)
+        status = np.asarray(status, dtype=np.int8)
+        T, S, need = cfg.n_targets, cfg.scouts, cfg.carriers_to_lift
+        if status.shape != (len(ids), T):
+            raise EnvConfigError(f"stage_targets needs status of shape {(len(ids), T)}")
+        if not np.isin(status, (TARGET_HIDDEN, TARGET_FOUND, TARGET_LIFTED, TARGET_RESCUED)).all():
+            raise EnvConfigError(f"stage_targets: unknown target status in {np.unique(status)}")
+        lifted = status == TARGET_LIFTED
+        if (lifted.sum(axis=1) * need > self.n_agents - S).any():
+            raise EnvConfigError(
+                f"stage_targets: {self.n_agents - S} carriers cannot hold "
+                f"{int(lifted.sum(axis=1).max())} lifted targets ({need} each)"
+            )
+        rescued = status == TARGET_RESCUED
+        self.found[ids] = status != TARGET_HIDDEN
+        self.rescued[ids] = rescued
+        self.target_pos[ids] = np.where(rescued[..., None], self.bay_pos[ids], self.target_pos[ids])
+        pos = self.physics.pos[ids].copy()
+        ring = 0.6 * cfg.attach_radius
+        busy: dict[int, set[int]] = {}
+        for row, t in zip(*np.nonzero(lifted), strict=True):
+            taken = busy.setdefault(int(row), set())
+            free = [r for r in range(S, self.n_agents) if r not in taken]
+            gap = np.linalg.norm(pos[row, free] - self.target_pos[ids[row], t], axis=1)
+            chosen = [free[j] for j in np.argsort(gap, kind="stable")[:need]]
+            angle = self.rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.arange(need) / need
+            around = ring * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+            pos[row, chosen] = np.clip(self.target_pos[ids[row], t] + around, self._low, self._high)
+            taken.update(chosen)
+        self.points[ids, :T] = self.target_pos[ids]
+        self.physics.set_state(ids, pos)
+        self._sense()
+        attached, now_lifted = self._attachment(self.point_dist[..., :T])
+        self.attached[ids] = attached[ids]
+        self.lifted[ids] = now_lifted[ids]
+        self._lifting[ids] = attached[ids] & now_lifted[ids][:, None, :]
+        self._in_sense[ids] = self.point_dist[ids, :, :T] < cfg.sensing_radius
+        self._restaged(ids)
+        return self.obs.copy()
+
+    def stage_events(self, env_ids, words, robots) -> np.ndarray:
+        """Replay each copy's events on its targets (see :meth:`Scenario.stage_events`):
+        ``"Target i found"`` finds target i, ``"... lifted"`` lifts a found target (while
+        free carriers remain), ``"... rescued"`` puts a found target on its bay."""
+        cfg = self.config
+        ids = np.asarray(env_ids, dtype=np.int64)
+        T, need = cfg.n_targets, cfg.carriers_to_lift
+        capacity = (self.n_agents - cfg.scouts) // need
+        status = np.full((len(ids), T), TARGET_HIDDEN, dtype=np.int8)
+        for row, word in enumerate(words):
+            for name in word:
+                parts = name.split()
+                if len(parts) != 3 or parts[0] != "Target" or not parts[1].isdigit():
+                    continue
+                t, what = int(parts[1]) - 1, parts[2]
+                if not 0 <= t < T:
+                    continue
+                current = status[row, t]
+                if what == "found" and current == TARGET_HIDDEN:
+                    status[row, t] = TARGET_FOUND
+                elif what == "lifted" and current == TARGET_FOUND:
+                    if (status[row] == TARGET_LIFTED).sum() < capacity:
+                        status[row, t] = TARGET_LIFTED
+                elif what == "rescued" and current in (TARGET_FOUND, TARGET_LIFTED):
+                    status[row, t] = TARGET_RESCUED
+        moved = (status != TARGET_HIDDEN).any(axis=1)
+        if moved.any():
+            self.stage_targets(ids[moved], status[moved])
+        return ids[moved]
 
     def _observe(self):
         layout = self.observation_layout

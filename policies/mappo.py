@@ -10,9 +10,10 @@ As in the paper, training runs on *short segments of individual sub-tasks with
 randomized sub-task and reward*: every segment samples a task of the scenario, a
 command, and a start state of the task automaton per robot (uniform over the
 non-accepting states; the GRU copy is fed a shortest word reaching it), and the scenario
-is staged to match (retrieve-the-flag: the flag carried, or delivered and the gate open),
-so segments of every sub-task, the last one included, are trained on; each robot's reward is the shaped
-environment reward of the sub-task its own GRU copy decodes
+is staged to match (``Scenario.stage_events``: retrieve-the-flag's flag carried, or
+delivered and the gate open; search-and-rescue's targets found, lifted or rescued;
+multi-room's gates open), so segments of every sub-task, the last one included, are
+trained on; each robot's reward is the shaped environment reward of the sub-task its own GRU copy decodes
 (:class:`teamdfa.policies.rollout.SubtaskMap`) plus ``advance_bonus`` when its automaton
 moves deeper; the GRU copies keep stepping on the aggregated events, so a segment also
 crosses sub-task boundaries.
@@ -61,6 +62,7 @@ from typing import Any
 import numpy as np
 import torch
 from teamdfa.automata.library import Task, load_library
+from teamdfa.automata.ops import live_mask
 
 from .gnn import GNNConfig, TeamPolicy
 from .rollout import (
@@ -569,10 +571,12 @@ class _Setup:
                 (q, np.array([model_events.index(e) for e in word], dtype=np.int64))
                 for q, word in shortest_words(task.dfa, model_events, cfg.max_prefix).items()
                 # Accepting states are reached within segments anyway; starting there
-                # (a reward identical to the last sub-task's, or none) wastes segments.
-                if q not in task.dfa.accepting or q == task.dfa.initial
+                # (a reward identical to the last sub-task's, or none) wastes segments,
+                # as does a dead state (a violated constraint: nothing left to do).
+                if q == task.dfa.initial or (q not in task.dfa.accepting and live[q])
             ]
             for task in tasks
+            for live in [live_mask(task.dfa)]
         ]
         self.task_index = np.zeros((self.n_envs, self.n_agents), dtype=np.int64)
         self._restage: np.ndarray | None = None
@@ -620,41 +624,27 @@ class _Setup:
         return obs
 
     def _stage(self, ids: np.ndarray, words: np.ndarray, deepest: np.ndarray) -> None:
-        """Make the scenario match the start states: retrieve-the-flag's flags replay the
-        word of the robot deepest in its automaton (a found flag is carried by that robot,
-        ``Switch`` delivers the carried flags and opens the gate, ``Flag lost`` drops them).
-        Scenarios without a staging hook start every segment from their reset state."""
-        if self.cfg.scenario != "retrieve_flag" or not hasattr(self.envs.parts[0], "stage_flags"):
-            return
-        from teamdfa.envs.retrieve_flag import FLAG_AT_HOME, FLAG_CARRIED, FLAG_DELIVERED
-
+        """Make the scenarios match the start states: each copy replays the word of its
+        robot deepest in the automaton (``Scenario.stage_events``: retrieve-the-flag's
+        flags carried or delivered, search-and-rescue's targets found, lifted or rescued,
+        multi-room's gates open)."""
         events = self.model.config.events
         staged = []
         for g, part in enumerate(self.envs.parts):
             mine = np.flatnonzero(self.copy_group[ids] == g)
             if not len(mine):
                 continue
-            flags = part.config.flags
-            task_flags = {flags.index(f) for f in part.config.task_flags}
-            state = np.full((len(mine), len(flags)), FLAG_AT_HOME, dtype=np.int8)
-            carrier = np.zeros((len(mine), len(flags)), dtype=np.int64)
-            for row, i in enumerate(mine):
-                robot = int(deepest[i])
-                for code in words[i, robot]:
-                    name = events[code] if code >= 0 else ""
-                    if name in flags and flags.index(name) in task_flags:
-                        f = flags.index(name)
-                        if state[row, f] == FLAG_AT_HOME:
-                            state[row, f], carrier[row, f] = FLAG_CARRIED, robot
-                    elif name == "Switch":
-                        state[row][state[row] == FLAG_CARRIED] = FLAG_DELIVERED
-                    elif name == "Flag lost":
-                        state[row][state[row] == FLAG_CARRIED] = FLAG_AT_HOME
-            moved = (state != FLAG_AT_HOME).any(axis=1)
-            if moved.any():
-                local = ids[mine[moved]] - self.envs.offsets[g]
-                part.stage_flags(local, state[moved], carrier[moved])
-                staged.append(ids[mine[moved]])
+            robots = deepest[mine]
+            names = [
+                [events[code] for code in words[i, robot] if code >= 0]
+                for i, robot in zip(mine, robots, strict=True)
+            ]
+            if not any(names):
+                continue
+            local = ids[mine] - self.envs.offsets[g]
+            changed = part.stage_events(local, names, robots)
+            if len(changed):
+                staged.append(np.asarray(changed, dtype=np.int64) + self.envs.offsets[g])
         if staged:
             new = np.concatenate(staged)
             old = self._restage if self._restage is not None else np.zeros(0, np.int64)

@@ -44,3 +44,18 @@ def test_team_stage_rolls_out_the_shipped_policy(tmp_path):
     assert result["subtasks_robot0"][0][0] == 0
     for name in ("episode.gif", "trajectory.png", "team.json"):
         assert (tmp_path / name).stat().st_size > 0, name
+
+
+def test_the_shipped_distiller_is_verified_on_its_own_embedder(tmp_path):
+    """`demo --embedder hashing` builds the fresh dataset with the hashing embedder; the
+    shipped distiller was trained on MiniLM's vectors and is verified on those."""
+    from teamdfa.verify.cli_demo import _model_embedder, _shipped_distiller
+
+    shipped = _shipped_distiller()
+    assert shipped is not None
+    assert _model_embedder(shipped, "hashing") == "minilm"
+    (tmp_path / "ORIGIN.json").write_text(json.dumps({"embedder": "hashing-64"}))
+    assert _model_embedder(tmp_path, "minilm") == "hashing"
+    (tmp_path / "ORIGIN.json").write_text("{not json")
+    assert _model_embedder(tmp_path, "minilm") == "minilm"
+    assert _model_embedder(tmp_path / "missing", "hashing") == "hashing"

@@ -324,3 +324,110 @@ def test_train_config_flag_parses_nested_fields_and_names_unknown_ones():
         _train_config(["gama=0.9"])
     with pytest.raises(CommandError, match="hiden"):
         _train_config(["gnn.hiden=3"])
+
+
+# ---- staging search-and-rescue and multi-room segments (Scenario.stage_events)
+SAR_EVENTS = [f"Target {t} {what}" for what in ("found", "lifted", "rescued") for t in (1, 2)]
+
+
+def test_stage_targets_lifts_with_free_carriers_and_the_lift_holds():
+    from teamdfa.envs.search_rescue import (
+        TARGET_FOUND,
+        TARGET_HIDDEN,
+        TARGET_LIFTED,
+        TARGET_RESCUED,
+    )
+
+    env = make_batched("search_rescue", n_envs=3, seed=2)
+    env.reset(seed=2)
+    layout = env.observation_layout
+    status = np.array([[TARGET_LIFTED, TARGET_FOUND], [TARGET_RESCUED, TARGET_HIDDEN]])
+    obs = env.stage_targets([0, 2], status)
+    assert env.lifted[0].tolist() == [True, False] and env.found[0].all()
+    assert env.attached[0, 2:, 0].all() and not env.attached[0, :2].any()
+    assert env.rescued[2].tolist() == [True, False] and not env.found[2, 1]
+    np.testing.assert_allclose(env.target_pos[2, 0], env.bay_pos[2, 0])
+    assert not env.found[1].any()  # copy 1 was not staged
+    assert (obs[0, :, layout["lifted"]] == [1, 0]).all()
+    assert (obs[2, :, layout["targets"]][:, 2:] == 0).all()  # target 2 still hidden
+    # The next still step fires nothing staged and earns nothing.
+    result = env.step(np.zeros((3, 4, 2)), autoreset=False)
+    assert not result.events[[0, 2], :, :-1].any()
+    assert np.abs(env.subtask_rewards()[[0, 2]]).max() < 1e-6
+    assert env.lifted[0, 0]
+    # Both carriers moving together carry the target.
+    before = env.target_pos[0, 0].copy()
+    actions = np.zeros((3, 4, 2))
+    actions[0, 2:] = (0.5, 0.0) if before[0] < 3 else (-0.5, 0.0)
+    for _ in range(10):
+        env.step(actions, autoreset=False)
+    assert env.lifted[0, 0] and abs(env.target_pos[0, 0, 0] - before[0]) > 0.1
+    with pytest.raises(EnvConfigError, match="carriers cannot hold"):
+        env.stage_targets([1], [[TARGET_LIFTED, TARGET_LIFTED]])
+    with pytest.raises(EnvConfigError, match="shape"):
+        env.stage_targets([1], [[TARGET_LIFTED]])
+
+
+@settings(max_examples=30, deadline=None)
+@given(word=st.lists(st.sampled_from([*SAR_EVENTS, "No event", "Red"]), max_size=8))
+def test_staged_search_rescue_state_is_consistent_with_any_event_word(word):
+    env = make_batched("search_rescue", n_envs=1, seed=3)
+    env.reset(seed=3)
+    changed = env.stage_events([0], [word], [0])
+    found = {int(n.split()[1]) - 1 for n in word if n.endswith("found")}
+    assert set(np.flatnonzero(env.found[0])) == found
+    assert len(changed) == (1 if found else 0)
+    assert not (env.lifted[0] & env.rescued[0]).any()
+    assert env.lifted[0].sum() <= 1  # two carriers hold one target at a time
+    for t in np.flatnonzero(env.rescued[0]):
+        np.testing.assert_allclose(env.target_pos[0, t], env.bay_pos[0, t])
+    result = env.step(np.zeros((1, 4, 2)), autoreset=False)
+    staged = [env.event_index(f"Target {t + 1} found") for t in found]
+    assert not result.events[0][:, staged].any()
+
+
+def test_multi_room_stage_events_opens_the_switched_gates():
+    env = make_batched("multi_room", n_envs=2, seed=0, start="room1", n_robots=3)
+    env.reset(seed=0)
+    layout = env.observation_layout
+    changed = env.stage_events([0, 1], [["Yellow switch", "Orange switch"], ["Goal"]], [0, 0])
+    assert changed.tolist() == [0]
+    assert env.gate_open.tolist() == [[True, True, False], [False, False, False]]
+    obs = env.step(np.zeros((2, 3, 2)), autoreset=False).obs
+    assert (obs[0, :, layout["gates_open"]] == [1, 1, 0]).all()
+    assert np.abs(env.subtask_rewards()).max() < 1e-6
+
+
+@pytest.mark.parametrize("scenario", ["search_rescue", "multi_room"])
+def test_segments_of_every_scenario_start_staged(scenario):
+    ids = [t.id for t in LIBRARY if t.scenario == scenario]
+    overrides = {"env_overrides": (("start", "room1"),)} if scenario == "multi_room" else {}
+    cfg = MAPPOConfig(
+        scenario=scenario,
+        tasks=tuple(ids),
+        n_envs=32,
+        n_minibatches=1,
+        embedder="hashing",
+        progress=False,
+        independent_subtask_prob=0.0,
+        **overrides,
+    )
+    setup = _Setup(cfg, None)
+    obs, _ = setup.reset_all(0, np.random.default_rng(0))
+    names = setup.model.config.subtasks
+    classes = setup.reasoner.classes().numpy()
+    part = setup.envs.parts[0]
+    layout = part.observation_layout
+    if scenario == "search_rescue":
+        found = obs[..., layout["found"]][:, 0]
+        searching = np.array([names[c].count("Search for target") for c in classes[:, 0]])
+        # A target the automaton no longer searches for has been found (or rescued).
+        assert (found.sum(axis=1) >= 2 - searching).all() and found.any()
+        lifting = np.array(["Carry target" in names[c] for c in classes[:, 0]])
+        assert (obs[lifting][..., layout["lifted"]].sum(axis=-1) >= 1).all()
+    else:
+        gates = obs[..., layout["gates_open"]][:, 0]
+        pressed = {"Press yellow switch": 0, "Press orange switch": 1, "Press violet switch": 2}
+        for e in range(setup.n_envs):
+            label = names[classes[e, 0]]
+            assert gates[e].sum() == pressed.get(label, 3)

@@ -141,11 +141,16 @@ def run_demo(
             "model": model_hash, "samples": samples, "depth": depth, "tasks": tasks, **base
         }  # fmt: skip
 
-        def verify(folder: Path, model: Path = model) -> dict[str, Any]:
+        # Each model is verified on the embeddings it was trained on (the shipped one
+        # on MiniLM's, whatever --embedder chose for the fresh dataset).
+        own = embedder if name == "fresh" else _model_embedder(model, embedder)
+        stage_args["embedder"] = own
+
+        def verify(folder: Path, model: Path = model, own: str = own) -> dict[str, Any]:
             report = _cli(
                 [
                     "verify", str(model), "builtin", "--samples", str(samples),
-                    "--depth", str(depth), "--embedder", embedder, "--method", "lstar",
+                    "--depth", str(depth), "--embedder", own, "--method", "lstar",
                     "--long-factors", "10", "--report", str(folder), *only, *quiet,
                 ],
                 allow=(0, 1),
@@ -267,6 +272,18 @@ def _team_stage(
     }
     (folder / "team.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def _model_embedder(model: Path, default: str) -> str:
+    """The ``--embedder`` choice a distiller was trained with (its ORIGIN.json), else
+    ``default``."""
+    try:
+        name = str(json.loads((model / "ORIGIN.json").read_text()).get("embedder") or "")
+    except (OSError, ValueError):
+        return default
+    if "MiniLM" in name:
+        return "minilm"
+    return "hashing" if name.startswith("hashing") else default
 
 
 def _shipped_policy() -> Path | None:
