@@ -418,22 +418,31 @@ class Scenario:
         self.subtask_index[ids] = np.broadcast_to(index, (len(ids), self.n_agents))
 
     def stage_events(
-        self, env_ids: Sequence[int] | np.ndarray, words: Sequence[Sequence[str]], robots: Any
+        self, env_ids: Sequence[int] | np.ndarray, words: Sequence[Sequence[Sequence[str]]]
     ) -> np.ndarray:
-        """Start copies mid-task, as if their teams had already seen some events.
+        """Start copies mid-task, as if their robots had already seen some events.
 
         For training segments that begin in a later sub-task (paper, Sec. IV-C): copy
-        ``env_ids[i]`` is put in a state its events ``words[i]`` (event names, in order)
-        lead to, where robot ``robots[i]`` is the one that saw them. Events that cannot
-        take effect (an unknown name, a lift without free carriers) are skipped. The
-        observations, rewards' baselines and event detectors follow, so the next step
-        fires only that step's events.
+        ``env_ids[i]`` is put in a state consistent with ``words[i][r]``, the events
+        (names, in order) robot ``r`` has seen. Events that cannot take effect (an
+        unknown name, a lift without free carriers) are skipped. The observations,
+        rewards' baselines and event detectors follow, so the next step fires only that
+        step's events.
 
         Returns:
             The copies whose state changed (a subset of ``env_ids``); this base scenario
             has no mid-task state to stage and changes none.
         """
         return np.zeros(0, dtype=np.int64)
+
+    @staticmethod
+    def _deepest(words: Sequence[Sequence[Sequence[str]]]) -> list[tuple[int, Sequence[str]]]:
+        """Per copy, ``(robot, word)`` of the robot that has seen the most events."""
+        deepest = []
+        for team in words:
+            robot = max(range(len(team)), key=lambda r: len(team[r])) if len(team) else 0
+            deepest.append((robot, team[robot] if len(team) else ()))
+        return deepest
 
     def _restaged(self, ids: np.ndarray) -> None:
         """Observations and reward baselines of copies ``ids`` after their state was staged."""

@@ -259,14 +259,15 @@ class MultiRoom(Scenario):
         np.logical_and(in_goal, ~self._in_goal, out=self.events[..., n])
         self._in_goal = in_goal
 
-    def stage_events(self, env_ids, words, robots) -> np.ndarray:
-        """Replay each copy's events on its gates (see :meth:`Scenario.stage_events`): a
-        ``"<Colour> switch"`` event opens that switch's passage; robots stay where they are."""
+    def stage_events(self, env_ids, words) -> np.ndarray:
+        """Replay every robot's events on the gates (see :meth:`Scenario.stage_events`): a
+        ``"<Colour> switch"`` event any robot has seen opens that switch's passage; robots
+        stay where they are."""
         ids = np.asarray(env_ids, dtype=np.int64)
         column = {f"{c} switch": k for k, c in enumerate(self.config.switch_colours)}
         opened = np.zeros((len(ids), len(column)), dtype=bool)
-        for row, word in enumerate(words):
-            for name in word:
+        for row, team in enumerate(words):
+            for name in (name for word in team for name in word):
                 if name in column:
                     opened[row, column[name]] = True
         moved = opened.any(axis=1) & (opened & ~self.gate_open[ids]).any(axis=1)

@@ -236,17 +236,17 @@ class RetrieveFlag(Scenario):
         self._restaged(ids)
         return self.obs.copy()
 
-    def stage_events(self, env_ids, words, robots) -> np.ndarray:
-        """Replay each copy's events on its flags (see :meth:`Scenario.stage_events`): a
-        task flag's event makes robot ``robots[i]`` carry it, ``"Switch"`` delivers the
-        carried flags (the gate opens once every task flag is delivered), ``"Flag lost"``
-        sends them home."""
+    def stage_events(self, env_ids, words) -> np.ndarray:
+        """Replay the events of each copy's robot that has seen the most on its flags
+        (see :meth:`Scenario.stage_events`): a task flag's event makes that robot carry
+        it, ``"Switch"`` delivers the carried flags (the gate opens once every task flag
+        is delivered), ``"Flag lost"`` sends them home."""
         ids = np.asarray(env_ids, dtype=np.int64)
         flags = self.config.flags
         task = set(self._task.tolist())
         state = np.full((len(ids), len(flags)), FLAG_AT_HOME, dtype=np.int8)
         carrier = np.zeros((len(ids), len(flags)), dtype=np.int64)
-        for row, (word, robot) in enumerate(zip(words, np.asarray(robots), strict=True)):
+        for row, (robot, word) in enumerate(self._deepest(words)):
             for name in word:
                 f = flags.index(name) if name in flags else -1
                 if f in task and state[row, f] == FLAG_AT_HOME:

@@ -313,16 +313,17 @@ class SearchRescue(Scenario):
         self._restaged(ids)
         return self.obs.copy()
 
-    def stage_events(self, env_ids, words, robots) -> np.ndarray:
-        """Replay each copy's events on its targets (see :meth:`Scenario.stage_events`):
-        ``"Target i found"`` finds target i, ``"... lifted"`` lifts a found target (while
-        free carriers remain), ``"... rescued"`` puts a found target on its bay."""
+    def stage_events(self, env_ids, words) -> np.ndarray:
+        """Replay the events of each copy's robot that has seen the most on its targets
+        (see :meth:`Scenario.stage_events`): ``"Target i found"`` finds target i,
+        ``"... lifted"`` lifts a found target (while free carriers remain),
+        ``"... rescued"`` puts a found target on its bay."""
         cfg = self.config
         ids = np.asarray(env_ids, dtype=np.int64)
         T, need = cfg.n_targets, cfg.carriers_to_lift
         capacity = (self.n_agents - cfg.scouts) // need
         status = np.full((len(ids), T), TARGET_HIDDEN, dtype=np.int8)
-        for row, word in enumerate(words):
+        for row, (_, word) in enumerate(self._deepest(words)):
             for name in word:
                 parts = name.split()
                 if len(parts) != 3 or parts[0] != "Target" or not parts[1].isdigit():

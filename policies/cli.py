@@ -33,6 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--envs", type=int, default=64, help="scenario copies")
     train.add_argument("--distiller", default=None, help="distilled GRU folder (default: compile)")
     train.add_argument("--embedder", default="minilm", choices=["minilm", "hashing"])
+    train.add_argument(
+        "--init", default=None, metavar="CKPT", help="start from this policy checkpoint's weights"
+    )
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--time-limit", type=float, default=None, help="seconds")
     train.add_argument(
@@ -132,6 +135,7 @@ def _train(args: argparse.Namespace) -> int:
         n_envs=args.envs,
         distiller=args.distiller,
         embedder=args.embedder,
+        init=args.init,
         seed=args.seed,
         time_limit_s=args.time_limit,
         env_overrides=_overrides(args.set),

@@ -182,6 +182,10 @@ class MAPPOConfig:
     """Folder for checkpoints and scalar logs (None: nothing written)."""
     resume: bool = True
     """Continue from ``log_dir``'s checkpoint when one exists."""
+    init: str | None = None
+    """Folder of a policy checkpoint to start from (fine-tuning, e.g. with other start
+    states or scenario settings): its weights and value normalization, a fresh optimizer
+    and frame count. Its policy shape and conditioning must match; ignored on resume."""
     time_limit_s: float | None = None
     """Stop (and checkpoint) after this much wall time."""
     progress: bool = True
@@ -298,6 +302,8 @@ def train(cfg: MAPPOConfig, env_fn: EnvFn | None = None) -> TrainResult:
     log_dir = Path(cfg.log_dir) if cfg.log_dir else None
     if log_dir is not None and cfg.resume and (log_dir / "resume" / "state.json").is_file():
         first_update, frames = _load_resume(log_dir, policy, optimizer, value_norm, cfg)
+    elif cfg.init is not None:
+        _load_init(Path(cfg.init), policy, value_norm)
 
     # ---- storage (batch-first per step: (T, B, N, ...))
     T = cfg.rollout_steps
@@ -570,16 +576,26 @@ class _Setup:
             [
                 (q, np.array([model_events.index(e) for e in word], dtype=np.int64))
                 for q, word in shortest_words(task.dfa, model_events, cfg.max_prefix).items()
-                # Accepting states are reached within segments anyway; starting there
-                # (a reward identical to the last sub-task's, or none) wastes segments,
-                # as does a dead state (a violated constraint: nothing left to do).
-                if q == task.dfa.initial or (q not in task.dfa.accepting and live[q])
+                if q == task.dfa.initial or useful[q]
             ]
-            for task in tasks
-            for live in [live_mask(task.dfa)]
+            for t, task in enumerate(tasks)
+            for useful in [self._useful_starts(t, task)]
         ]
         self.task_index = np.zeros((self.n_envs, self.n_agents), dtype=np.int64)
         self._restage: np.ndarray | None = None
+
+    def _useful_starts(self, t: int, task: Task) -> np.ndarray:
+        """``(n_states,)`` bool: states worth starting a segment in. Not a dead state (a
+        violated constraint: nothing left to do), and not an accepting state unless some
+        robot still has a shaped reward there (the navigation scenarios' ``"Task
+        complete"`` still means reaching the own goal: a robot that heard a teammate's
+        ``Goal`` early must learn to carry on)."""
+        useful = live_mask(task.dfa)
+        names = {str(name): c for c, name in enumerate(self.model.config.subtasks)}
+        for q in task.dfa.accepting:
+            classes = [names.get(str(task.dfa.labels[q])), names.get(task.descriptions[q])]
+            useful[q] = any(c is not None and self.map.weights[t, :, c].any() for c in classes)
+        return useful
 
     # ---- resets
     def reset_all(self, seed: int, rng: np.random.Generator):
@@ -607,13 +623,13 @@ class _Setup:
                 table = self.projected[tasks[i, r]]
                 projected[i, r] = table[rng.integers(len(table))]
         self.reasoner.reset(projected, None if first else ids)
-        words, deepest = self._prefixes(tasks, rng)
+        words = self._prefixes(tasks, rng)
         self.reasoner.advance(words, None if first else ids)
         if self.language_free is not None:
             blank = self.mean_projected.expand(k, N, -1)
             self.language_free.reset(blank, None if first else ids)
             self.language_free.advance(words, None if first else ids)
-        self._stage(ids, words, deepest)
+        self._stage(ids, words)
 
     def observations(self, obs: np.ndarray) -> np.ndarray:
         """``obs (B, N, obs_dim)`` with the copies staged since the last call refreshed."""
@@ -623,26 +639,22 @@ class _Setup:
         self._restage = None
         return obs
 
-    def _stage(self, ids: np.ndarray, words: np.ndarray, deepest: np.ndarray) -> None:
-        """Make the scenarios match the start states: each copy replays the word of its
-        robot deepest in the automaton (``Scenario.stage_events``: retrieve-the-flag's
-        flags carried or delivered, search-and-rescue's targets found, lifted or rescued,
-        multi-room's gates open)."""
+    def _stage(self, ids: np.ndarray, words: np.ndarray) -> None:
+        """Make the scenarios match the start states: each copy replays its robots' start
+        words (``Scenario.stage_events``: retrieve-the-flag's flags carried or delivered,
+        search-and-rescue's targets found, lifted or rescued, multi-room's gates open)."""
         events = self.model.config.events
         staged = []
         for g, part in enumerate(self.envs.parts):
             mine = np.flatnonzero(self.copy_group[ids] == g)
             if not len(mine):
                 continue
-            robots = deepest[mine]
             names = [
-                [events[code] for code in words[i, robot] if code >= 0]
-                for i, robot in zip(mine, robots, strict=True)
+                [[events[code] for code in word if code >= 0] for word in words[i]] for i in mine
             ]
-            if not any(names):
+            if not any(any(team) for team in names):
                 continue
-            local = ids[mine] - self.envs.offsets[g]
-            changed = part.stage_events(local, names, robots)
+            changed = part.stage_events(ids[mine] - self.envs.offsets[g], names)
             if len(changed):
                 staged.append(np.asarray(changed, dtype=np.int64) + self.envs.offsets[g])
         if staged:
@@ -664,8 +676,8 @@ class _Setup:
             return np.array([by_room.get(int(room), candidates[0]) for room in rooms])
         return np.full(self.n_agents, candidates[rng.integers(len(candidates))])
 
-    def _prefixes(self, tasks: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
-        """Start-state words ``(k, N, L)`` (``-1`` padded) and the deepest robot ``(k,)``.
+    def _prefixes(self, tasks: np.ndarray, rng) -> np.ndarray:
+        """Start-state words ``(k, N, L)`` of GRU event indices (``-1`` padded).
 
         Each robot's start state is uniform over its task's states within ``max_prefix``
         events; shared (one draw for the team) unless the segment is independent."""
@@ -673,13 +685,11 @@ class _Setup:
         k, N = tasks.shape
         L = max(cfg.max_prefix, 1)
         words = np.full((k, N, L), -1, dtype=np.int64)
-        deepest = np.zeros(k, dtype=np.int64)
         if cfg.max_prefix == 0:
-            return words, deepest
+            return words
         for i in range(k):
             independent = rng.random() < cfg.independent_subtask_prob
             shared: int | None = None
-            lengths = np.zeros(N, dtype=np.int64)
             for r in range(N):
                 options = self.start_words[tasks[i, r]]
                 same_task = r > 0 and tasks[i, r] == tasks[i, 0]
@@ -691,9 +701,7 @@ class _Setup:
                     shared = choice
                 word = options[choice][1]
                 words[i, r, : len(word)] = word
-                lengths[r] = len(word)
-            deepest[i] = int(np.argmax(lengths))
-        return words, deepest
+        return words
 
     # ---- per step
     def cond(self) -> torch.Tensor | None:
@@ -911,6 +919,30 @@ def _load_resume(log_dir: Path, policy, optimizer, value_norm, cfg) -> tuple[int
     optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
     value_norm.mean, value_norm.var, value_norm.count = meta["value_norm"]
     return int(meta["update"]), int(meta["frames"])
+
+
+def _load_init(source: Path, policy, value_norm) -> None:
+    """Weights (and value normalization, when saved) of checkpoint ``source``."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    weights = source / "policy.safetensors"
+    if not weights.is_file():
+        raise TrainError(f"init {source}: no policy.safetensors there")
+    try:
+        state = load_file(str(weights))
+    except (SafetensorError, OSError) as error:
+        raise TrainError(f"init {source}: unreadable policy.safetensors ({error})") from None
+    try:
+        policy.load_state_dict(state)
+    except RuntimeError as error:
+        first = str(error).strip().splitlines()[-1].strip()
+        raise TrainError(f"init {source}: the policy's shape differs ({first})") from None
+    meta = source / "resume" / "state.json"
+    if meta.is_file():
+        value_norm.mean, value_norm.var, value_norm.count = json.loads(meta.read_text())[
+            "value_norm"
+        ]
 
 
 def _write_json(path: Path, data: dict) -> None:

@@ -76,6 +76,27 @@ def test_checkpoint_and_resume_after_interrupt_is_exact(tmp_path):
     assert stats.subtask_trace and stats.subtask_trace[0][0] == "Go to goal"
 
 
+def test_init_starts_from_another_checkpoints_weights(tmp_path):
+    base = dict(TINY, total_frames=16 * 32, checkpoint_every=1)
+    first = train(MAPPOConfig(log_dir=str(tmp_path / "first"), **base))
+    # With a zero learning rate a fine-tune keeps exactly the weights it started from,
+    # even with other start states and segment length.
+    frozen = dict(base, learning_rate=0.0, segment_steps=32, max_prefix=1)
+    same = train(MAPPOConfig(init=str(tmp_path / "first"), **frozen))
+    assert torch.equal(_parameters(same.policy), _parameters(first.policy))
+    fresh = train(MAPPOConfig(**frozen))
+    assert not torch.equal(_parameters(fresh.policy), _parameters(first.policy))
+    with pytest.raises(TrainError, match=r"no policy\.safetensors"):
+        train(MAPPOConfig(init=str(tmp_path / "missing"), **base))
+    with pytest.raises(TrainError, match="shape differs"):
+        wide = dict(base, gnn=GNNConfig(hidden=16, head_hidden=(16,)))
+        train(MAPPOConfig(init=str(tmp_path / "first"), **wide))
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "policy.safetensors").write_bytes(b"garbage")
+    with pytest.raises(TrainError, match="unreadable"):
+        train(MAPPOConfig(init=str(tmp_path / "broken"), **base))
+
+
 def test_bad_config_is_named():
     with pytest.raises(TrainError, match="method"):
         MAPPOConfig(method="magic")

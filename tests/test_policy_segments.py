@@ -196,8 +196,9 @@ def test_segments_start_in_every_subtask_with_the_scenario_staged_to_match():
     obs, _ = setup.reset_all(0, np.random.default_rng(0))
     names = setup.model.config.subtasks
     classes = setup.reasoner.classes().numpy()
-    # Every sub-task but the accepting one (reached within segments) starts segments.
-    assert {names[c] for c in classes.ravel()} == set(names) - {"Task complete"}
+    # Every sub-task starts segments, the accepting one too: "Task complete" still means
+    # "reach your goal" (a robot that heard a teammate's Goal must carry on).
+    assert {names[c] for c in classes.ravel()} == set(names)
     layout = setup.envs.parts[0].observation_layout
     gate = np.concatenate([p.gate_open[:, 0] for p in setup.envs.parts])
     for e in range(setup.n_envs):
@@ -373,7 +374,7 @@ def test_stage_targets_lifts_with_free_carriers_and_the_lift_holds():
 def test_staged_search_rescue_state_is_consistent_with_any_event_word(word):
     env = make_batched("search_rescue", n_envs=1, seed=3)
     env.reset(seed=3)
-    changed = env.stage_events([0], [word], [0])
+    changed = env.stage_events([0], [[word, [], [], []]])
     found = {int(n.split()[1]) - 1 for n in word if n.endswith("found")}
     assert set(np.flatnonzero(env.found[0])) == found
     assert len(changed) == (1 if found else 0)
@@ -390,7 +391,8 @@ def test_multi_room_stage_events_opens_the_switched_gates():
     env = make_batched("multi_room", n_envs=2, seed=0, start="room1", n_robots=3)
     env.reset(seed=0)
     layout = env.observation_layout
-    changed = env.stage_events([0, 1], [["Yellow switch", "Orange switch"], ["Goal"]], [0, 0])
+    words = [[["Yellow switch"], [], ["Yellow switch", "Orange switch"]], [["Goal"], [], []]]
+    changed = env.stage_events([0, 1], words)
     assert changed.tolist() == [0]
     assert env.gate_open.tolist() == [[True, True, False], [False, False, False]]
     obs = env.step(np.zeros((2, 3, 2)), autoreset=False).obs
@@ -418,7 +420,10 @@ def test_segments_of_every_scenario_start_staged(scenario):
     classes = setup.reasoner.classes().numpy()
     part = setup.envs.parts[0]
     layout = part.observation_layout
+    labels = {names[c] for c in classes.ravel()}
     if scenario == "search_rescue":
+        # Dead states (a broken ordering) and the rewardless accepting state start none.
+        assert not labels & {"Constraint violated", "Task complete"}
         found = obs[..., layout["found"]][:, 0]
         searching = np.array([names[c].count("Search for target") for c in classes[:, 0]])
         # A target the automaton no longer searches for has been found (or rescued).
