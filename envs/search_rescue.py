@@ -2,8 +2,10 @@
 
 A heterogeneous team (by default 2 scouts and 2 carriers; robots ``0..n_scouts-1``
 are the scouts) must discover targets hidden in an open arena and carry each to its
-assigned bay. A target is *found* for good once a scout comes within
-``sensing_radius``; until then no robot observes it. A carrier within
+assigned bay. Every target has a *report*, a position every robot observes from the
+start (a casualty call), and lies hidden within ``report_radius`` of it. A target is
+*found* for good once a scout comes within ``sensing_radius``; until then no robot
+observes the target itself. A carrier within
 ``attach_radius`` of a found target is attached to it (to its nearest one only); a
 target is *lifted* while ``carriers_to_lift`` carriers are attached together, and
 then moves with the mean displacement of its attached carriers. A lifted target
@@ -13,8 +15,9 @@ Events: ``"Target i found"`` (a scout entering sensing range of target i),
 ``"Target i lifted"`` (a carrier that becomes part of a lift of target i),
 ``"Target i rescued"`` (every robot within sensing range of target i when it is
 rescued), ``"No event"``. Sub-tasks: ``"find target i"``, ``"lift target i"``,
-``"carry target i to bay"``. Shaped rewards use the true target positions (a
-reward may be privileged; observations are not).
+``"carry target i to bay"``. Shaped rewards: finding is rewarded for nearing the
+report (what the scouts observe), lifting and carrying for nearing the true target
+and its bay (observed once found).
 
 Examples:
     >>> import numpy as np
@@ -24,7 +27,7 @@ Examples:
     >>> env.event_names[:3]
     ('Target 1 found', 'Target 2 found', 'Target 1 lifted')
     >>> env.step(np.zeros((1, 4, 2))).obs.shape
-    (1, 4, 21)
+    (1, 4, 25)
 """
 
 from __future__ import annotations
@@ -72,6 +75,9 @@ class SearchRescueConfig(ArenaConfig):
     """Carriers that must be attached together for a target to move."""
     bay_radius: float = 0.3
     """A lifted target this close to its bay is rescued (metres)."""
+    report_radius: float = 0.6
+    """Each target lies uniformly within this distance of its report (metres; 0: on it).
+    Below ``sensing_radius``, a scout at the report always finds the target."""
     max_steps: int = 800
     """Steps after which an episode is truncated."""
 
@@ -82,6 +88,7 @@ class SearchRescueConfig(ArenaConfig):
         _check_int(self, "carriers_to_lift", minimum=1)
         for name in ("width", "height", "sensing_radius", "attach_radius", "bay_radius"):
             _check_positive(self, name)
+        _check_positive(self, "report_radius", allow_zero=True)
         if self.n_targets > len(_TARGET_COLOURS):
             raise EnvConfigError(
                 f"n_targets must be at most {len(_TARGET_COLOURS)}, got {self.n_targets}"
@@ -110,7 +117,7 @@ class SearchRescue(Scenario):
 
     name = "search_rescue"
     config_class = SearchRescueConfig
-    points_fields = ("targets", "bays")
+    points_fields = ("targets", "bays", "reports")
     _needs_previous_pos = True
 
     def _agent_names(self):
@@ -141,6 +148,7 @@ class SearchRescue(Scenario):
         return (
             ("targets", 2 * T),
             ("bays", 2 * T),
+            ("reports", 2 * T),
             ("is_scout", 1),
             ("found", T),
             ("lifted", T),
@@ -162,6 +170,7 @@ class SearchRescue(Scenario):
         self.is_scout = np.arange(N) < cfg.scouts
         self.target_pos = np.zeros((E, T, 2))
         self.bay_pos = np.zeros((E, T, 2))
+        self.report_pos = np.zeros((E, T, 2))
         self.found = np.zeros((E, T), dtype=bool)
         self.lifted = np.zeros((E, T), dtype=bool)
         self.rescued = np.zeros((E, T), dtype=bool)
@@ -169,7 +178,7 @@ class SearchRescue(Scenario):
         self._in_sense = np.zeros((E, N, T), dtype=bool)
         self._lifting = np.zeros((E, N, T), dtype=bool)
         self._entered = np.zeros((E, N, T), dtype=bool)
-        self.points = np.zeros((E, 2 * T, 2))
+        self.points = np.zeros((E, 3 * T, 2))
         self._low = np.full(2, cfg.robot_radius)
         # Per-copy status rows, [found, lifted, rescued] (adjacent observation fields).
         self._status = np.zeros((E, 3 * T), dtype=bool)
@@ -181,8 +190,13 @@ class SearchRescue(Scenario):
     def _reset_copies(self, ids):
         T = self.config.n_targets
         objects, robots = self._draw_cells(len(ids), len(self.cells), 2 * T, self.n_agents)
-        self.target_pos[ids] = self.cells[objects[:, :T]]
+        self.report_pos[ids] = self.cells[objects[:, :T]]
         self.bay_pos[ids] = self.cells[objects[:, T:]]
+        # Uniform in the report's disc, kept inside the arena.
+        radius = self.config.report_radius * np.sqrt(self.rng.random((len(ids), T)))
+        angle = self.rng.uniform(0.0, 2 * np.pi, (len(ids), T))
+        offset = radius[..., None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+        self.target_pos[ids] = np.clip(self.report_pos[ids] + offset, self._low, self._high)
         for array in (
             self.found,
             self.lifted,
@@ -193,7 +207,8 @@ class SearchRescue(Scenario):
         ):
             array[ids] = False
         self.points[ids, :T] = self.target_pos[ids]
-        self.points[ids, T:] = self.bay_pos[ids]
+        self.points[ids, T : 2 * T] = self.bay_pos[ids]
+        self.points[ids, 2 * T :] = self.report_pos[ids]
         return self.cells[robots]
 
     def _move_points(self, previous_pos):
@@ -363,9 +378,10 @@ class SearchRescue(Scenario):
 
     def _potential(self):
         T = self.config.n_targets
-        to_target = self.point_dist[..., :T]  # (E, N, T), true positions (privileged)
+        to_target = self.point_dist[..., :T]  # (E, N, T), true positions
+        to_report = self.point_dist[..., 2 * T :]
         to_bay = self._to_bay[:, None, :]
-        return np.concatenate([to_target, to_target, to_target + to_bay], axis=-1)
+        return np.concatenate([to_report, to_target, to_target + to_bay], axis=-1)
 
     def _reached(self):
         T = self.config.n_targets
@@ -384,6 +400,10 @@ class SearchRescue(Scenario):
         for t in range(cfg.n_targets):
             colour = COLOURS[_TARGET_COLOURS[t]]
             canvas.square(self.bay_pos[e, t], cfg.bay_radius, colour, filled=False)
+            if not self.found[e, t]:
+                canvas.circle(
+                    self.report_pos[e, t], max(cfg.report_radius, 0.05), colour, filled=False
+                )
             if self.found[e, t]:
                 canvas.cross(self.target_pos[e, t], 0.12, colour, width=3)
             else:

@@ -381,6 +381,24 @@ def test_search_rescue_hidden_targets_lift_and_rescue():
     assert set(EVENT_NAMES["search_rescue"][:-1]) <= seen
 
 
+def test_search_rescue_reports_are_observed_and_a_scout_there_finds_the_target():
+    core = make_scenario("search_rescue", n_envs=64, seed=3)
+    layout, T = core.observation_layout, core.config.n_targets
+    offset = np.linalg.norm(core.target_pos - core.report_pos, axis=-1)
+    assert (offset <= core.config.report_radius + 1e-9).all() and offset.std() > 0
+    reports = core.obs[:, :, layout["reports"]].reshape(64, core.n_agents, T, 2)
+    np.testing.assert_allclose(reports, core.report_pos[:, None] - core.pos[:, :, None], atol=1e-6)
+    # A scout put on report 1 finds target 1 in the next step (report_radius < sensing).
+    start = core.pos.copy()
+    start[:, 0] = core.report_pos[:, 0]
+    core.physics.set_state(np.arange(64), start)
+    result = core.step(np.zeros((64, core.n_agents, 2)), autoreset=False)
+    assert core.found[:, 0].all()
+    assert result.events[:, 0, core.event_index("Target 1 found")][~core.found[:, 0]].size == 0
+    with pytest.raises(EnvConfigError, match="report_radius"):
+        make_scenario("search_rescue", report_radius=-0.1)
+
+
 # ------------------------------------------------------------------ rewards
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_subtask_rewards_vectorized_and_shaped(name):
@@ -395,10 +413,11 @@ def test_subtask_rewards_vectorized_and_shaped(name):
     )
     assert result.subtask_reward.shape == (5, core.n_agents)
     # Moving straight at a sub-task's landmark is rewarded for that sub-task.
-    s = 0  # first sub-task: a switch / flag / target
-    straight = np.isclose(core._potential()[..., s], core.point_dist[..., s])  # no wall between
+    s = 0  # first sub-task: a switch / flag / target's report
+    landmark = 2 * core.config.n_targets if name == "search_rescue" else 0  # report 1
+    straight = np.isclose(core._potential()[..., s], core.point_dist[..., landmark])  # no wall
     assert straight.any()
-    target = core.points[:, None, s] if name != "search_rescue" else core.target_pos[:, None, 0]
+    target = core.points[:, None, landmark]
     for _ in range(2):  # a command moves the robot from the next step on (velocity state)
         core.step(_toward(target - core.pos, gain=100.0), autoreset=False)
     gained = core.rewards_for(np.full((5, core.n_agents), s))

@@ -8,9 +8,9 @@ Stages, each also its own subcommand (run here in-process with the same argument
 4. ``verify``: ``teamdfa verify`` of the fresh GRU against the task specs (one task per
    family by default, ``--all-tasks`` for the library), and of the shipped pretrained GRU
    when the package has one (the verdict tables);
-5. ``team``: the shipped team policy with the safety filter on retrieve-the-flag with
-   random ``Flag lost`` disruptions (episode GIF, trajectory PNG, ``team.json``); there is
-   no shipped search-and-rescue policy yet;
+5. ``team``, ``team-sar``: the shipped team policies with the safety filter on
+   retrieve-the-flag with random ``Flag lost`` disruptions and on search-and-rescue
+   (episode GIF, trajectory PNG, ``team.json`` each; :data:`TEAMS`);
 6. ``report``: ``README.md`` in the output folder linking every table and picture.
 
 A stage whose inputs (arguments, upstream outputs, package version) are unchanged is
@@ -25,12 +25,13 @@ import contextlib
 import io
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .cli import EXIT_BAD_INPUT, EXIT_OK, CommandError, emit
 
-__all__ = ["DEFAULT_TASKS", "register", "run_demo"]
+__all__ = ["DEFAULT_TASKS", "TEAMS", "TeamRun", "register", "run_demo"]
 
 #: One task per family: verifying all 27 against a GRU that is not exact takes 10-50 s
 #: a task (extraction explores a state space that never closes), too long for a demo.
@@ -160,10 +161,17 @@ def run_demo(
         verdicts[name] = pipe.run(f"verify-{name}", stage_args, verify)
     summary["verify"] = verdicts
 
-    policy = _shipped_policy() if shipped else None
-    if policy is not None:
-        team_args = {"policy": _tree(policy), "episodes": TEAM_EPISODES, **base}
-        summary["team"] = pipe.run("team", team_args, lambda folder: _team_stage(folder, policy))
+    teams: dict[str, Any] = {}
+    for run in TEAMS if shipped else ():
+        policy = _shipped_policy(run.policy)
+        if policy is None:
+            continue
+        team_args = {"policy": _tree(policy), "run": repr(run), **base}
+        teams[run.scenario] = pipe.run(
+            run.stage, team_args, lambda folder, p=policy, r=run: _team_stage(folder, p, r)
+        )
+    if teams:
+        summary["teams"] = teams
 
     summary["report"] = pipe.run(
         "report",
@@ -223,45 +231,85 @@ def _verdict_summary(report: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-#: The team stage: the shipped policy on a library command, random "Flag lost"
-#: disruptions (each step w.p. TEAM_FLAG_LOST_PROB), the safety filter on.
-TEAM_COMMAND = "Find the blue flag, and bring it to the switch."
-TEAM_EPISODES = 8
-TEAM_STEPS = 400
-TEAM_FLAG_LOST_PROB = 0.005
+@dataclass(frozen=True)
+class TeamRun:
+    """One rollout of a shipped team policy in the demo's team stages."""
+
+    stage: str
+    """Pipeline stage and folder name."""
+    policy: str
+    """Folder of the policy under ``teamdfa/policies/pretrained/``."""
+    scenario: str
+    """The scenario the policy drives."""
+    command: str
+    """The team's natural-language command."""
+    steps: int
+    """Step budget per episode."""
+    episodes: int = 8
+    """Episodes (one batch)."""
+    env_overrides: tuple[tuple[str, Any], ...] = ()
+    """Scenario settings of the rollout (disruptions)."""
+    note: str = ""
+    """What the rollout shows, for the report."""
+
+
+#: The team stages: each shipped policy on a library command with the safety filter on.
+TEAMS = (
+    TeamRun(
+        "team",
+        "retrieve-flag",
+        "retrieve_flag",
+        "Find the blue flag, and bring it to the switch.",
+        steps=400,
+        env_overrides=(("flag_lost_prob", 0.005),),
+        note="random `Flag lost` disruptions (p = 0.005 per step)",
+    ),
+    TeamRun(
+        "team-sar",
+        "search-rescue",
+        "search_rescue",
+        "Find both casualties and bring each one to its medical bay, in any order.",
+        steps=250,
+        note="2 scouts and 2 carriers; a lift needs both carriers",
+    ),
+)
 
 
 def _team_stage(
     folder: Path,
     policy: Path,
+    run: TeamRun = TEAMS[0],
     *,
-    episodes: int = TEAM_EPISODES,
-    steps: int = TEAM_STEPS,
+    episodes: int | None = None,
+    steps: int | None = None,
 ) -> dict[str, Any]:
     from teamdfa.envs.render import save_episode
     from teamdfa.policies.evaluate import plot_team_trajectory
     from teamdfa.policies.rollout import rollout_command
 
+    episodes = run.episodes if episodes is None else episodes
+    steps = run.steps if steps is None else steps
     # The policy's own embedder (the one it was trained with), whatever --embedder says:
     # a 64-dim hashing vector cannot drive a policy trained on 384-dim MiniLM commands.
     stats = rollout_command(
-        TEAM_COMMAND,
+        run.command,
         str(policy),
         n_episodes=episodes,
         max_steps=steps,
         seed=0,
         safety=True,
-        env_overrides={"flag_lost_prob": TEAM_FLAG_LOST_PROB},
+        env_overrides=dict(run.env_overrides),
         record=True,
     )
     save_episode(stats.frames[::2], folder / "episode.gif", fps=15)
-    plot_team_trajectory(stats, folder / "trajectory.png", title=TEAM_COMMAND)
+    plot_team_trajectory(stats, folder / "trajectory.png", title=run.command)
     result = {
-        "command": TEAM_COMMAND,
-        "scenario": "retrieve_flag",
+        "command": run.command,
+        "scenario": run.scenario,
         "episodes": episodes,
         "max_steps": steps,
-        "flag_lost_prob": TEAM_FLAG_LOST_PROB,
+        "settings": dict(run.env_overrides),
+        "note": run.note,
         "success_rate": stats.success_rate,
         "success": stats.success.tolist(),
         "steps": stats.steps.tolist(),
@@ -286,8 +334,8 @@ def _model_embedder(model: Path, default: str) -> str:
     return "hashing" if name.startswith("hashing") else default
 
 
-def _shipped_policy() -> Path | None:
-    return _packaged("teamdfa.policies", "retrieve-flag", "policy.safetensors")
+def _shipped_policy(name: str = "retrieve-flag") -> Path | None:
+    return _packaged("teamdfa.policies", name, "policy.safetensors")
 
 
 def _shipped_distiller() -> Path | None:
@@ -350,21 +398,22 @@ def _write_report(root: Path, summary: dict[str, Any]) -> dict[str, Any]:
         ]
         if verdict.get("failed"):
             lines += ["Not verified: " + ", ".join(map(str, verdict["failed"])), ""]
-    team = summary.get("team")
-    if team:
+    stages = {run.scenario: run.stage for run in TEAMS}
+    for scenario, team in summary.get("teams", {}).items():
+        stage = stages.get(scenario, "team")
+        note = f" ({team['note']})" if team.get("note") else ""
         lines += [
-            "## Team rollout (shipped policy, safety filter on)",
+            f"## Team rollout: {scenario} (shipped policy, safety filter on)",
             "",
-            f'Command: "{team["command"]}" on {team["scenario"]} with random `Flag lost` '
-            f"disruptions (p = {team['flag_lost_prob']} per step): success "
-            f"{team['success_rate']:.0%} of {team['episodes']} episodes within "
+            f'Command: "{team["command"]}"{note}: '
+            f"success {team['success_rate']:.0%} of {team['episodes']} episodes within "
             f"{team['max_steps']} steps, {team['contacts_per_1000']:.2f} robot-robot contacts "
             f"per 1,000 robot-steps, safety filter {team['filter_ms_per_step']:.2f} ms per "
-            f"step (all copies). Details: `team/team.json`.",
+            f"step (all copies). Details: `{stage}/team.json`.",
             "",
-            "![trajectory](team/trajectory.png)",
+            f"![trajectory]({stage}/trajectory.png)",
             "",
-            "![episode](team/episode.gif)",
+            f"![episode]({stage}/episode.gif)",
             "",
         ]
     (root / "README.md").write_text("\n".join(lines))
@@ -375,10 +424,9 @@ def _human(summary: dict[str, Any]) -> str:
     lines = [f"demo report: {summary['output']}/README.md"]
     for name, verdict in summary.get("verify", {}).items():
         lines.append(f"  {name} GRU: {verdict.get('verified')}/{verdict.get('tasks')} verified")
-    team = summary.get("team")
-    if team:
+    for scenario, team in summary.get("teams", {}).items():
         lines.append(
-            f"  team ({team['scenario']}, filter on): {team['success_rate']:.0%} success, "
+            f"  team ({scenario}, filter on): {team['success_rate']:.0%} success, "
             f"{team['contacts_per_1000']:.2f} contacts/1000 robot-steps"
         )
     return "\n".join(lines)
