@@ -74,6 +74,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--burn-in", type=int, default=None, help="longest no-gradient prefix of fresh walks"
     )
     distill.add_argument(
+        "--anywhere-relevant",
+        type=float,
+        default=None,
+        help="share of fresh/mined walks drawn like the verifier's words",
+    )
+    distill.add_argument(
+        "--hard-words",
+        default=None,
+        metavar="FILE",
+        help="JSON of known hard words (a 'teamdfa verify --json' report or a list)",
+    )
+    distill.add_argument(
+        "--hard-words-batch-size", type=int, default=None, help="hard-word rows per batch"
+    )
+    distill.add_argument(
+        "--token-drop", type=float, default=None, help="command token dropout probability"
+    )
+    distill.add_argument(
         "--init", default=None, metavar="MODEL", help="fine-tune: start from MODEL's weights"
     )
     distill.add_argument("--saturation-warmup", type=float, default=None, help="ramp fraction")
@@ -181,6 +199,10 @@ def _distill(args: argparse.Namespace) -> int:
                 "mine_walks": args.mine_walks,
                 "hard_batch_size": args.hard_batch_size,
                 "burn_in": args.burn_in,
+                "anywhere_relevant_fraction": args.anywhere_relevant,
+                "hard_words": args.hard_words,
+                "hard_words_batch_size": args.hard_words_batch_size,
+                "token_drop_prob": args.token_drop,
                 "curriculum_fraction": args.curriculum,
                 "warmup_fraction": args.warmup,
                 "eval_every": args.eval_every,

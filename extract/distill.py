@@ -17,6 +17,13 @@ Beyond the paper, three things make the last fraction of a percent reliable
 Early stopping is judged on the ``val`` split *and* on fixed long validation walks; the
 ``test`` split is never looked at during training.
 
+For exactness under the verifier (``teamdfa verify``), two options bring its words into
+training: ``TrainConfig.anywhere_relevant_fraction`` draws part of the fresh and mined walks
+as its statistical check does (events that move the task from *any* state, so they recur
+where they self-loop), and ``TrainConfig.hard_words`` seeds every minibatch with the
+counterexamples a verify run found (:func:`load_hard_words` reads its JSON report): a
+verify -> fine-tune -> verify loop.
+
 For certification (:mod:`teamdfa.verify.certify` needs hidden states that sit near
 contracting attractors), ``TrainConfig.saturation_weight`` adds a penalty
 ``mean(1 - x_k^2) + mean(1 - n_k^2)`` on the visited hidden states and the GRU candidates,
@@ -68,13 +75,15 @@ from .checkpoint import (
     save_model,
     save_training_state,
 )
-from .dataset import Dataset, random_walks
+from .dataset import Dataset, DatasetError, random_walks
 from .model import Distiller, DistillerConfig
 
 __all__ = [
+    "HardWords",
     "PretrainedCommand",
     "TrainConfig",
     "TrainResult",
+    "load_hard_words",
     "load_pretrained",
     "model_config_for",
     "package_pretrained",
@@ -172,6 +181,26 @@ class TrainConfig:
     without gradient, so training sees the hidden states the model reaches after long
     histories (drift shows after hundreds of steps, far beyond what backpropagation
     through time can afford on a CPU); 0 disables."""
+    anywhere_relevant_fraction: float = 0.0
+    """Share of the fresh and mined walks drawn as the verifier's statistical check draws
+    its words: a guided step picks among the events that move the task from *some* state,
+    not only from the current one, so events that matter elsewhere recur where they
+    self-loop (dataset D's walks almost never repeat them; the verifier's counterexamples
+    are such words); 0 keeps D's distribution."""
+    hard_words: str = ""
+    """JSON file of words the model is known to get wrong: a ``teamdfa verify --json``
+    report (each task's confirmed counterexample) or a list of ``{"task": id, "word":
+    [event, ...]}``. Every minibatch then draws ``hard_words_batch_size`` rows from them,
+    each word after ``"No event"``, followed by a fresh walk from the state it reaches, under
+    a random training command of its task (half of the rows: the task's first command, the
+    one the verifier uses); a long word's early part runs without gradient, as with
+    ``burn_in``; "" disables."""
+    hard_words_batch_size: int = 16
+    """Rows per minibatch drawn from ``hard_words``."""
+    token_drop_prob: float = 0.0
+    """Command augmentation for the ``"tokens"`` encoder: each token of a training command
+    is dropped with this probability (at least one kept), so paraphrases with other or
+    fewer words land on the same automaton; 0 disables."""
     eval_every: int = 100
     """Validate every this many steps."""
     val_long_factor: int = 10
@@ -306,6 +335,7 @@ def train(
     val_batches = _validation_batches(cfg, data)
     tensors = (commands, tokens, token_mask)
     hard = _HardBuffer(cfg.hard_buffer_size)
+    seeded = load_hard_words(cfg.hard_words, data) if cfg.hard_words else None
     if resume:
         hard = _HardBuffer.from_aux(cfg.hard_buffer_size, state.aux)
 
@@ -350,6 +380,8 @@ def train(
                 model.train()
             if cfg.hard_batch_size > 0 and len(hard):
                 parts.append(hard.sample(rng, cfg.hard_batch_size))
+            if seeded is not None and cfg.hard_words_batch_size > 0:
+                parts.append(_hard_word_walks(cfg, data, rng, seeded, train_commands))
 
             # --- loss: cross-entropy over every step (+ optional penalties)
             loss = torch.zeros((), device=device)
@@ -363,11 +395,13 @@ def train(
                 )
                 inputs = model.one_hot(torch.as_tensor(part.events, device=device))
                 inputs = inputs * torch.as_tensor(part.keep, device=device).unsqueeze(-1)
-                mb_projected = model.encode_command(
-                    mb_command_vec,
-                    None if tokens is None else tokens[part.command],
-                    None if token_mask is None else token_mask[part.command],
-                )
+                mb_tokens = None if tokens is None else tokens[part.command]
+                mb_token_mask = None if token_mask is None else token_mask[part.command]
+                if cfg.token_drop_prob > 0 and mb_tokens is not None:
+                    mb_tokens, mb_token_mask = _drop_tokens(
+                        rng, mb_tokens, mb_token_mask, cfg.token_drop_prob
+                    )
+                mb_projected = model.encode_command(mb_command_vec, mb_tokens, mb_token_mask)
                 start = _after_prefix(model, part, mb_projected.detach())
                 logits, hidden = model(inputs, None, start, projected=mb_projected)
                 targets = torch.as_tensor(part.targets, device=device)
@@ -631,15 +665,24 @@ def _fresh_walks(cfg, data: Dataset, rng, step, train_commands, *, n=None, relev
         relevant = float(data.manifest["config"].get("relevant_fraction", 0.5))
     task = rng.integers(0, data.n_tasks, size=n)
     prefix = int(rng.integers(0, cfg.burn_in + 1)) if cfg.burn_in > 0 else 0
-    events = random_walks(
-        data.walk,
-        task,
-        n,
-        prefix + length,
-        no_event=data.no_event,
-        rng=rng,
-        relevant_fraction=relevant,
-    )
+    if cfg.anywhere_relevant_fraction > 0:
+        anywhere = rng.random(n) < cfg.anywhere_relevant_fraction
+        events = np.empty((n, prefix + length), dtype=np.int64)
+        events[:, 0] = data.no_event
+        start = data.walk.table[task, data.walk.initial[task], data.no_event]
+        events[:, 1:] = _walk_events(
+            data.walk, task, start, prefix + length - 1, rng, relevant, anywhere
+        )
+    else:  # D's distribution, with the random stream of earlier runs (resume-exact)
+        events = random_walks(
+            data.walk,
+            task,
+            n,
+            prefix + length,
+            no_event=data.no_event,
+            rng=rng,
+            relevant_fraction=relevant,
+        )
     keep = rng.random(events.shape) >= cfg.event_drop_prob
     keep[:, 0] = True
     states, targets = data.walk.run(task, events, keep)
@@ -655,6 +698,158 @@ def _fresh_walks(cfg, data: Dataset, rng, step, train_commands, *, n=None, relev
         events[:, :prefix],
         keep[:, :prefix],
     )
+
+
+def _walk_events(walk, task, start, length, rng, relevant, anywhere) -> np.ndarray:
+    """``(n, length)`` events of walks from spec states ``start (n,)`` of tasks ``task
+    (n,)``: each step is, with probability ``relevant``, a guided event (one that moves the
+    current state; for rows where ``anywhere (n,)`` is True, one that moves the task from
+    any state), else uniform over the alphabet (as :func:`random_walks`)."""
+    n, n_events = len(task), walk.table.shape[2]
+    states = np.arange(walk.table.shape[1])
+    real = states[None, :] < walk.n_states[:, None]  # (n_tasks, max_states)
+    moves = (walk.table != states[None, :, None]) & real[:, :, None]
+    moves_anywhere = moves.any(1)[task]  # (n, n_events)
+    events = np.empty((n, length), dtype=np.int64)
+    q = np.asarray(start, dtype=np.int64).copy()
+    rows = np.arange(n)
+    for k in range(length):
+        successors = walk.table[task, q]
+        allowed = np.where(anywhere[:, None], moves_anywhere, successors != q[:, None])
+        guided = np.where(allowed, rng.random((n, n_events)), -1.0).argmax(axis=1)
+        uniform = rng.integers(0, n_events, size=n)
+        use_guided = (rng.random(n) < relevant) & allowed.any(axis=1)
+        events[:, k] = np.where(use_guided, guided, uniform)
+        q = successors[rows, events[:, k]]
+    return events
+
+
+class HardWords(NamedTuple):
+    """Known hard words (see :func:`load_hard_words`): ``events (n, L)`` int64 global event
+    indices, ``"No event"`` first and right-padded; ``lengths (n,)`` (with that first step);
+    ``task (n,)`` int64."""
+
+    events: np.ndarray
+    lengths: np.ndarray
+    task: np.ndarray
+
+
+def load_hard_words(path: str | Path, data: Dataset) -> HardWords:
+    """Read hard words for ``TrainConfig.hard_words``.
+
+    Args:
+        path: a ``teamdfa verify --json`` report (its tasks' counterexamples that replayed on
+            the GRU) or a JSON list of ``{"task": task id, "word": [event name, ...]}``.
+        data: the dataset whose task ids and events the words name.
+
+    Returns:
+        The words as :class:`HardWords`.
+
+    Raises:
+        DatasetError: an unreadable file, an unknown task or event, a multi-hot letter, or
+            no word at all.
+    """
+    import json
+
+    try:
+        raw = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as error:
+        raise DatasetError(f"hard words {path}: cannot read JSON ({error})") from None
+    if isinstance(raw, dict) and "tasks" in raw:  # a verification report
+        raw = [
+            {"task": t["task_id"], "word": t["counterexample"]["word"]}
+            for t in raw["tasks"]
+            if t.get("counterexample") and t["counterexample"].get("replay_confirmed", True)
+        ]
+    if not isinstance(raw, list):
+        raise DatasetError(f"hard words {path}: expected a verify report or a list of words")
+    task_index = {t: i for i, t in enumerate(data.task_ids)}
+    event_index = {e: i for i, e in enumerate(data.event_names)}
+    words, tasks = [], []
+    for entry in raw:
+        task, word = entry.get("task"), entry.get("word")
+        if task not in task_index:
+            raise DatasetError(f"hard words {path}: unknown task {task!r}")
+        bad = [e for e in word if e not in event_index]
+        if bad:
+            raise DatasetError(
+                f"hard words {path}: {bad[0]!r} (task {task}) is not one model event "
+                f"(multi-hot letters are not supported)"
+            )
+        words.append([data.no_event] + [event_index[e] for e in word])
+        tasks.append(task_index[task])
+    if not words:
+        raise DatasetError(f"hard words {path}: no word in the file")
+    lengths = np.array([len(w) for w in words], dtype=np.int64)
+    events = np.full((len(words), lengths.max()), data.no_event, dtype=np.int64)
+    for i, w in enumerate(words):
+        events[i, : len(w)] = w
+    return HardWords(events, lengths, np.array(tasks, dtype=np.int64))
+
+
+def _hard_word_walks(cfg, data: Dataset, rng, words: HardWords, train_commands):
+    """``hard_words_batch_size`` rows from the known hard words, under random training
+    commands (half the rows: the task's first one, the verifier's).
+
+    A batch holds either short words (at most ``4 K`` steps), each continued by a fresh
+    walk from the spec state it reaches to a common length (the longest picked word plus 0
+    to ``K`` steps), or copies of one long word (a long-sequence counterexample), whose
+    last ``K`` steps (and the walk after them) carry the gradient and the rest is a
+    no-gradient prefix, as with ``burn_in``.
+    """
+    n = cfg.hard_words_batch_size
+    long = words.lengths > 4 * data.length
+    first = int(rng.integers(0, len(words.task)))
+    if long[first]:
+        pick = np.full(n, first)
+    else:
+        pick = rng.choice(np.flatnonzero(~long), size=n)
+    task, lengths = words.task[pick], words.lengths[pick]
+    total = int(lengths.max()) + int(rng.integers(0, data.length + 1))
+    word_states, _ = data.walk.run(task, words.events[pick])
+    reached = word_states[np.arange(n), lengths - 1]
+    anywhere = rng.random(n) < cfg.anywhere_relevant_fraction
+    relevant = float(data.manifest["config"].get("relevant_fraction", 0.5))
+    continuation = _walk_events(
+        data.walk, task, reached, max(1, total - int(lengths.min())), rng, relevant, anywhere
+    )
+    steps = np.arange(total)[None, :]
+    inside = steps < lengths[:, None]
+    from_word = np.take_along_axis(
+        words.events[pick], np.minimum(steps, words.events.shape[1] - 1), axis=1
+    )
+    from_walk = np.take_along_axis(
+        continuation, np.clip(steps - lengths[:, None], 0, continuation.shape[1] - 1), axis=1
+    )
+    events = np.where(inside, from_word, from_walk)
+    states, targets = data.walk.run(task, events)
+    command = _pick_commands(rng, train_commands, task)
+    canonical = rng.random(n) < 0.5
+    command = np.where(canonical, train_commands[0][task, 0], command)
+    keep = np.ones(events.shape, dtype=bool)
+    cut = int(lengths[0]) - data.length if long[first] else 0
+    return _Batch(
+        events[:, cut:],
+        targets[:, cut:],
+        keep[:, cut:],
+        command,
+        task,
+        states[:, cut:],
+        events[:, :cut],
+        keep[:, :cut],
+    )
+
+
+def _drop_tokens(rng, tokens: torch.Tensor, mask: torch.Tensor, prob: float):
+    """Token dropout: ``tokens (B, T, dim)``, ``mask (B, T)`` bool (real tokens first) ->
+    the kept tokens moved to the front and their mask (at least one token kept a row)."""
+    keep = mask & torch.as_tensor(rng.random(tuple(mask.shape)) >= prob, device=mask.device)
+    first = mask.float().argmax(1)  # the first real token (index 0)
+    none_left = ~keep.any(1)
+    keep[none_left, first[none_left]] = True
+    order = torch.sort((~keep).to(torch.int8), dim=1, stable=True).indices
+    moved = tokens.gather(1, order.unsqueeze(-1).expand_as(tokens))
+    return moved, keep.gather(1, order)
 
 
 @torch.no_grad()

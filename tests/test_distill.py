@@ -444,3 +444,121 @@ def test_burn_in_walks_continue_from_the_prefix(data):
         model_config=model_config_for(data, **SHAPE),
     )
     assert result.steps == 30 and np.isfinite(result.history[-1]["loss"])
+
+
+def test_anywhere_relevant_walks_repeat_events_that_matter_elsewhere(data):
+    """With every step guided: D's walks only take events that move the current state;
+    verifier-like walks take events that move the task from some state, including ones
+    that self-loop where they are taken (e.g. "Lost" before the flag)."""
+    from teamdfa.extract.distill import _command_table, _fresh_walks
+
+    table = data.walk.table
+    for anywhere, expect_self_loops in ((0.0, False), (1.0, True)):
+        cfg = TrainConfig(
+            **{
+                **FAST.__dict__,
+                "anywhere_relevant_fraction": anywhere,
+                "event_drop_prob": 0.0,
+                "max_length": 30,
+            }
+        )
+        rng = np.random.default_rng(0)
+        batch = _fresh_walks(cfg, data, rng, 10_000, _command_table(data), n=200, relevant=1.0)
+        previous = batch.states[:, :-1]  # the state each later step is taken in
+        taken = batch.events[:, 1:]
+        moved = batch.states[:, 1:] != previous
+        moves_anywhere = np.stack(
+            [
+                (
+                    table[t, : data.walk.n_states[t]] != np.arange(data.walk.n_states[t])[:, None]
+                ).any(0)
+                for t in range(data.n_tasks)
+            ]
+        )
+        can_move = (table[batch.task[:, None], previous] != previous[..., None]).any(-1)
+        # where the state can move, every step is guided: never an irrelevant event
+        assert moves_anywhere[batch.task[:, None], taken][can_move].all()
+        if not expect_self_loops:
+            assert moved[can_move].all()
+        else:
+            assert not moved[can_move].all()
+
+
+def test_hard_words_seed_every_batch_with_the_known_counterexamples(tmp_path, data, trained):
+    """Words from a verify report or a plain list: each drawn row replays its word, then
+    a walk; a long word's early part becomes a no-gradient prefix; bad files are clear
+    errors; a fine-tune from the CLI reads them."""
+    from teamdfa.extract.dataset import DatasetError
+    from teamdfa.extract.distill import _command_table, _hard_word_walks, load_hard_words
+
+    report = {
+        "tasks": [
+            {"task_id": "red", "counterexample": {"word": ["Red", "Lost", "Lost"]}},
+            {"task_id": "blue", "counterexample": {"word": ["Red"], "replay_confirmed": False}},
+            {"task_id": "defend", "counterexample": None},
+        ]
+    }
+    (tmp_path / "report.json").write_text(json.dumps(report))
+    words = load_hard_words(tmp_path / "report.json", data)
+    assert words.task.tolist() == [0]  # the unconfirmed and the missing ones are skipped
+    long_word = ["Enemy", "Clear"] * 30
+    listed = [{"task": "red", "word": ["Red", "Lost"]}, {"task": "defend", "word": long_word}]
+    (tmp_path / "list.json").write_text(json.dumps(listed))
+    words = load_hard_words(tmp_path / "list.json", data)
+    assert words.lengths.tolist() == [3, 61]
+    cfg = TrainConfig(**{**FAST.__dict__, "hard_words_batch_size": 6})
+    rng = np.random.default_rng(0)
+    seen_long = seen_short = False
+    for _ in range(20):
+        batch = _hard_word_walks(cfg, data, rng, words, _command_table(data))
+        full = np.concatenate([batch.prefix, batch.events], axis=1)
+        states, targets = data.walk.run(batch.task, full)
+        assert (targets[:, batch.prefix.shape[1] :] == batch.targets).all()
+        assert (states[:, batch.prefix.shape[1] :] == batch.states).all()
+        for row, task in zip(full, batch.task, strict=True):
+            k = int(np.flatnonzero(words.task == task)[0])
+            assert (row[: words.lengths[k]] == words.events[k, : words.lengths[k]]).all()
+        if batch.prefix.shape[1]:
+            seen_long = True
+            assert batch.prefix.shape[1] == 61 - data.length and (batch.task == 2).all()
+        else:
+            seen_short = True
+    assert seen_long and seen_short
+    for bad, message in (
+        ([{"task": "nope", "word": ["Red"]}], "unknown task"),
+        ([{"task": "red", "word": ["Red+Lost"]}], "not one model event"),
+        ([], "no word"),
+    ):
+        (tmp_path / "bad.json").write_text(json.dumps(bad))
+        with pytest.raises(DatasetError, match=message):
+            load_hard_words(tmp_path / "bad.json", data)
+    from teamdfa.extract.checkpoint import save_model
+
+    save_dataset(data, tmp_path / "ds")
+    save_model(trained.model, tmp_path / "base")
+    argv = ["distill", str(tmp_path / "ds"), "-o", str(tmp_path / "ft"), "--init"]
+    argv += [str(tmp_path / "base"), "--steps", "10", "--eval-every", "10", "--threads", "1"]
+    argv += ["--hard-words", str(tmp_path / "list.json"), "--anywhere-relevant", "0.5"]
+    assert main([*argv, "--no-progress", "--json"]) == 0
+    saved = json.loads((tmp_path / "ft" / "config.json").read_text())["train"]
+    assert saved["hard_words"] == str(tmp_path / "list.json")
+    assert saved["anywhere_relevant_fraction"] == 0.5
+
+
+def test_token_dropout_keeps_a_nonempty_prefix_in_order():
+    from teamdfa.extract.distill import _drop_tokens
+
+    rng = np.random.default_rng(0)
+    tokens = torch.arange(4 * 6, dtype=torch.float32).reshape(4, 6, 1)
+    mask = torch.tensor([[True] * 6, [True] * 3 + [False] * 3, [True] + [False] * 5, [True] * 6])
+    same, same_mask = _drop_tokens(rng, tokens, mask, 0.0)
+    assert torch.equal(same, tokens) and torch.equal(same_mask, mask)
+    for _ in range(20):
+        moved, kept = _drop_tokens(rng, tokens, mask, 0.6)
+        assert kept.any(1).all()
+        lengths = kept.sum(1)
+        assert torch.equal(kept, torch.arange(6)[None, :] < lengths[:, None])  # a prefix
+        for row in range(4):
+            values = moved[row, : lengths[row], 0]
+            assert (values[1:] > values[:-1]).all()  # original order
+            assert mask[row][(values - 6 * row).long()].all()  # only real tokens

@@ -20,21 +20,15 @@ torch.set_num_threads(1)
 
 LIBRARY = load_library()
 #: task id -> why it does not verify under ``CHECK`` (measured with L* extraction, the
-#: verifier's default: 24 of 27 verify). "mismatch": a word on which the GRU is wrong,
-#: replayed in float64. The full ``teamdfa verify`` (sampled words, 10x and 100x the
-#: training length) finds real mismatches on more tasks (15 of 27 pass L* + depth 2 + 300
-#: sampled words + 4 words at 10x and 100x): the model is ~99.9% right on random walks,
-#: not exact.
-KNOWN_FAILING: dict[str, str] = {
-    "T1": "mismatch: counterexample ['Green', 'Flag lost', 'Flag lost']",
-    "retrieve-flag/purple-green": "mismatch: counterexample ['Blue', 'Orange switch', 'Orange switch']",
-    "retrieve-flag/blue-green-red": "mismatch: counterexample ['Red', 'Green', 'Green']",
-}
+#: verifier's default): none, all 27 verify. The full ``teamdfa verify`` (sampled words,
+#: 10x and 100x the training length) still finds real mismatches on 3 tasks (24 of 27 pass
+#: L* + depth 2 + 300 sampled words + 4 words at 10x and 100x): the model is not exact on
+#: every long or sampled word.
+KNOWN_FAILING: dict[str, str] = {}
 #: Fast settings: L* extraction (its confirming abstraction merges hidden states closer
 #: than 0.05, coarser than the verifier's default 1e-3) and a bounded exhaustive check of
-#: every word up to length 2. The
-#: per-task results of this check and of certification (``certify_task``, 10 s a task)
-#: are in the pretrained folder's ``metrics.json`` under ``"verify"``.
+#: every word up to length 2. The per-task results of this check are in the pretrained
+#: folder's ``metrics.json`` under ``"verify"``.
 CHECK = VerifyConfig(
     depth=2,
     samples=0,
