@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 from teamdfa.automata.library import load_library
 
-from .rollout import run_team, safety_config_for, task_env_overrides
+from .rollout import run_team, safety_config_for, task_env_overrides, team_spec
 
 __all__ = [
     "EvalRow",
@@ -84,6 +84,9 @@ class EvalRow:
     """Probability of dropping each event bit the GRU copies saw."""
     setting: str = ""
     """Free label (initial configuration, family, ...)."""
+    violated: float | None = None
+    """Fraction of episodes whose team events broke the task automaton (a dead state:
+    search-and-rescue's ordering constraints); None where no team-level spec applies."""
 
 
 def evaluate_tasks(
@@ -148,6 +151,7 @@ def evaluate_tasks(
             seed=seed,
             conditioning=cfg.conditioning_input,
             safety=safety_config,
+            spec=team_spec(task, cfg.scenario),
         )
         recovery = None
         if "Flag lost" in env.event_names and stats.event_counts is not None:
@@ -174,6 +178,7 @@ def evaluate_tasks(
                 safety=safety,
                 event_drop=event_drop,
                 setting=setting,
+                violated=None if stats.violated is None else float(stats.violated.mean()),
             )
         )
     return rows

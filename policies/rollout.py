@@ -62,6 +62,7 @@ __all__ = [
     "run_team",
     "shortest_words",
     "task_env_overrides",
+    "team_spec",
 ]
 
 NO_EVENT = "No event"
@@ -460,7 +461,8 @@ class EpisodeStats:
     """Outcome of :func:`run_team` over a batch of episodes."""
 
     success: np.ndarray
-    """``(n_episodes,)`` bool: the whole task was done within the step budget."""
+    """``(n_episodes,)`` bool: the whole task was done within the step budget (and, with
+    a ``spec``, the team's events were a word the task automaton accepts)."""
     steps: np.ndarray
     """``(n_episodes,)`` steps taken (the budget when unsuccessful)."""
     collisions: np.ndarray
@@ -474,6 +476,10 @@ class EpisodeStats:
     subtask_trace: list[list[str]] = field(default_factory=list)
     """Decoded sub-task of robot 0 per step, first episode (for plots and demos)."""
     event_counts: np.ndarray | None = None
+    """``(n_episodes, n_env_events)`` steps in which each event fired for some robot."""
+    violated: np.ndarray | None = None
+    """``(n_episodes,)`` bool: with a ``spec``, the team's events left every accepting state
+    out of reach (a broken ordering constraint); None without one."""
     trajectory: np.ndarray | None = None
     """``(T + 1, n_agents, 2)`` robot positions of copy 0 (``record=True``)."""
     frames: list[np.ndarray] = field(default_factory=list)
@@ -482,7 +488,6 @@ class EpisodeStats:
     """``(step, event)`` for every event that fired for some robot in copy 0 (``record``)."""
     arena: tuple[float, float] | None = None
     """Width and height of the arena (metres), for plots of ``trajectory``."""
-    """``(n_episodes, n_env_events)`` steps in which each event fired for some robot."""
 
     @property
     def success_rate(self) -> float:
@@ -515,6 +520,7 @@ def run_team(
     deterministic: bool = True,
     trace: bool = False,
     record: bool = False,
+    spec=None,
 ) -> EpisodeStats:
     """Run one episode in every copy of ``env`` with the policy, GRU copies and safety filter.
 
@@ -532,6 +538,11 @@ def run_team(
         trace: record robot 0's decoded sub-tasks in copy 0.
         record: keep copy 0's positions, its events and a rendered frame per step (the
             robots coloured by their decoded sub-task).
+        spec: the task's DFA (a :class:`teamdfa.automata.DFA`), shared by the team: it
+            steps on the events any robot fired each step (simultaneous ones in its
+            alphabet's order, as the GRU copies do), and an episode succeeds only when the
+            scenario's task is done *and* the automaton accepts (search-and-rescue's
+            scenario cannot tell a rescue in the wrong order from the right one).
     """
     B, N = env.n_envs, env.n_agents
     obs = env.reset(seed=seed)
@@ -561,6 +572,7 @@ def run_team(
     robot_steps = 0
     subtask_trace: list[list[str]] = [[]]
     classes = reasoner.model.config.subtasks if reasoner is not None else ()
+    tracker = _SpecTracker(spec, env.event_names, B) if spec is not None else None
     for k in range(max_steps):
         start = time.perf_counter()
         cond = reasoner.state.float() if (reasoner is not None and conditioning == "gru") else None
@@ -591,12 +603,15 @@ def run_team(
             filter_s += time.perf_counter() - start
         result = env.step(velocity / env.config.max_speed, autoreset=False)
         alive = ~done
+        accepted = np.ones(B, dtype=bool)
+        if tracker is not None:
+            accepted = tracker.step(result.events.any(axis=1), alive)
         robot_steps += int(alive.sum()) * N
         gap = np.linalg.norm(env.pos[:, :, None] - env.pos[:, None], axis=-1)
         touching = (gap < 2 * radius - 1e-3) & ~np.eye(N, dtype=bool)
         collisions += np.where(alive, touching.sum(axis=(1, 2)) // 2, 0)
         event_counts += np.where(alive[:, None], result.events.any(axis=1), 0)
-        newly = alive & result.success
+        newly = alive & result.success & accepted
         success |= newly
         steps[newly] = k + 1
         done |= result.success | result.terminated | result.truncated
@@ -628,7 +643,37 @@ def run_team(
         event_log=event_log,
         arena=tuple(float(x) for x in env.arena) if record else None,
         event_counts=event_counts,
+        violated=tracker.violated() if tracker is not None else None,
     )
+
+
+class _SpecTracker:
+    """The team's task automaton, one state per copy, stepped on the events fired."""
+
+    def __init__(self, spec, env_event_names, n_envs: int) -> None:
+        from teamdfa.automata.ops import live_mask
+
+        self.table = np.asarray(spec.table)
+        self.accepting = spec.accepting_mask()
+        self.live = live_mask(spec)
+        mapped = [
+            (spec.event_index(name), column)
+            for column, name in enumerate(env_event_names)
+            if name in spec.events and name != "No event"
+        ]
+        self.columns = [(e, c) for e, c in sorted(mapped)]  # the alphabet's order
+        self.state = np.full(n_envs, spec.initial, dtype=np.int64)
+
+    def step(self, fired: np.ndarray, alive: np.ndarray) -> np.ndarray:
+        """``fired (B, n_env_events)`` bool -> ``(B,)`` bool: accepting after the step."""
+        for event, column in self.columns:
+            hit = fired[:, column] & alive
+            if hit.any():
+                self.state[hit] = self.table[self.state[hit], event]
+        return self.accepting[self.state]
+
+    def violated(self) -> np.ndarray:
+        return ~self.live[self.state]
 
 
 def rollout_command(
@@ -688,7 +733,16 @@ def rollout_command(
         safety=safety_config,
         trace=True,
         record=record,
+        spec=team_spec(task, cfg.scenario),
     )
+
+
+def team_spec(task, scenario: str):
+    """The DFA a whole team's events must satisfy for ``task`` (None: no library task, or
+    multi-room, whose robots each follow the task of the room they start in)."""
+    if task is None or scenario == "multi_room":
+        return None
+    return task.dfa
 
 
 # ----------------------------------------------------------- one robot's control loop

@@ -169,3 +169,43 @@ def test_robot_controller_matches_the_team_policy():
             positions = np.array([messages[j][2] for j in near]).reshape(len(near), 2)
             assert np.allclose(robot.act(messages[r], sources, positions), expected[r], atol=1e-4)
     assert obs.shape == (1, 5, env.obs_dim)
+
+
+class _ScriptedRescue:
+    """Rescues the targets in ``order`` from the true state (a stand-in policy)."""
+
+    def __init__(self, env, order):
+        self.env, self.order = env, order
+
+    def act(self, obs, cond, adjacency, deterministic=True):
+        env = self.env
+        actions = np.zeros((env.n_envs, env.n_agents, 2))
+        for b in range(env.n_envs):
+            pending = [t for t in self.order if not env.rescued[b, t]]
+            if not pending:
+                continue
+            t = pending[0]
+            for i in range(env.n_agents):
+                if env.is_scout[i]:
+                    goal = env.target_pos[b, t] if not env.found[b, t] else env.pos[b, i]
+                elif not env.lifted[b, t]:
+                    goal = env.target_pos[b, t] + (0.12 if i == 2 else -0.12, 0.0)
+                else:
+                    goal = env.pos[b, i] + env.bay_pos[b, t] - env.target_pos[b, t]
+                actions[b, i] = np.clip(4.0 * (goal - env.pos[b, i]), -1, 1)
+        return torch.as_tensor(actions, dtype=torch.float32)
+
+
+@pytest.mark.parametrize("order", [(0, 1), (1, 0)])
+def test_success_needs_the_task_automaton_to_accept_the_teams_events(order):
+    """Rescuing target 2 first completes the scenario but breaks sar/1-first."""
+    env = make_batched("search_rescue", n_envs=2, seed=4, layout_seed=1, max_steps=800)
+    outcome = {}
+    for family in ("either", "1-first"):
+        stats = run_team(
+            _ScriptedRescue(env, order), None, env, np.zeros((2, 4, 1)), max_steps=800,
+            seed=4, conditioning="none", spec=LIBRARY[f"sar/{family}"].dfa,
+        )  # fmt: skip
+        outcome[family] = (stats.success.all(), stats.violated.any())
+    assert outcome["either"] == (True, False)
+    assert outcome["1-first"] == ((True, False) if order == (0, 1) else (False, True))
