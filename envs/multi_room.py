@@ -11,8 +11,7 @@ Events (per robot, in the step it *enters* the region): ``"<Colour> switch"`` pe
 switch (default ``"Yellow switch"``, ``"Orange switch"``, ``"Violet switch"``),
 ``"Goal"`` (its own goal), and ``"No event"``. Sub-tasks: ``"go to room k switch"``
 for each switch room and ``"go to goal"``; their distance-to-go is geodesic through
-the doors. The ``goal`` observation is the next waypoint of that geodesic: the door out
-of the robot's room, the goal itself in the last room. Task milestones: gates opened plus robots at their goals; success: every
+the doors. Task milestones: gates opened plus robots at their goals; success: every
 robot at its goal.
 
 Examples:
@@ -241,21 +240,10 @@ class MultiRoom(Scenario):
 
     def _measure(self):
         goal = np.subtract(self.goal_pos, self.physics.pos, out=self._goal_rel)
-        view = self.obs[..., self.observation_layout["goal"]]
-        view[...] = goal
+        self.obs[..., self.observation_layout["goal"]] = goal
         square = np.multiply(goal, goal, out=self._goal_sq)
         distance = np.add(square[..., 0], square[..., 1], out=self._dist_store[..., -1])
         np.sqrt(distance, out=distance)
-        # The goal field is the next waypoint of the geodesic the "go to goal" reward
-        # measures: the door out of the robot's room west of the goal room, the own goal
-        # inside it. A policy that had to pick the door itself attended the west door of
-        # the goal room too and pressed robots starting there against its closed gate.
-        cfg = self.config
-        room = np.floor_divide(self.physics.pos[..., 0], cfg.room_width).astype(np.int64)
-        outside = room < cfg.n_rooms - 1
-        if outside.any():
-            door = self.doors[np.maximum(room[outside], 0)]
-            view[outside] = door - self.physics.pos[outside]
 
     def _update(self, previous_pos):
         cfg = self.config

@@ -399,18 +399,6 @@ def test_search_rescue_reports_are_observed_and_a_scout_there_finds_the_target()
         make_scenario("search_rescue", report_radius=-0.1)
 
 
-def test_multi_room_goal_observation_is_the_next_door_then_the_goal():
-    core = make_scenario("multi_room", n_envs=1, seed=0, start="room1", n_robots=3)
-    goal = core.observation_layout["goal"]
-    w = core.config.room_width
-    places = np.array([[[0.5, 0.5], [w + 0.5, 1.5], [3 * w + 0.5, 0.5]]])
-    core.physics.set_state(np.array([0]), places)
-    obs = core.step(np.zeros((1, 3, 2)), autoreset=False).obs
-    np.testing.assert_allclose(obs[0, 0, goal], core.doors[0] - core.pos[0, 0], atol=1e-6)
-    np.testing.assert_allclose(obs[0, 1, goal], core.doors[1] - core.pos[0, 1], atol=1e-6)
-    np.testing.assert_allclose(obs[0, 2, goal], core.goal_pos[0, 2] - core.pos[0, 2], atol=1e-6)
-
-
 # ------------------------------------------------------------------ rewards
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_subtask_rewards_vectorized_and_shaped(name):
