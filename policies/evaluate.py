@@ -281,7 +281,7 @@ def markdown_table(rows: Sequence[EvalRow], columns: Sequence[str]) -> str:
         cells = []
         for column in columns:
             value = getattr(row, column)
-            if column in ("success", "recovery") and value is not None:
+            if column in ("success", "violated", "recovery") and value is not None:
                 cells.append(f"{100 * value:.1f}%")
             elif isinstance(value, float):
                 cells.append(f"{value:.4g}")
@@ -303,6 +303,7 @@ def write_report(report: dict[str, list[EvalRow]], directory: str | Path, name: 
         "max_steps",
         "episodes",
         "success",
+        "violated",
         "recovery",
         "mean_steps",
         "contacts_per_1000",

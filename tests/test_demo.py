@@ -7,6 +7,7 @@ import pytest
 pytest.importorskip("torch")
 
 from teamdfa.verify.cli import main
+from teamdfa.verify.cli_demo import TEAMS
 
 
 def test_demo_runs_every_stage_and_resumes(tmp_path, capsys):
@@ -32,14 +33,17 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, capsys):
     assert captured.err.count("skipped") == len(manifest["stages"])
 
 
-def test_team_stage_rolls_out_the_shipped_policy(tmp_path):
-    """The demo's team stage: the shipped policy, filter on, disruptions, GIF + PNG + JSON."""
+@pytest.mark.parametrize("run", [r.stage for r in TEAMS])
+def test_team_stages_roll_out_the_shipped_policies(tmp_path, run):
+    """The demo's team stages: each shipped policy, filter on, GIF + PNG + JSON."""
     from teamdfa.verify.cli_demo import _shipped_policy, _team_stage
 
-    policy = _shipped_policy()
-    assert policy is not None, "the package ships a team policy"
-    result = _team_stage(tmp_path, policy, episodes=2, steps=40)
+    run = next(r for r in TEAMS if r.stage == run)
+    policy = _shipped_policy(run.policy)
+    assert policy is not None, f"the package ships the {run.policy} policy"
+    result = _team_stage(tmp_path, policy, run, episodes=2, steps=40)
     assert result["episodes"] == 2 and len(result["success"]) == 2
+    assert result["scenario"] == run.scenario
     assert result["contacts_per_1000"] == 0.0  # the safety filter is on
     assert result["subtasks_robot0"][0][0] == 0
     for name in ("episode.gif", "trajectory.png", "team.json"):

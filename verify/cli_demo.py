@@ -269,8 +269,8 @@ TEAMS = (
         "search-rescue",
         "search_rescue",
         "Find both casualties and bring each one to its medical bay, in any order.",
-        steps=250,
-        note="2 scouts and 2 carriers; a lift needs both carriers",
+        steps=800,
+        note="2 scouts and 2 carriers, a lift needs both carriers; the paper's 800-step budget",
     ),
 )
 
