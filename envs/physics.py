@@ -109,6 +109,12 @@ class PhysicsBatch:
         episode: the same seed then gives the same trajectory bit for bit.
         """
         space = pymunk.Space()
+        # A spatial hash instead of Chipmunk's default bounding-box tree: every shape of
+        # the batch is a robot-sized circle or a wall of a few metres, the case a hash
+        # serves best, and it made the batched step 1.4-1.6x faster at 4 and 12 robots
+        # (bench/envs.py). Cells of 20 robot radii (2 m at the default 0.1 m).
+        n_shapes = self.n_envs * (len(self.walls) + len(self.gates) + self.n_agents)
+        space.use_spatial_hash(20.0 * self.radius, max(1000, 2 * n_shapes))
         space.collision_slop = self.collision_slop
         space.iterations = self.iterations
         space.damping = 1.0
