@@ -6,16 +6,23 @@ numpy only (no torch, no onnxruntime): the fastest per-robot step on one CPU cor
 at these sizes a step is a few dozen tiny kernels and the cost is per call, not per flop
 (``bench/inference.py`` measures it against eager torch and onnxruntime).
 
-What makes it fast, all decided once when the weights are loaded:
+What makes it fast, all decided once when the weights are loaded (a step is about 40
+numpy calls, each about 1 us at batch 1, and a few dozen thousand multiply-adds):
 
-* the weights are re-laid out so a control loop makes few numpy calls: the GRU's three
-  gates from the input and the recurrence are **one** matrix-vector product over the
-  buffer ``[events ; x ; 1 ; ...]`` (the biases are a column against the constant 1, the
-  projected command's share of the input projection is folded into that column at
-  :meth:`OnboardRobot.reset`, the sigmoid is ``(1 + tanh(v / 2)) / 2`` with the halving
-  folded into the rows); every later layer also reads ``[input ; 1]`` so no bias add is
-  left; the node encoder's observation part and this robot's edge term ``W_e p_r`` are one
-  product; attention target and message source are one product;
+* the GRU's event input is a one-hot, so its input projection is a row of a table
+  (``W_i e``, with the input biases and the projected command's share folded in at
+  :meth:`OnboardRobot.reset`); the recurrence ``[x ; 1] @ R`` is **one** matrix-vector
+  product, taken at the end of the previous step, whose extra columns are the policy's
+  terms linear in ``x`` (its conditioning projection), so they cost no call of their own;
+  the sigmoid is ``(1 + tanh(v / 2)) / 2`` with the halving folded into the rows, and the
+  update ``n + z (x - n)`` is ``(x + n) / 2 + t_z (x - n) / 2``, the halves one product;
+* every later layer reads ``[input ; 1]`` so no bias add is left, and one buffer
+  ``[c ; obs ; 1 ; h ; elu(m)]`` serves the encoder, the attention and the head by its
+  slices (no copies); this robot's attention terms (edge bias ``target - W_e p_r``,
+  ``-target`` and its own pre-activation) are one product, the neighbours'
+  pre-activations ``[p_j ; 1] @ [W_e^T ; b] + message_j`` one more and an add (no
+  broadcast), and the softmax-weighted sum of those rows with weight 1 on ``-target`` is
+  the attention output;
 * every intermediate has a preallocated float32 buffer (``out=`` everywhere), including
   per-neighbour-count views, so a step allocates only the arrays it returns;
 * the softmax skips the max-subtraction (a reduction, the dearest small call) whenever
@@ -28,9 +35,10 @@ events (a robot that hears several events in one loop) step the GRU once per eve
 alphabet order, as the simulated team does (:class:`teamdfa.policies.rollout.TeamReasoner`);
 :attr:`OnboardConfig.split_events`.
 
-Measured by ``bench/inference.py`` on the shared 2-core development machine (under load):
-about 63 us of CPU per robot step at 12 robots, 12x eager torch and 2x the onnxruntime
-runtime in the same run.
+Measured by ``bench/inference.py`` on the shared 2-core development machine (load 4):
+about 40 us of CPU per robot step at 12 robots (47 us before the table-row GRU input and
+the attention rows from one product), 13x eager torch and 2x the onnxruntime runtime in
+the same run.
 
 Examples:
     >>> import torch
@@ -168,9 +176,10 @@ class OnboardRobot:
         self._stepped = False
         self._split = self.config.split_events
         self._max_neighbours = self.config.max_neighbours
-        self._update = self._source = self._position = self._node_feature = None
+        self._update = self._target_self = self._position = self._node_feature = None
         self.obs_dim = self.node_dim = self.action_dim = 0
-        self._build_gru(t)
+        conditioning = self._conditioning_columns(t) if self.has_policy else None
+        self._build_gru(t, conditioning)
         if self.has_policy:
             self._build_policy(t)
 
@@ -226,13 +235,14 @@ class OnboardRobot:
                 f"projected command of size {projected.size}, expected {self.command_dim}"
             )
         self.projected = projected.copy()
-        H, E = self.hidden_size, self.n_events
-        bias = self._gru_base_bias + self._w_command @ projected
-        bias[: 2 * H] *= 0.5
-        bias[2 * H :] += 0.5 * self._gru_hidden_bias
-        self._gru[E + H, : 3 * H] = bias
+        H = self.hidden_size
+        command = self._w_command @ projected  # (3H,): constant for the episode
+        self._recurrent[H, : 2 * H] = self._gate_bias + 0.5 * command[: 2 * H]
+        self._event_constant[2 * H :] = self._input_bias + command[2 * H :]
+        np.add(self._event_base, self._event_constant, out=self._event_table)
         self._x[:] = self.initial_state
-        self._gru_step(self._no_event_bits)
+        self._gru_refresh()
+        self._gru_event(self.no_event)
         self._stepped = False
 
     def step(self, events, obs=None) -> np.ndarray:
@@ -246,13 +256,22 @@ class OnboardRobot:
         if update is not None and len(obs) != self.obs_dim:
             raise OnboardError(f"observation of size {len(obs)}, expected {self.obs_dim}")
         try:
-            if self._split and np.count_nonzero(events) > 1:
+            if type(events) is not np.ndarray:
+                events = np.asarray(events, np.float32)
+            index = self._one_hot.get(events.tobytes())  # the common case, without a scan
+            if index is None:
+                (active,) = events.nonzero()
+                if len(active) == 1 and events[active[0]] == 1:
+                    index = active[0]
+            if index is not None:  # one-hot: a row of the table
+                self._gru_event(index)
+            elif self._split and len(active) > 1:
                 for one_hot in _one_hot_steps(events, self.no_event):
-                    self._gru_step(one_hot)
+                    self._gru_bits(one_hot)
             else:
-                self._gru_step(events)
+                self._gru_bits(events)
             if update is not None:
-                update(obs, self._x1)
+                update(obs)
                 self._stepped = True
         except (TypeError, ValueError) as error:
             raise OnboardError(
@@ -310,7 +329,10 @@ class OnboardRobot:
     @property
     def message(self) -> np.ndarray:
         """``(F,)`` this loop's message ``W_l h_r + b`` to broadcast (after :meth:`step`)."""
-        return self._policy_buffer(self._source)
+        if self._target_self is None:
+            raise OnboardError("this robot has no policy")
+        minus_target, target_plus_message = self._target_self
+        return minus_target + target_plus_message  # the attention buffer keeps these rows
 
     @property
     def position(self) -> np.ndarray:
@@ -323,44 +345,86 @@ class OnboardRobot:
         return buffer.copy()
 
     # ------------------------------------------------------------------ the kernels
-    def _build_gru(self, t: Mapping[str, np.ndarray]) -> None:
-        """``g = [events ; x ; 1] @ G``, columns ``[a_r / 2, a_z / 2 | i_n + h_n / 2 | h_n / 2]``
-        (``a``: gate pre-activations, ``i_n = W_in e + b_in``, ``h_n = W_hn x + b_hn``):
-        with ``t = tanh(a / 2)``, ``sigmoid(a) = (1 + t) / 2``, so the candidate's
-        ``i_n + sigmoid(a_r) h_n`` is ``(i_n + h_n / 2) + t_r (h_n / 2)``: two calls."""
+    def _build_gru(self, t: Mapping[str, np.ndarray], conditioning: np.ndarray | None) -> None:
+        """The GRU as one table row and one product per step (:func:`_gru_kernels`).
+
+        ``g = [x ; 1] @ R`` holds ``[a_r / 2, a_z / 2 | h_n / 2]`` of the recurrence (``h_n =
+        W_hn x + b_hn``; the gate biases and the projected command's share, constant for an
+        episode, are its last row, set at :meth:`reset`), then ``conditioning``'s columns
+        (the policy's terms linear in ``x``). The event input is a one-hot, so ``W_i e`` is a
+        row of the table ``[W_ir / 2, W_iz / 2 | W_in]`` (the input biases and the command
+        folded into its last block). The product for the new state is taken at the end of
+        each step: the next step's recurrence, and this step's conditioning, in one call."""
         H, E = self.hidden_size, self.n_events
         w_ih, w_hh = t["gru.weight_ih_l0"], t["gru.weight_hh_l0"]
         b_ih, b_hh = t["gru.bias_ih_l0"], t["gru.bias_hh_l0"]
-        self._w_command = np.ascontiguousarray(w_ih[:, E:])  # folded into the bias at reset
-        self._gru_base_bias = np.concatenate([b_ih[: 2 * H] + b_hh[: 2 * H], b_ih[2 * H :]])
-        self._gru_hidden_bias = b_hh[2 * H :].copy()
-        gru = np.zeros((E + H + 1, 4 * H), np.float32)  # transposed: a vector-matrix product
-        gru[:E, : 3 * H] = w_ih[:, :E].T
-        gru[E : E + H, : 2 * H] = w_hh[: 2 * H].T * 0.5
-        gru[E : E + H, 2 * H :] = np.tile(w_hh[2 * H :].T, (1, 2)) * 0.5
-        gru[E + H, 2 * H :] = np.tile(b_hh[2 * H :], 2) * 0.5  # + i_n's bias at reset
-        gru[:E, : 2 * H] *= 0.5
-        self._gru = gru
-        u = np.zeros(E + H + 1, np.float32)  # [events ; x ; 1]
-        u[E + H] = 1.0
-        self._x, self._x1 = u[E : E + H], u[E:]  # the state, and [x ; 1]
-        self._no_event_bits = np.zeros(E, np.float32)
-        self._no_event_bits[self.no_event] = 1.0
-        self._gru_step = _gru_kernel(gru, u, H, E)
+        self._w_command = np.ascontiguousarray(w_ih[:, E:])  # folded in at reset
+        self._gate_bias = 0.5 * (b_ih[: 2 * H] + b_hh[: 2 * H])
+        self._input_bias = b_ih[2 * H :].copy()
+        extra = 0 if conditioning is None else conditioning.shape[1]
+        recurrent = np.zeros((H + 1, 3 * H + extra), np.float32)
+        recurrent[:H, : 3 * H] = 0.5 * w_hh.T
+        recurrent[H, 2 * H : 3 * H] = 0.5 * b_hh[2 * H :]
+        if conditioning is not None:
+            recurrent[:, 3 * H :] = conditioning
+        self._recurrent = recurrent
+        base = np.ascontiguousarray(w_ih[:, :E].T)  # (E, 3H)
+        base[:, : 2 * H] *= 0.5
+        self._event_base = base
+        self._event_table = np.zeros_like(base)
+        self._event_constant = np.zeros(3 * H, np.float32)  # [0 | b_in + W_nc c]
+        u = np.zeros(2 * H + 1, np.float32)  # [n ; x ; 1]
+        u[2 * H] = 1.0
+        self._x, self._x1 = u[H : 2 * H], u[H:]  # the state, and [x ; 1]
+        g = np.zeros(3 * H + extra, np.float32)
+        self._conditioning_out = g[3 * H :]
+        # The bytes of every one-hot float32 and float64 vector -> its event index.
+        self._one_hot = {
+            row.tobytes(): i
+            for dtype in (np.float32, np.float64)
+            for i, row in enumerate(np.eye(E, dtype=dtype))
+        }
+        self._gru_event, self._gru_bits, self._gru_refresh = _gru_kernels(
+            recurrent, base, self._event_table, self._event_constant, u, g, H
+        )
 
-    def _build_policy(self, t: Mapping[str, np.ndarray]) -> None:
-        """Phase 1 (after the GRU step) and phase 2 (after receiving) as two kernels."""
-        description = self.policy
-        config = description["config"]
-        cond_dim = int(description["cond_dim"])
-        H = self.hidden_size
-        if cond_dim not in (0, H):
+    def _conditioning_columns(self, t: Mapping[str, np.ndarray]) -> np.ndarray | None:
+        """The policy's terms linear in ``x``, as columns ``[x ; 1] @ it`` of the GRU's
+        product: the conditioning projection's pre-activation, or with a raw ``x`` FiLM's
+        ``[1 + scale | shift]`` or the concatenating encoder's share (None: unconditioned)."""
+        config, cond_dim = self.policy["config"], int(self.policy["cond_dim"])
+        if cond_dim not in (0, self.hidden_size):
             raise OnboardError(
                 f"the policy is conditioned on vectors of size {cond_dim}, but the GRU's "
-                f"hidden state has size {H}"
+                f"hidden state has size {self.hidden_size}"
             )
+        if not cond_dim:
+            return None
+        if config["cond_hidden"]:
+            _require(t, "actor_net.cond_projection.0.weight", "actor_net.cond_projection.0.bias")
+            return _transposed(
+                t["actor_net.cond_projection.0.weight"], t["actor_net.cond_projection.0.bias"]
+            )
+        if config["film"]:
+            _require(t, "actor_net.modulation.weight", "actor_net.modulation.bias")
+            columns = _transposed(t["actor_net.modulation.weight"], t["actor_net.modulation.bias"])
+            columns[-1, : int(config["hidden"])] += 1.0
+            return columns
+        _require(t, "actor_net.encoder.0.weight")
+        w_cond = t["actor_net.encoder.0.weight"][:, -cond_dim:]  # the encoder reads [obs ; x]
+        return _transposed(w_cond, np.zeros(len(w_cond), np.float32))
+
+    def _build_policy(self, t: Mapping[str, np.ndarray]) -> None:
+        """Phase 1 (after the GRU step) and phase 2 (after receiving) as two kernels.
+
+        One buffer ``[c ; obs ; 1 ; h ; elu(m)]`` feeds three products by its slices: the
+        encoder ``[c ; obs ; 1]`` (``c`` the projected conditioning, when there is one),
+        the attention's own terms ``[obs ; 1 ; h]`` and the head ``[1 ; h ; elu(m)]``."""
+        config = self.policy["config"]
+        cond_dim = int(self.policy["cond_dim"])
         film = bool(config["film"] and cond_dim)
-        projection = bool(cond_dim and config["cond_hidden"])
+        projected = bool(cond_dim and config["cond_hidden"])
+        C = int(config["cond_hidden"]) if projected else 0
         F = int(config["hidden"])
         low, high = (int(i) for i in config["position_slice"])
 
@@ -372,62 +436,58 @@ class OnboardRobot:
             w_obs, b_obs = weight("observation.weight"), weight("observation.bias")
         else:
             w_encoder, b_obs = weight("encoder.0.weight"), weight("encoder.0.bias")
-            cond_width = (int(config["cond_hidden"]) or cond_dim) if cond_dim else 0
-            n_obs = w_encoder.shape[1] - cond_width  # the encoder reads [obs ; cond]
-            w_obs, w_encoder_cond = w_encoder[:, :n_obs], w_encoder[:, n_obs:]
+            n_obs = w_encoder.shape[1] - ((C or cond_dim) if cond_dim else 0)
+            w_obs, w_cond = w_encoder[:, :n_obs], w_encoder[:, n_obs:]
         n_obs = w_obs.shape[1]
         w_edge = weight("attention.edge.weight")  # (F, 2)
         if w_edge.shape != (F, 2) or not 0 <= low < high <= n_obs:
             raise OnboardError(f"edge weights {w_edge.shape} or position slice do not fit")
         self.obs_dim, self.node_dim = n_obs, F
-        # [obs ; 1] @ node -> [-W_e p_r | observation features], written right after W_e^T
-        # so that [p_j ; 1] @ edge3 = W_e (p_j - p_r) is one product for all neighbours.
-        node = np.zeros((n_obs + 1, 2 * F), np.float32)
-        node[low:high, :F] = -w_edge.T
-        node[:n_obs, F:], node[n_obs, F:] = w_obs.T, b_obs
-        obs1 = np.zeros(n_obs + 1, np.float32)
-        obs1[n_obs] = 1.0
-        edge = np.zeros(4 * F, np.float32)  # [W_e^T (2, F) | -W_e p_r | features]
-        edge[: 2 * F] = w_edge.T.reshape(-1)
-        self._position = obs1[low:high]
-        # conditioning: c1 = [tanh([x ; 1] @ cond) ; 1], or [x ; 1] itself
-        cond = c1 = None
-        if projection:
-            cond = _transposed(weight("cond_projection.0.weight"), weight("cond_projection.0.bias"))
-            c1 = np.zeros(cond.shape[1] + 1, np.float32)
-            c1[-1] = 1.0
-        elif cond_dim:
-            c1 = self._x1
-        modulation = None
-        if film:  # c1 @ modulation -> [1 + scale | shift]
+        buffer = np.zeros(C + n_obs + 1 + 2 * F, np.float32)  # [c ; obs ; 1 ; h ; elu(m)]
+        buffer[C + n_obs] = 1.0
+        obs1, h = buffer[C : C + n_obs + 1], buffer[C + n_obs + 1 : C + n_obs + 1 + F]
+        self._position, self._node_feature = obs1[low:high], h
+        # the encoder: [c ; obs ; 1] -> [features | 1 + scale | shift] (FiLM with a
+        # projection), [features] (the rest; a raw x's terms come with the GRU product)
+        width = 3 * F if film and projected else F
+        encoder = np.zeros((C + n_obs + 1, width), np.float32)
+        encoder[C : C + n_obs, :F], encoder[C + n_obs, :F] = w_obs.T, b_obs
+        if film and projected:
             modulation = _transposed(weight("modulation.weight"), weight("modulation.bias"))
-            modulation[-1, :F] += 1.0
-        elif cond_dim:  # c1 @ modulation -> the encoder's conditioning term (no bias)
-            modulation = _transposed(w_encoder_cond, np.zeros(F, np.float32))
-        z = np.zeros(2 * F + 1, np.float32)  # [elu(m) | h | 1]: the head's input
-        z[2 * F] = 1.0
-        # [h ; 1] @ target_source -> [target | source]: rows 0 and 1 of the attention
-        # buffer, whose rows 2.. are the neighbours' messages plus edge terms.
-        target_source = np.zeros((F + 1, 2 * F), np.float32)
-        target_source[:F, :F] = weight("attention.target.weight").T
-        target_source[:F, F:] = weight("attention.source.weight").T
-        target_source[F, F:] = weight("attention.source.bias")
+            encoder[:C, F:], encoder[C + n_obs, F:] = modulation[:C], modulation[C]
+            encoder[C + n_obs, F : 2 * F] += 1.0
+        elif projected:
+            encoder[:C] = w_cond.T
+        # [obs ; 1 ; h] @ own -> [b | -target | target + message], with the edge bias b =
+        # target - W_e p_r: rows 2-4 of the attention buffer, whose rows 0-1 are W_e^T and
+        # rows 5.. the neighbours' pre-activations message + W_e p_j + b = [p_j ; 1] @ rows
+        # 0-2 + message; every row from 3 on is then a value whose softmax-weighted sum,
+        # with weight 1 on row 3, is the attention's output (the weights sum to one).
+        w_target = weight("attention.target.weight").T
+        own = np.zeros((n_obs + 1 + F, 3 * F), np.float32)
+        own[low:high, :F] = -w_edge.T
+        own[n_obs + 1 :, :F], own[n_obs + 1 :, F : 2 * F] = w_target, -w_target
+        own[n_obs + 1 :, 2 * F :] = w_target + weight("attention.source.weight").T
+        own[n_obs, 2 * F :] = weight("attention.source.bias")
         K = self.config.max_neighbours
-        attention = np.zeros((K + 2, F), np.float32)
-        self._source, self._node_feature = attention[1], z[F : 2 * F]
+        attention = np.zeros((K + 5, F), np.float32)
+        attention[:2] = w_edge.T
+        self._target_self = (attention[3], attention[4])
         head = []
         layers = sorted(
             {int(n.split(".")[2]) for n in t if n.startswith("actor_net.head.") and n[-1] == "t"}
         )
-        inputs = z
+        inputs = buffer[C + n_obs :]  # [1 ; h ; elu(m)]
         for i, index in enumerate(layers):
             w, b = weight(f"head.{index}.weight"), weight(f"head.{index}.bias")
             if i == 0:  # the torch head reads [h ; elu(m)]
-                w = np.concatenate([w[:, F:], w[:, :F]], axis=1)
+                matrix = np.concatenate([b[None, :], w.T], axis=0)
+            else:
+                matrix = _transposed(w, b)
             last = i == len(layers) - 1
             out = np.zeros(len(b) + (not last), np.float32)
             out[len(b) :] = 1.0  # [layer output ; 1] for the next layer's bias
-            head.append((_transposed(w, b), inputs, out[: len(b)], not last))
+            head.append((np.ascontiguousarray(matrix), inputs, out[: len(b)], not last))
             inputs = out
         columns = tuple(int(c) for c in config.get("target_columns") or ())
         prepare = finish = None
@@ -436,122 +496,153 @@ class OnboardRobot:
                 raise OnboardError(f"target columns {columns} exceed the observation")
             slowdown = float(config["target_slowdown"])
             prepare, finish = _pointer_kernels(obs1, columns, slowdown, head[-1][2])
+        conditioned = self._conditioning_out if cond_dim else None
         self._update = _update_kernel(
-            obs1, node, edge, cond, c1, modulation, film, z, target_source, attention, F, prepare
-        )
+            buffer, C, n_obs, F, encoder, own, attention[2:5].reshape(-1), film, projected,
+            conditioned, prepare,
+        )  # fmt: skip
         self.action_dim = len(head[-1][2]) - (len(columns) if finish else 0)
         score = weight("attention.score.weight")[0]
         slope = float(config["negative_slope"])
-        self._act = _act_kernel(attention, edge, score, slope, z, tuple(head), K, F, finish)
+        elu = buffer[C + n_obs + 1 + F :]
+        self._act = _act_kernel(attention, score, slope, elu, tuple(head), K, F, finish)
 
 
-def _gru_kernel(gru: np.ndarray, u: np.ndarray, H: int, E: int):
-    """The GRU step on ``u = [events ; x ; 1]`` in place (``x`` becomes the new state)."""
-    g = np.zeros(4 * H, np.float32)
-    n = np.zeros(H, np.float32)
-    rz, r, z, n_input, n_hidden = g[: 2 * H], g[:H], g[H : 2 * H], g[2 * H : 3 * H], g[3 * H :]
-    slot, x = u[:E], u[E : E + H]
-    half = np.array(0.5, np.float32)  # a 0-d array: numpy's fastest scalar operand
-    dot, tanh, multiply, add, subtract = np.dot, np.tanh, np.multiply, np.add, np.subtract
+def _gru_kernels(recurrent, base, table, constant, u: np.ndarray, g: np.ndarray, H: int):
+    """The GRU step on ``u = [n ; x ; 1]`` in place (``x`` becomes the new state), from a
+    row of ``table = base + constant`` (``step_event(index)``) or any input vector
+    (``step_bits(bits)``: ``bits @ base + constant``), and
+    ``refresh()`` (the product ``g`` for a new ``x``).
 
-    def step(bits) -> None:
-        slot[:] = bits
-        dot(u, gru, g)
-        tanh(rz, rz)  # t_r, t_z
-        multiply(r, n_hidden, n)
-        add(n, n_input, n)  # i_n + sigmoid(a_r) h_n
+    With ``t = tanh(a / 2)``, ``sigmoid(a) = (1 + t) / 2``: the candidate's ``i_n +
+    sigmoid(a_r) h_n`` is ``(i_n + h_n / 2) + t_r (h_n / 2)``, and the new state ``n + z (x -
+    n)`` is ``(x + n) / 2 + t_z (x - n) / 2``, whose two halves are one product of ``[n ;
+    x]``."""
+    s = np.zeros(3 * H, np.float32)  # [a_r / 2, a_z / 2 | i_n + h_n / 2]
+    gates, t_r, t_z, candidate = s[: 2 * H], s[:H], s[H : 2 * H], s[2 * H :]
+    recurrence, hidden_half = g[: 3 * H], g[2 * H : 3 * H]
+    n, x, x1 = u[:H], u[H : 2 * H], u[H:]
+    pair = u[: 2 * H].reshape(2, H)
+    mix = np.array([[0.5, 0.5], [-0.5, 0.5]], np.float32)  # [n ; x] -> halves
+    halves = np.zeros((2, H), np.float32)
+    mean, spread = halves
+    rows = list(table)  # views: a row of the table without numpy indexing
+    slot = np.zeros(len(rows), np.float32)
+    dot, tanh, multiply, add = np.dot, np.tanh, np.multiply, np.add
+
+    def finish() -> None:
+        tanh(gates, gates)  # t_r, t_z
+        multiply(t_r, hidden_half, n)
+        add(n, candidate, n)
         tanh(n, n)
-        multiply(z, half, z)
-        add(z, half, z)  # sigmoid(a_z)
-        subtract(x, n, x)
-        multiply(x, z, x)
-        add(x, n, x)  # x = n + z * (x - n)
+        dot(mix, pair, halves)  # (x + n) / 2, (x - n) / 2
+        multiply(spread, t_z, spread)
+        add(mean, spread, x)
+        dot(x1, recurrent, g)
 
-    return step
+    def step_event(index) -> None:  # finish(), inlined: the common case
+        add(recurrence, rows[index], s)
+        tanh(gates, gates)
+        multiply(t_r, hidden_half, n)
+        add(n, candidate, n)
+        tanh(n, n)
+        dot(mix, pair, halves)
+        multiply(spread, t_z, spread)
+        add(mean, spread, x)
+        dot(x1, recurrent, g)
+
+    def step_bits(bits) -> None:  # the table without the constant, which is added once
+        slot[:] = bits
+        dot(slot, base, s)
+        add(s, recurrence, s)
+        add(s, constant, s)
+        finish()
+
+    def refresh() -> None:
+        dot(x1, recurrent, g)
+
+    return step_event, step_bits, refresh
 
 
 def _update_kernel(
-    obs1, node, edge, cond, c1, modulation, film, z, target_source, attention, F, prepare
+    buffer, C, n_obs, F, encoder, own, own_out, film, projected, conditioned, prepare
 ):
-    """Phase 1: ``obs`` -> node feature ``h`` (in ``z``), target and message (rows 0, 1 of
-    ``attention``) and this robot's edge term (in ``edge``); ``prepare()`` (a pointer
-    head's target directions) after."""
-    obs_slot = obs1[:-1]
-    node_out, features = edge[2 * F :], edge[3 * F :]
-    h, h1 = z[F : 2 * F], z[F:]
-    target_source_out = attention[:2].reshape(-1)
-    c = None if cond is None else c1[:-1]
-    mod = np.zeros(modulation.shape[1], np.float32) if modulation is not None else None
-    scale, shift = (mod[:F], mod[F:]) if film else (None, None)
+    """Phase 1: ``obs`` -> node feature ``h`` (in ``buffer``), the attention's own rows
+    (``own_out``); ``prepare()`` (a pointer head's target directions) after."""
+    c, obs_slot = buffer[:C], buffer[C : C + n_obs]
+    encoder_in, own_in = buffer[: C + n_obs + 1], buffer[C : C + n_obs + 1 + F]
+    h = buffer[C + n_obs + 1 : C + n_obs + 1 + F]
+    encoded = np.zeros(encoder.shape[1], np.float32)
+    features = encoded[:F]
+    if film and projected:
+        scale, shift = encoded[F : 2 * F], encoded[2 * F :]
+    elif film:
+        scale, shift = conditioned[:F], conditioned[F:]
     dot, tanh, multiply, add = np.dot, np.tanh, np.multiply, np.add
 
-    def update(obs, x1) -> None:
+    def update(obs) -> None:
         obs_slot[:] = obs
-        dot(obs1, node, node_out)
-        if cond is not None:
-            dot(x1, cond, c)
-            tanh(c, c)
+        if projected:
+            tanh(conditioned, c)
+        dot(encoder_in, encoder, encoded)
         if film:
-            dot(c1, modulation, mod)
             multiply(features, scale, h)
             add(h, shift, h)
-        elif modulation is not None:
-            dot(c1, modulation, h)
-            add(h, features, h)
+            tanh(h, h)
+        elif conditioned is not None and not projected:
+            add(features, conditioned, features)
+            tanh(features, h)
         else:
-            h[:] = features
-        tanh(h, h)
-        dot(h1, target_source, target_source_out)
+            tanh(features, h)
+        dot(own_in, own, own_out)
         if prepare is not None:
             prepare()
 
     return update
 
 
-def _act_kernel(attention, edge, score, slope, z, head, K: int, F: int, finish):
+def _act_kernel(attention, score, slope, elu, head, K: int, F: int, finish):
     """Phase 2: GATv2 over this robot and ``k`` neighbours, ELU, head -> the action
     (``finish(head output)`` for a pointer head)."""
-    edge3 = edge[: 3 * F].reshape(3, F)
-    target = attention[0]
+    edge = attention[:3]  # [W_e^T ; b]: [p_j ; 1] @ edge = W_e (p_j - p_r) + target
     positions = np.zeros((K, 3), np.float32)  # [p_j ; 1]
     positions[:, 2] = 1.0
-    pre, leak = np.zeros((K + 1, F), np.float32), np.zeros((K + 1, F), np.float32)
-    scores, clipped = np.zeros(K + 1, np.float32), np.zeros(K + 1, np.float32)
+    leak = np.zeros((K + 1, F), np.float32)
+    weights = np.zeros(K + 2, np.float32)  # [1 ; softmax]: row 3 (-target) has weight 1
+    weights[0] = 1.0
     ones = np.ones(K + 1, np.float32)
     views = [
-        (positions[:k], attention[2 : k + 2], attention[1 : k + 2], pre[: k + 1],
-         leak[: k + 1], scores[: k + 1], clipped[: k + 1], ones[: k + 1])
+        (positions[:k], positions[:k, :2], attention[5 : k + 5], attention[4 : k + 5],
+         attention[3 : k + 5], leak[: k + 1], weights[1 : k + 2], weights[: k + 2], ones[: k + 1])
         for k in range(K + 1)
     ]  # fmt: skip
-    m, negative, elu = np.zeros(F, np.float32), np.zeros(F, np.float32), z[:F]
+    m, negative = np.zeros(F, np.float32), np.zeros(F, np.float32)
     score = np.ascontiguousarray(score, np.float32)
     slope = np.array(slope, np.float32)
-    safe, zero, inverse = _SAFE_SCORE, np.array(0.0, np.float32), np.array(1.0, np.float32)
+    safe, zero, total = _SAFE_SCORE, np.array(0.0, np.float32), np.array(1.0, np.float32)
     action = head[-1][2]
     dot, add, multiply, maximum, minimum = np.dot, np.add, np.multiply, np.maximum, np.minimum
-    exp, expm1, tanh = np.exp, np.expm1, np.tanh
+    exp, expm1, tanh, divide = np.exp, np.expm1, np.tanh, np.divide
 
     def act(k: int, messages, positions) -> np.ndarray:
-        positions_k, others, rows, pre, leak, scores, clipped, ones = views[k]
+        positions1, positions_k, others, pre, values, leak, scores, weighted, ones = views[k]
         if k:
-            positions_k[:, :2] = positions
-            dot(positions_k, edge3, others)  # W_e (p_j - p_r)
+            positions_k[:] = positions
+            dot(positions1, edge, others)  # W_e (p_j - p_r) + target
             add(others, messages, others)
-        add(rows, target, pre)
         multiply(pre, slope, leak)
-        maximum(pre, leak, out=pre)  # LeakyReLU
-        dot(pre, score, scores)
-        minimum(scores, safe, out=clipped)
-        exp(clipped, scores)
-        total = float(dot(scores, ones))
-        if not 1e-30 < total < 1e25:  # a score was clipped, or all underflowed: shift
-            dot(pre, score, scores)
+        maximum(pre, leak, out=leak)  # LeakyReLU
+        dot(leak, score, scores)
+        minimum(scores, safe, out=scores)
+        exp(scores, scores)
+        dot(scores, ones, total)
+        if not 1e-30 < float(total) < 1e25:  # a score was clipped, or all underflowed: shift
+            dot(leak, score, scores)
             scores -= scores.max()
             exp(scores, scores)
-            total = float(dot(scores, ones))
-        inverse[()] = 1.0 / total
-        dot(scores, rows, m)
-        multiply(m, inverse, m)  # the softmax-weighted message
+            dot(scores, ones, total)
+        divide(scores, total, scores)
+        dot(weighted, values, m)  # sum_j alpha_j (target + value_j) - target
         minimum(m, zero, out=negative)
         expm1(negative, negative)
         maximum(m, negative, out=elu)  # ELU(v) = max(v, expm1(min(v, 0)))

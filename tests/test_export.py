@@ -524,6 +524,32 @@ def test_onboard_and_onnx_robots_agree_step_by_step(exported, tmp_path, pointer)
         assert onnx_robot.subtask == fast.subtask
 
 
+def test_onboard_gru_takes_any_encoding_of_its_input_as_the_torch_gru_does():
+    """A one-hot steps by a row of the input table, any other input by the product: float32,
+    float64, bool, int and list one-hots, a single bit that is not 1, no bit at all and a
+    multi-hot (fed whole) and a strided view all step as the torch GRU on the same input."""
+    model = _distiller(seed=6).float()
+    robot = OnboardRobot.from_torch(model, config=OnboardConfig(split_events=False))
+    projected = np.random.default_rng(3).normal(size=6).astype(np.float32)
+    robot.reset(projected)
+    P = torch.as_tensor(projected)[None]
+    with torch.no_grad():
+        no_event = torch.zeros(1, 1, len(EVENTS))
+        no_event[..., EVENTS.index("No event")] = 1.0
+        state = model(no_event, None, projected=P)[1][:, 0]
+    one_hot = np.eye(len(EVENTS), dtype=np.float32)
+    inputs = [one_hot[0], one_hot[1].astype(np.float64), one_hot[2].astype(bool),
+              one_hot[3].astype(int).tolist(), 0.5 * one_hot[0], np.zeros(len(EVENTS)),
+              one_hot[0] + one_hot[3], -one_hot[1], one_hot[:, 4]]  # fmt: skip
+    for bits in inputs:
+        robot.step(bits)
+        with torch.no_grad():
+            events = torch.as_tensor(np.asarray(bits, np.float32))[None, None]
+            state = model(events, None, state, projected=P)[1][:, 0]
+        assert np.abs(robot.hidden - state[0].numpy()).max() <= 1e-5
+    assert float(state.abs().max()) > 1e-2  # not trivially equal
+
+
 def test_onboard_runtimes_step_multi_hot_events_as_the_simulated_team_does(tmp_path):
     """Several events heard in one loop step the GRU once per event in alphabet order,
     exactly like teamdfa.policies.rollout.TeamReasoner (the GRU is trained on one-hot)."""
