@@ -7,8 +7,8 @@ re-solves the *same* sequence of (positions, nominal commands):
 
 * ``ours-central``: :class:`teamdfa.policies.safety.SafetyFilter`, centralized, OSQP set up
   once (neighbour list) and warm-started; time of the whole ``solve`` call.
-* ``ours-decentral``: the decentralized mode (one 2-variable QP per robot, block-diagonal
-  OSQP problem fixed forever); total time and time per robot.
+* ``ours-decentral``: the decentralized mode (one 2-variable QP per robot, each solved
+  exactly, vectorised over the team); total time and time per robot.
 * ``cvxpy-param``: the peer, the same QP in cvxpy with Parameters (DPP, built once,
   ``warm_start=True``, OSQP as the solver), every pair a row, as in the Robotarium.
 * ``osqp-rebuild``: the naive peer, a fresh OSQP problem with every pair set up each step.

@@ -5,10 +5,13 @@ barrier of robot ``i`` and a wall segment is ``h = dist(p_i, segment)^2 - r^2``.
 in the positions, so their tangent at ``p`` is a lower bound: ``h(p + u dt) >= h(p) + dt grad(h)
 . u``. The constraint ``-grad(h) . u <= gamma h`` therefore gives ``h(p + u dt) >= (1 - gamma
 dt) h(p)``: with ``gamma dt <= 1`` the discrete-time step can never leave the safe set. This
-module computes gradients, barrier values, and which constraints can bind at all.
+module computes gradients, barrier values, which constraints can bind at all, and the exact
+solution of the decentralized mode's 2-variable QPs (:func:`project_onto_halfplanes`).
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -17,11 +20,17 @@ __all__ = [
     "max_binding_distance",
     "next_step_violations",
     "pair_redundant",
+    "project_onto_halfplanes",
     "segment_geometry",
 ]
 
 # Relative slack when deciding that a constraint can never bind: keep borderline rows.
 _REDUNDANCY_SLACK = 1e-9
+# Rounding slack when checking that a candidate point meets a half-plane (the constraints'
+# margin is 1e-3; this only absorbs floating-point error of the candidate itself).
+_CANDIDATE_SLACK = 1e-9
+# Candidate arrays per chunk of robots (memory bound for many slots).
+_CANDIDATE_BUDGET = 1 << 21
 
 
 def check_walls(walls: object) -> np.ndarray:
@@ -121,3 +130,88 @@ def next_step_violations(
         faulty = (after2 < wall_distance**2) & (after2 < before2 - 1e-12)
         bad |= faulty.any(axis=1)
     return bad
+
+
+def project_onto_halfplanes(
+    targets: np.ndarray, normals: np.ndarray, bounds: np.ndarray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact Euclidean projection of each target onto its polygon ``{u : g_k . u <= b_k}``.
+
+    This solves ``min ||u - target||^2`` s.t. the robot's half-planes, one 2-variable QP per
+    robot, without iterations: the optimum is the target itself, the projection onto one
+    constraint line, or the crossing of two lines (the active set at the optimum has rank 0,
+    1 or 2, and any rows spanning it give the point). So it is the closest *feasible* point of
+    that finite candidate set, and no feasible candidate means the polygon is empty.
+
+    Args:
+        targets: ``(n, 2)`` points to project.
+        normals: ``(n, K, 2)`` row normals ``g_k``.
+        bounds: ``(n, K)`` right-hand sides ``b_k``.
+        valid: ``(n, K)`` bool: rows that apply (others are ignored).
+
+    Returns:
+        ``u (n, 2)`` (zero where infeasible) and ``feasible (n,)`` bool.
+
+    Examples:
+        >>> square = np.array([[[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]])
+        >>> u, ok = project_onto_halfplanes(
+        ...     np.array([[2.0, 0.5]]), square, np.ones((1, 4)), np.ones((1, 4), dtype=bool)
+        ... )
+        >>> u.tolist(), ok.tolist()
+        ([[1.0, 0.5]], [True])
+    """
+    n, k = bounds.shape
+    first, second = _line_pairs(k)
+    per_robot = (1 + k + len(first)) * max(k, 1)
+    chunk = max(1, _CANDIDATE_BUDGET // per_robot)
+    u = np.zeros((n, 2))
+    feasible = np.zeros(n, dtype=bool)
+    for begin in range(0, n, chunk):
+        part = slice(begin, min(n, begin + chunk))
+        u[part], feasible[part] = _project_chunk(
+            targets[part], normals[part], bounds[part], valid[part], first, second
+        )
+    return u, feasible
+
+
+@functools.lru_cache(maxsize=64)
+def _line_pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs ``i < j`` of ``k`` lines (cached: ``triu_indices`` costs more than a solve)."""
+    return np.triu_indices(k, 1)
+
+
+def _project_chunk(targets, normals, bounds, valid, first, second):
+    # Components kept apart: einsum over a length-2 axis is several times slower here.
+    gx = np.where(valid, normals[..., 0], 0.0)
+    gy = np.where(valid, normals[..., 1], 0.0)
+    bounds = np.where(valid, bounds, np.inf)
+    tx, ty = targets[:, :1], targets[:, 1:]
+    norm2 = gx * gx + gy * gy
+    usable = valid & (norm2 > 0)
+    # Candidates: the target, its projection onto each line, each crossing of two lines.
+    excess = gx * tx + gy * ty - bounds
+    step = np.divide(excess, norm2, out=np.zeros_like(excess), where=usable)
+    line_x, line_y = tx - step * gx, ty - step * gy
+    g1x, g1y, g2x, g2y = gx[:, first], gy[:, first], gx[:, second], gy[:, second]
+    det = g1x * g2y - g1y * g2x
+    crossing = usable[:, first] & usable[:, second]
+    crossing &= np.abs(det) > 1e-12 * np.sqrt(norm2[:, first] * norm2[:, second])
+    safe_det = np.where(crossing, det, 1.0)
+    b1 = np.where(crossing, bounds[:, first], 0.0)
+    b2 = np.where(crossing, bounds[:, second], 0.0)
+    corner_x = (b1 * g2y - b2 * g1y) / safe_det
+    corner_y = (g1x * b2 - g2x * b1) / safe_det
+    cand_x = np.concatenate([tx, line_x, corner_x], axis=1)
+    cand_y = np.concatenate([ty, line_y, corner_y], axis=1)
+    allowed = np.concatenate([np.ones_like(tx, dtype=bool), usable, crossing], axis=1)
+    limit = bounds + _CANDIDATE_SLACK * (1.0 + np.abs(np.where(valid, bounds, 0.0)))
+    lhs = cand_x[:, :, None] * gx[:, None, :]
+    lhs += cand_y[:, :, None] * gy[:, None, :]
+    allowed &= (lhs <= limit[:, None, :]).all(axis=2)
+    distance2 = (cand_x - tx) ** 2 + (cand_y - ty) ** 2
+    distance2 = np.where(allowed, distance2, np.inf)
+    best = np.argmin(distance2, axis=1)
+    robots = np.arange(len(targets))
+    feasible = np.isfinite(distance2[robots, best])
+    u = np.stack([cand_x[robots, best], cand_y[robots, best]], axis=1)
+    return np.where(feasible[:, None], u, 0.0), feasible

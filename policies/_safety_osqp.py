@@ -5,7 +5,8 @@ each step supplies the entry values in that order plus ``q``, ``l``, ``h``, and 
 re-solved warm-started. OSQP's Python wrapper spends about 40 microseconds per step building
 namespaces and copying derivative caches, a fifth of the 12-robot budget, so the per-step calls
 go to the compiled solver object it wraps when that is available, and through the public
-``update``/``solve`` otherwise.
+``update``/``solve`` otherwise. A new pattern (:meth:`FixedPatternQP.set_pattern`) reuses the
+wrapper and is set up lazily, with the data of the solve that needs it.
 """
 
 from __future__ import annotations
@@ -52,61 +53,109 @@ class FixedPatternQP:
         self, n_variables: int, rows: np.ndarray, cols: np.ndarray, n_rows: int, **settings: object
     ) -> None:
         import osqp
+
+        self._settings = settings
+        self._status_solved = int(osqp.SolverStatus.OSQP_SOLVED)
+        self._solver = osqp.OSQP()
+        self._compiled = None
+        self._public_api = False
+        self.set_pattern(n_variables, rows, cols, n_rows)
+
+    def set_pattern(
+        self, n_variables: int, rows: np.ndarray, cols: np.ndarray, n_rows: int
+    ) -> None:
+        """Replace the pattern; OSQP is set up (reusing its wrapper) at the next :meth:`solve`.
+
+        Deferring the setup to the first solve lets it use that step's data, so the fresh
+        problem is factorised once rather than set up with placeholders and refactorised at
+        once. The CSC structure comes from one sort, not scipy's COO-to-CSC conversion,
+        whose Python overhead was about as large as OSQP's own setup (a rebuild is on the
+        per-step path).
+        """
         import scipy.sparse as sparse
 
-        n_entries = len(rows)
-        # Tag entries with their position to learn the permutation into CSC data order.
-        tagged = sparse.coo_matrix(
-            (np.arange(1, n_entries + 1, dtype=float), (rows, cols)), shape=(n_rows, n_variables)
-        ).tocsc()
-        if tagged.nnz != n_entries:
+        rows = np.asarray(rows, dtype=np.intp)
+        cols = np.asarray(cols, dtype=np.intp)
+        order = np.lexsort((rows, cols))  # CSC data order: by column, then row
+        sorted_rows, sorted_cols = rows[order], cols[order]
+        if np.any((np.diff(sorted_rows) == 0) & (np.diff(sorted_cols) == 0)):
             raise ValueError("duplicate (row, column) entries in the constraint pattern")
-        self._order = (tagged.data - 1).astype(np.intp)
-        pattern = tagged.copy()
-        pattern.data[:] = 1.0
+        indptr = np.zeros(n_variables + 1, dtype=np.int32)
+        np.cumsum(np.bincount(sorted_cols, minlength=n_variables), out=indptr[1:])
+        self._pattern = sparse.csc_matrix(
+            (np.ones(len(order)), sorted_rows.astype(np.int32), indptr),
+            shape=(n_rows, n_variables),
+        )
+        diagonal = np.arange(n_variables, dtype=np.int32)
+        self._identity = sparse.csc_matrix(
+            (np.ones(n_variables), diagonal, np.arange(n_variables + 1, dtype=np.int32)),
+            shape=(n_variables, n_variables),
+        )
+        self._order = order
         self.n_variables = n_variables
         self.n_rows = n_rows
-        self._solver = osqp.OSQP()
-        self._solver.setup(
-            sparse.identity(n_variables, format="csc"),
-            np.zeros(n_variables),
-            pattern,
-            np.full(n_rows, -OSQP_INFINITY),
-            np.full(n_rows, OSQP_INFINITY),
-            **settings,
-        )
-        self._status_solved = int(osqp.SolverStatus.OSQP_SOLVED)
-        compiled = getattr(self._solver, "_solver", None)
-        needed = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
-        self._compiled = (
-            compiled if compiled is not None and all(hasattr(compiled, a) for a in needed) else None
-        )
+        self._pending_setup = True
+        self._pending_warm_start: tuple[np.ndarray, np.ndarray | None] | None = None
+        self._solved_once = False
 
     @property
     def fast_path(self) -> bool:
         """Whether per-step calls bypass the Python wrapper."""
         return self._compiled is not None
 
-    def warm_start(self, x: np.ndarray) -> None:
-        """Start the next solve from primal ``x`` (after a rebuild)."""
-        self._solver.warm_start(x=np.ascontiguousarray(x, dtype=float))
+    def warm_start(self, x: np.ndarray, y: np.ndarray | None = None) -> None:
+        """Start the next solve from primal ``x`` and dual ``y`` (after a rebuild)."""
+        x = np.ascontiguousarray(x, dtype=float)
+        y = None if y is None else np.ascontiguousarray(y, dtype=float)
+        if self._pending_setup:
+            self._pending_warm_start = (x, y)
+        elif y is None:
+            self._solver.warm_start(x=x)
+        else:
+            self._solver.warm_start(x=x, y=y)
+
+    def last_solution(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Primal ``(n_variables,)`` and dual ``(n_rows,)`` of the latest solve (or of the
+        pending warm start), ``None`` when there is neither."""
+        if self._pending_setup:
+            pending = self._pending_warm_start
+            if pending is None or pending[1] is None:
+                return None
+            return pending[0].copy(), pending[1].copy()
+        if not self._solved_once:
+            return None
+        if self._compiled is not None:
+            solution = self._compiled.solution
+        else:
+            solution = self._solver._derivative_cache.get("results")
+            if solution is None:
+                return None
+        return np.array(solution.x), np.array(solution.y)
 
     def solve(
         self, values: np.ndarray, q: np.ndarray, lower: np.ndarray, upper: np.ndarray
     ) -> SolveOutcome:
         """Update ``A``'s entries (pattern order), ``q`` and the bounds, then solve warm-started."""
         ax = values[self._order]
+        self._solved_once = True
         start = time.perf_counter()
+        if self._pending_setup:
+            self._setup(ax, q, lower, upper)
+            updated = True
+        else:
+            updated = False
         compiled = self._compiled
         if compiled is not None:
-            compiled.update_data_vec(q=q, l=lower, u=upper)
-            compiled.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
+            if not updated:
+                compiled.update_data_vec(q=q, l=lower, u=upper)
+                compiled.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
             compiled.solve()
             info = compiled.info
             x = np.array(compiled.solution.x)
             status, status_val, iterations = info.status, info.status_val, info.iter
         else:
-            self._solver.update(q=q, l=lower, u=upper, Ax=ax)
+            if not updated:
+                self._solver.update(q=q, l=lower, u=upper, Ax=ax)
             result = self._solver.solve(raise_error=False)
             x = np.array(result.x)
             info = result.info
@@ -120,6 +169,21 @@ class FixedPatternQP:
             solver_time_s=elapsed,
         )
 
+    def _setup(self, ax: np.ndarray, q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> None:
+        """Set OSQP up on the pending pattern with this step's data, then warm-start it."""
+        constraints = self._pattern.copy()
+        constraints.data = np.ascontiguousarray(ax, dtype=float)
+        self._solver.setup(self._identity, q, constraints, lower, upper, **self._settings)
+        self._pending_setup = False
+        compiled = getattr(self._solver, "_solver", None)
+        needed = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
+        usable = compiled is not None and all(hasattr(compiled, a) for a in needed)
+        self._compiled = compiled if usable and not self._public_api else None
+        if self._pending_warm_start is not None:
+            x, y = self._pending_warm_start
+            self._pending_warm_start = None
+            self.warm_start(x, y)
+
     def infeasibility_certificate(self) -> np.ndarray:
         """OSQP's primal infeasibility certificate ``(n_rows,)`` of the latest solve."""
         solution = self._compiled.solution if self._compiled is not None else None
@@ -129,4 +193,5 @@ class FixedPatternQP:
 
     def use_public_api(self) -> None:
         """Route per-step calls through OSQP's public wrapper (for tests of that path)."""
+        self._public_api = True
         self._compiled = None

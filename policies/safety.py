@@ -1,4 +1,4 @@
-"""Control-barrier-function safety filter for single-integrator robot teams, solved with OSQP.
+"""Control-barrier-function safety filter for single-integrator robot teams (OSQP, exact 2-D).
 
 Each step the filter returns the command closest to the nominal one that keeps every pair of
 robots at least ``safe_distance`` apart and every robot ``wall_distance`` from every wall:
@@ -16,20 +16,32 @@ with ``gamma dt <= 1`` gives ``h(p + u dt) >= (1 - gamma dt) h(p) >= 0`` (see
 ``_safety_geometry``). ``D`` and ``r`` are the configured distances plus a small ``margin`` that
 absorbs the solver tolerance.
 
-Solving: the OSQP problem is set up once and each step only its matrix entries, bounds and
-linear term are updated, warm-started, and the status checked.
+Solving (centralized): the OSQP problem is set up once and each step only its matrix entries,
+bounds and linear term are updated, warm-started, and the status checked.
 
 * ``mode="centralized"``: one QP over all ``2 n`` velocities. Rows are kept only for pairs
   whose constraint can bind for some command in the velocity box (``gamma h <= 2 v_max
   ||2 d||_1``; the others are redundant, so the pruning is exact). Rows live in a neighbour
   list: the pattern holds every pair within the largest binding distance plus ``skin`` and is
-  rebuilt only when a bindable pair is missing from it (molecular-dynamics Verlet lists).
+  rebuilt only when a bindable pair is missing from it (molecular-dynamics Verlet lists). A
+  rebuild carries the last primal and the duals of the pairs it keeps over as the warm start,
+  and sets OSQP up with that step's data (one factorisation).
 * ``mode="decentralized"``: each robot solves for its own 2 velocities with its
   ``max_neighbors`` nearest bindable neighbours, taking half of each pair's budget
   (``-2 d_ij . u_i <= gamma h_ij / 2``), as in the Robotarium's decentralized certificate; the
   two halves add up to the centralized constraint, so safety is kept. The ``n`` small QPs are
-  independent and are solved as one block-diagonal OSQP problem with a pattern fixed forever
-  (each slot touches only its own robot's columns).
+  independent, and each has 2 variables, so each is solved *exactly* without a solver: the
+  optimum is the nominal command, its projection onto one constraint line, or a crossing of
+  two lines, whichever is closest among the feasible ones
+  (:func:`~teamdfa.policies._safety_geometry.project_onto_halfplanes`), vectorised over the
+  team. An empty polygon is an exact infeasibility verdict for that robot. (As one
+  block-diagonal OSQP problem the slowest robot set the iteration count for all: at 50 robots
+  the median step took 160 ADMM iterations, and some steps with feasible QPs hit the
+  iteration limit and stopped the team.)
+
+The centralized per-robot wall slot rows join the pattern the first time walls are given (one
+rebuild) and stay: without walls they would be inert rows that still cost every ADMM iteration
+and refactorisation.
 
 Fallback: a solve that is not ``solved``, or a command that would bring a pair (or a robot and
 a wall) below its distance and closer than now (checked on *all* pairs, after every solve), is
@@ -54,6 +66,7 @@ from ._safety_geometry import (
     max_binding_distance,
     next_step_violations,
     pair_redundant,
+    project_onto_halfplanes,
     segment_geometry,
 )
 from ._safety_osqp import OSQP_INFINITY, FixedPatternQP
@@ -71,6 +84,9 @@ Fallback = Literal["stop_all", "stop_component"]
 
 _ROW_TOLERANCE = 1e-4
 """Slack (in barrier-rate units) under which a constraint counts as satisfied / active."""
+
+_BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+"""Rows of the velocity box ``|u|_inf <= v_max`` of one robot."""
 
 
 class SafetyError(ValueError):
@@ -101,13 +117,17 @@ class SafetyConfig:
     """Decentralized mode: pair slots per robot (nearest bindable neighbours first)."""
     max_walls: int = 4
     """Wall slots per robot (nearest bindable walls first)."""
-    skin: float = 0.25
+    skin: float = 0.1
     """Centralized mode: extra radius of the neighbour list, so its pattern (and the OSQP
-    factorisation structure) survives many steps; ``inf`` = all pairs, never rebuilt."""
+    factorisation structure) survives many steps; ``inf`` = all pairs, never rebuilt. Every
+    pattern row costs each ADMM iteration and each refactorisation, so a large skin slows every
+    step: at 50 robots 0.25 made the pattern about 2.7 times the bindable rows, 0.1 rebuilds
+    about one step in 20 and is faster overall (``bench/safety.py``)."""
     mode: Mode = "centralized"
     """``"centralized"`` (one joint QP) or ``"decentralized"`` (one small QP per robot)."""
     eps_abs: float = 1e-4
-    """OSQP absolute tolerance (the 1e-3 ``margin`` absorbs the resulting constraint error)."""
+    """OSQP absolute tolerance (the 1e-3 ``margin`` absorbs the resulting constraint error);
+    centralized mode (the decentralized QPs are solved exactly)."""
     eps_rel: float = 1e-4
     """OSQP relative tolerance."""
     max_iter: int = 4000
@@ -190,7 +210,8 @@ class SafetyResult:
     robots already overlapping and boxed in), ``"fallback_solver"`` (iteration limit or other
     solver failure), ``"fallback_unsafe"`` (the solution failed the next-step distance check)."""
     solver_status: str
-    """OSQP's own status text (``"skipped"`` when no solve was needed)."""
+    """OSQP's own status text (``"skipped"`` when no solve was needed; decentralized mode:
+    ``"solved (exact)"`` or ``"primal infeasible (exact)"``)."""
     fell_back: bool
     """Whether the fallback replaced (part of) the solution."""
     stopped: np.ndarray
@@ -200,14 +221,14 @@ class SafetyResult:
     n_active: int
     """Barrier and box rows active at the returned command."""
     iterations: int
-    """OSQP iterations (0 when skipped)."""
+    """OSQP iterations (0 when skipped, and in decentralized mode)."""
     solve_time_s: float
     """Wall time of the whole filter call (geometry, update, solve, check)."""
     solver_time_s: float
-    """Wall time spent in OSQP's update and solve."""
+    """Wall time spent in OSQP's update and solve (decentralized: in the exact solve)."""
     rebuilt: bool
-    """Whether this call had to set the OSQP problem up (first call, or neighbour list
-    outgrown in centralized mode)."""
+    """Whether this call had to set the OSQP problem up (first call, walls given for the first
+    time, or neighbour list outgrown in centralized mode)."""
     n_dropped: int
     """Decentralized mode: bindable pairs that found no slot (``max_neighbors`` too small)."""
 
@@ -254,20 +275,21 @@ class SafetyFilter:
         self._box_lower = np.full(n_box, -(cfg.v_max or 0.0))
         self._box_upper = np.full(n_box, cfg.v_max or 0.0)
         self._box_values = np.ones(n_box)
-        self._no_wall_values = np.zeros(2 * self.n_robots * cfg.max_walls)
-        self._no_wall_upper = np.full(self.n_robots * cfg.max_walls, OSQP_INFINITY)
         self._slots = min(cfg.max_neighbors, self.n_robots - 1)
-        self._wall_slot_count = self.n_robots * cfg.max_walls
+        # Wall slot rows join the pattern the first time walls are given (and then stay):
+        # without walls they would be inert rows that still cost every ADMM iteration.
+        self._wall_slot_count = 0
+        self._no_wall_values = np.zeros(0)
+        self._no_wall_upper = np.zeros(0)
         self._box_robots = np.repeat(np.arange(self.n_robots), 2)[:n_box]
         self._qp: FixedPatternQP | None = None
+        self._infeasible_robots = np.zeros(self.n_robots, dtype=bool)
         self._pattern_row = np.full(len(self._upper_i), -1, dtype=np.intp)
         self._pattern_pairs = np.zeros(0, dtype=np.intp)
         self.n_rebuilds = 0
         """How many times the OSQP problem was set up."""
         self.last_result: SafetyResult | None = None
         """The result of the latest :meth:`solve`."""
-        if cfg.mode == "decentralized":
-            self._build_decentralized()
 
     # ------------------------------------------------------------------ public API
     def filter(
@@ -314,11 +336,18 @@ class SafetyFilter:
                 # The box-clipped nominal command minimises the objective over the box and
                 # meets every row: it is the exact optimum, no solve (and no solver error).
                 u, solved = nominal, True
-            else:
+            elif rows.centralized:
                 outcome = self._qp.solve(rows.values, -u_nom.ravel(), self._lower, rows.upper)
                 u = outcome.x.reshape(self.n_robots, 2)
                 solved, solver_status = outcome.solved, outcome.status
                 iterations, solver_time = outcome.iterations, outcome.solver_time_s
+            else:
+                solver_start = time.perf_counter()
+                u, feasible = self._solve_decentralized(rows, u_nom)
+                solver_time = time.perf_counter() - solver_start
+                solved = bool(feasible.all())
+                solver_status = "solved (exact)" if solved else "primal infeasible (exact)"
+                self._infeasible_robots = ~feasible
         status = "unconstrained" if solver_status == "skipped" else "solved"
         if not solved:
             status = "fallback_infeasible" if "infeasible" in solver_status else "fallback_solver"
@@ -441,8 +470,12 @@ class SafetyFilter:
     def _centralized_rows(self, pairs: _Pairs, wall_slots: _WallSlots | None) -> tuple:
         bindable = pairs.bindable
         rebuilt = False
-        if self._qp is None or (self._pattern_row[bindable] < 0).any():
-            self._build_centralized(pairs)
+        if (
+            self._qp is None
+            or self._walls_missing(wall_slots)
+            or (self._pattern_row[bindable] < 0).any()
+        ):
+            self._build_centralized(pairs, wall_slots is not None)
             rebuilt = True
         selected = self._pattern_pairs
         gradient = 2.0 * pairs.offsets.take(selected, axis=0)
@@ -469,11 +502,9 @@ class SafetyFilter:
             wall_slot_count=self._wall_slot_count,
             box_robots=self._box_robots,
         )
-        if rebuilt:
-            self._qp.warm_start(np.zeros(2 * self.n_robots))
         return rows, rebuilt
 
-    def _build_centralized(self, pairs: _Pairs) -> None:
+    def _build_centralized(self, pairs: _Pairs, with_walls: bool) -> None:
         cfg = self.config
         radius = cfg.binding_distance + cfg.skin
         in_list = pairs.bindable | (pairs.distance2 <= radius * radius)
@@ -482,18 +513,30 @@ class SafetyFilter:
         i, j = self._upper_i[selected], self._upper_j[selected]
         pair_rows = np.repeat(np.arange(n_pairs), 4)
         pair_cols = np.stack([2 * i, 2 * i + 1, 2 * j, 2 * j + 1], axis=1).ravel()
-        self._setup_qp(n_pairs, pair_rows, pair_cols)
+        previous = None if self._qp is None else self._qp.last_solution()
+        old_rows, old_walls = self._pattern_row.copy(), self._wall_slot_count
+        self._setup_qp(n_pairs, pair_rows, pair_cols, with_walls)
         self._pattern_pairs = selected
         self._pattern_row[:] = -1
         self._pattern_row[selected] = np.arange(n_pairs)
+        if previous is None or not (
+            np.isfinite(previous[0]).all() and np.isfinite(previous[1]).all()
+        ):
+            self._qp.warm_start(np.zeros(2 * self.n_robots))  # nothing usable: cold start
+            return
+        # Carry the last primal and dual over: a rebuild happens on a step like its neighbours,
+        # and a cold start there costs several times the usual ADMM iterations.
+        x, y = previous
+        carried = np.zeros(self._qp.n_rows)
+        kept = old_rows[selected]
+        carried[:n_pairs][kept >= 0] = y[kept[kept >= 0]]
+        old_pairs = len(y) - old_walls - len(self._box_values)
+        if old_walls == self._wall_slot_count:
+            carried[n_pairs : n_pairs + old_walls] = y[old_pairs : old_pairs + old_walls]
+        carried[len(carried) - len(self._box_values) :] = y[old_pairs + old_walls :]
+        self._qp.warm_start(x, carried)
 
     # ---- decentralized
-    def _build_decentralized(self) -> None:
-        n, slots = self.n_robots, self._slots
-        pair_rows = np.repeat(np.arange(n * slots), 2)
-        pair_cols = (2 * np.repeat(np.arange(n), slots)[:, None] + np.arange(2)).ravel()
-        self._setup_qp(n * slots, pair_rows, pair_cols)
-
     def _decentralized_rows(
         self, positions: np.ndarray, pairs: _Pairs, wall_slots: _WallSlots | None
     ) -> tuple:
@@ -503,7 +546,6 @@ class SafetyFilter:
         distance2 = np.einsum("rsk,rsk->rs", offsets, offsets)
         budget = self._budget(distance2, self._distance, self.config.safe_distance)
         pair_upper = np.where(valid, 0.5 * budget, OSQP_INFINITY)
-        wall_values, wall_upper = self._wall_values(wall_slots)
         rows = _Rows(
             centralized=False,
             first=np.broadcast_to(np.arange(n)[:, None], partners.shape),
@@ -513,12 +555,42 @@ class SafetyFilter:
             pair_used=valid,
             walls=wall_slots,
             gamma=self.config.gamma,
-            values=np.concatenate([(-2.0 * offsets).ravel(), wall_values, self._box_values]),
-            upper=np.concatenate([pair_upper.ravel(), wall_upper, self._box_upper]),
-            wall_slot_count=self._wall_slot_count,
+            values=np.zeros(0),  # no OSQP problem: solved exactly per robot
+            upper=pair_upper.ravel(),
+            wall_slot_count=0 if wall_slots is None else wall_slots.valid.size,
             box_robots=self._box_robots,
         )
         return rows, n_dropped
+
+    def _solve_decentralized(self, rows: _Rows, u_nom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each robot's 2-variable QP solved exactly: ``u (n, 2)`` and ``feasible (n,)``.
+
+        Slot columns that no robot uses (slots fill nearest first, so usually most of them)
+        are cut before the candidate enumeration, whose cost grows with the square of the
+        row count.
+        """
+        n = self.n_robots
+        used = rows.pair_used
+        width = _used_width(used)
+        normals = [-2.0 * rows.pair_offsets[:, :width]]
+        bounds = [rows.pair_upper[:, :width]]
+        valid = [used[:, :width]]
+        if rows.walls is not None:
+            walls = rows.walls
+            width = _used_width(walls.valid)
+            normals.append(-2.0 * walls.offsets[:, :width])
+            bounds.append(walls.budget[:, :width])
+            valid.append(walls.valid[:, :width])
+        if self.config.v_max is not None:
+            normals.append(np.broadcast_to(_BOX_NORMALS, (n, 4, 2)))
+            bounds.append(np.full((n, 4), float(self.config.v_max)))
+            valid.append(np.ones((n, 4), dtype=bool))
+        return project_onto_halfplanes(
+            u_nom,
+            np.concatenate(normals, axis=1),
+            np.concatenate(bounds, axis=1),
+            np.concatenate(valid, axis=1),
+        )
 
     def _neighbour_slots(self, pairs: _Pairs) -> tuple[np.ndarray, np.ndarray, int]:
         """Mutual nearest bindable neighbours per robot: ``partners (n, slots)``, ``valid``.
@@ -544,20 +616,34 @@ class SafetyFilter:
         return partners, valid, n_dropped
 
     # ---- shared pieces
-    def _setup_qp(self, n_pair_rows: int, pair_rows: np.ndarray, pair_cols: np.ndarray) -> None:
-        """Set the OSQP problem up: pair rows, then wall slots, then the velocity box."""
-        n, wall_slots = self.n_robots, self.config.max_walls
+    def _walls_missing(self, wall_slots: _WallSlots | None) -> bool:
+        """Whether walls are given but the pattern has no wall slot rows yet."""
+        return wall_slots is not None and self._wall_slot_count == 0
+
+    def _setup_qp(
+        self, n_pair_rows: int, pair_rows: np.ndarray, pair_cols: np.ndarray, with_walls: bool
+    ) -> None:
+        """Set the OSQP problem up: pair rows, then wall slots (if any), then the velocity box."""
+        n = self.n_robots
+        with_walls = with_walls or self._wall_slot_count > 0
+        wall_slots = self.config.max_walls if with_walls else 0
+        self._wall_slot_count = n * wall_slots
+        self._no_wall_values = np.zeros(2 * self._wall_slot_count)
+        self._no_wall_upper = np.full(self._wall_slot_count, OSQP_INFINITY)
         wall_rows = n_pair_rows + np.repeat(np.arange(n * wall_slots), 2)
         wall_cols = (2 * np.repeat(np.arange(n), wall_slots)[:, None] + np.arange(2)).ravel()
         n_box = len(self._box_values)
         box_first = n_pair_rows + n * wall_slots
-        self._qp = FixedPatternQP(
+        pattern = (
             2 * n,
             np.concatenate([pair_rows, wall_rows, box_first + np.arange(n_box)]),
             np.concatenate([pair_cols, wall_cols, np.arange(n_box)]),
             box_first + n_box,
-            **self._settings,
         )
+        if self._qp is None:
+            self._qp = FixedPatternQP(*pattern, **self._settings)
+        else:
+            self._qp.set_pattern(*pattern)
         self._lower = np.concatenate([np.full(box_first, -OSQP_INFINITY), self._box_lower])
         self.n_rebuilds += 1
 
@@ -595,7 +681,23 @@ class SafetyFilter:
         """Stop everyone, or (``stop_component``) stop the groups in trouble and re-solve."""
         n = self.n_robots
         stop_all = (np.zeros((n, 2)), np.ones(n, dtype=bool))
-        if self.config.fallback == "stop_all" or rows is None or not self._box_values.size:
+        if self.config.fallback == "stop_all" or rows is None:
+            return stop_all
+        if not rows.centralized:
+            # The robots' QPs are independent: stop the groups in trouble, keep the others.
+            culprits = self._infeasible_robots.copy() if infeasible else np.zeros(n, dtype=bool)
+            clipped = np.where(culprits[:, None], 0.0, self._clip(u))
+            culprits |= rows.violating_robots(clipped) | self._unsafe(
+                positions, clipped, pairs, walls
+            )
+            if not culprits.any():
+                return stop_all
+            stopped = _components_touching(n, rows.interaction_edges(), culprits)
+            kept = np.where(stopped[:, None], 0.0, u)
+            if self._unsafe(positions, kept, pairs, walls).any():
+                return stop_all
+            return kept, stopped
+        if not self._box_values.size:
             return stop_all
         if infeasible:
             # Rows that OSQP's infeasibility certificate uses: the contradicting constraints.
@@ -675,7 +777,7 @@ class _Rows:
     pair_used: np.ndarray  # S, bool
     walls: _WallSlots | None
     gamma: float
-    values: np.ndarray  # entries of A in pattern order
+    values: np.ndarray  # centralized: entries of A in pattern order (decentralized: empty)
     upper: np.ndarray  # all row upper bounds
     wall_slot_count: int  # wall rows in the pattern (n * max_walls), used or not
     box_robots: np.ndarray  # robot of each velocity-box row
@@ -743,6 +845,12 @@ class _Rows:
 
     def interaction_edges(self) -> tuple[np.ndarray, np.ndarray]:
         return self.first[self.pair_used], self.second[self.pair_used]
+
+
+def _used_width(used: np.ndarray) -> int:
+    """One past the last slot column that some robot uses (``used``: ``(n, slots)`` bool)."""
+    columns = np.flatnonzero(used.any(axis=0))
+    return int(columns[-1]) + 1 if columns.size else 0
 
 
 def _components_touching(n: int, edges: tuple[np.ndarray, np.ndarray], seeds: np.ndarray):

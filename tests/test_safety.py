@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from teamdfa.policies._safety_geometry import segment_geometry
+from teamdfa.policies._safety_geometry import project_onto_halfplanes, segment_geometry
 from teamdfa.policies.safety import (
     SafetyConfig,
     SafetyError,
@@ -180,6 +180,44 @@ def test_reference_agrees_along_a_trajectory_with_rebuilds():
     assert safety.n_rebuilds >= 2
 
 
+def test_rebuild_is_warm_started_from_the_last_solution():
+    """A neighbour-list rebuild keeps the last primal and duals: fewer iterations, same answer."""
+    config = dataclasses.replace(CONFIG, skin=0.01, eps_abs=1e-7, eps_rel=1e-7)
+    # A jammed cluster (many active rows) plus a far pair that comes into range next step.
+    cluster = np.array(
+        [[0, 0], [0.21, 0], [0.105, 0.19], [-0.105, 0.19], [-0.21, 0], [0.105, -0.19]]
+    )
+    u_cluster = -0.5 * cluster / np.maximum(np.linalg.norm(cluster, axis=1, keepdims=True), 1e-9)
+    u_cluster[0] = [0.5, 0.5]
+    u_nom = np.vstack([u_cluster, [[0.5, 0.0], [-0.5, 0.0]]])
+    before = np.vstack([cluster, [[3.0, 0.0], [3.5, 0.0]]])
+    after = np.vstack([cluster + 0.001, [[3.0, 0.0], [3.3, 0.0]]])
+    safety = SafetyFilter(8, config)
+    assert safety.solve(before, u_nom).status == "solved"
+    carried = safety.solve(after, u_nom)
+    cold = SafetyFilter(8, config).solve(after, u_nom)
+    assert carried.rebuilt and carried.status == cold.status == "solved"
+    assert carried.iterations < cold.iterations
+    np.testing.assert_allclose(carried.u, cold.u, atol=1e-5)
+
+
+def test_wall_rows_join_the_pattern_when_walls_first_appear():
+    config = dataclasses.replace(CONFIG, eps_abs=1e-7, eps_rel=1e-7)
+    positions = np.array([[0.0, 0.0], [0.25, 0.0], [0.6, 0.3]])
+    u_nom = np.array([[0.5, 0.0], [-0.5, 0.0], [0.5, 0.2]])
+    safety = SafetyFilter(3, config)
+    assert safety.solve(positions, u_nom).status == "solved"
+    pair_rows = safety._qp.n_rows - 2 * 3
+    walls = np.array([[[0.75, -1.0], [0.75, 1.0]]])
+    result = safety.solve(positions, u_nom, walls)
+    assert result.rebuilt and result.status == "solved"
+    assert safety._qp.n_rows - 2 * 3 - pair_rows == 3 * config.max_walls
+    reference = cvxpy_reference(3, config)
+    np.testing.assert_allclose(result.u, reference.filter(positions, u_nom, walls), atol=1e-3)
+    # the slots stay: dropping the walls again is no rebuild
+    assert not safety.solve(positions, u_nom).rebuilt
+
+
 def test_public_osqp_wrapper_path_gives_the_same_answer():
     positions = np.array([[0.0, 0.0], [0.25, 0.0], [0.1, 0.22]])
     u_nom = np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, -0.5]])
@@ -192,6 +230,33 @@ def test_public_osqp_wrapper_path_gives_the_same_answer():
     np.testing.assert_allclose(
         fast.filter(positions, u_nom), slow.filter(positions, u_nom), atol=1e-5
     )
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n_rows=st.integers(0, 7),
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.sampled_from([1e-3, 1.0, 1e3]),
+)
+def test_exact_planar_projection_agrees_with_clarabel(n_rows, seed, scale):
+    """The decentralized mode's exact 2-variable solver, against an interior-point solver."""
+    import cvxpy as cp
+
+    rng = np.random.default_rng(seed)
+    normals = scale * rng.normal(size=(1, n_rows, 2))
+    bounds = scale * rng.normal(size=(1, n_rows))
+    used = rng.random((1, n_rows)) < 0.8
+    target = rng.normal(size=(1, 2)) * 2
+    u, feasible = project_onto_halfplanes(target, normals, bounds, used)
+    x = cp.Variable(2)
+    rows = [normals[0][used[0]] @ x <= bounds[0][used[0]]] if used.any() else []
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x - target[0])), rows)
+    problem.solve(solver="CLARABEL")
+    if problem.status == cp.OPTIMAL:
+        assert feasible[0]
+        np.testing.assert_allclose(u[0], x.value, atol=1e-5)
+    elif problem.status == cp.INFEASIBLE:
+        assert not feasible[0] and np.all(u == 0.0)
 
 
 # ---------------------------------------------------------------------- fallbacks
@@ -219,10 +284,11 @@ def test_coincident_robots_fall_back(mode):
     np.testing.assert_array_equal(result.u, 0.0)
 
 
-def test_stop_component_keeps_robots_that_are_not_involved():
+@pytest.mark.parametrize("mode", MODES)
+def test_stop_component_keeps_robots_that_are_not_involved(mode):
     positions = np.array([[0.0, 0.0], [0.0, 0.0], [3.0, 0.0], [3.3, 0.0]])
     u_nom = np.array([[0.1, 0.0], [0.1, 0.0], [0.0, 0.2], [-0.2, 0.0]])
-    config = dataclasses.replace(CONFIG, fallback="stop_component")
+    config = dataclasses.replace(CONFIG, fallback="stop_component", mode=mode)
     result = SafetyFilter(4, config).solve(positions, u_nom)
     assert result.status == "fallback_infeasible"
     np.testing.assert_array_equal(result.stopped, [True, True, False, False])
