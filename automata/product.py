@@ -61,8 +61,6 @@ _SCALAR_FRONTIER = 256
 _STOP_BATCH = 4096
 #: The vectorized search expands batches of about this many ``state x event`` successors.
 _BATCH_SUCCESSORS = 1 << 16
-#: Successor tables with at most this many entries in all are widened to int64 codes.
-_INT64_TABLES = 1 << 21
 #: A dense search allocates its product table for at most this many bytes up front.
 _PREALLOCATE_BYTES = 1 << 28
 
@@ -107,7 +105,7 @@ def product(
     accept_fn = _acceptance(accept, len(dfas))
     result = explore(tables, [d.initial for d in dfas], parents=False)
     components = result.components([d.n_states for d in dfas])
-    masks = [d.accepting_mask()[c] for d, c in zip(dfas, components, strict=True)]
+    masks = [np.take(d.accepting_mask(), c) for d, c in zip(dfas, components, strict=True)]
     accepting_mask = np.array(accept_fn(masks), dtype=bool)
     accepting_mask.setflags(write=False)
     # Names, labels and the accepting frozenset are built on first use: a million
@@ -199,8 +197,9 @@ class Exploration:
         parent_event: ``(n,)`` event index of that transition (-1: initial);
             ``None`` unless requested.
         hit: index of the first state (in BFS order) where ``stop`` held, or -1.
-        states: one ``(n,)`` int64 array per component: the component state of
-            every found state (the decoded ``codes``).
+        states: one ``(n,)`` integer array per component (int32; for a single
+            component, ``codes`` itself): the component state of every found state
+            (the decoded ``codes``).
     """
 
     codes: np.ndarray
@@ -286,11 +285,11 @@ class _Search:
 
     def __init__(self, tables, strides, sizes, n_events, universe, stop, build_table, parents):
         # Successor tables pre-multiplied by their stride, so a successor code is a
-        # sum of gathers. The codes index the visited map, and numpy gathers
-        # convert any index type but int64 first: int64 unless the tables are
-        # big (then int32 when the codes fit: half the memory).
-        small = sum(int(t.size) for t in tables) <= _INT64_TABLES
-        code_dtype = np.int32 if universe < 1 << 31 and not small else np.int64
+        # sum of row gathers. The codes index the visited map, and numpy gathers
+        # convert any index type but int64 first, so the codes are summed into
+        # int64; the tables themselves are int32 when the codes fit (half the
+        # memory traffic of the gathers), and one table is gathered straight as int64.
+        code_dtype = np.int32 if universe < 1 << 31 and len(tables) > 1 else np.int64
         self.scaled = [
             np.ascontiguousarray(t, dtype=code_dtype) * code_dtype(s)
             if s != 1
@@ -308,6 +307,9 @@ class _Search:
         self.build_table = build_table
         self.parents = parents
         self.batch = max(1, _BATCH_SUCCESSORS // max(n_events, 1))
+        # Scratch rows for a batch's successor codes (and partial sums), reused by
+        # every batch: fresh arrays of this size would be fresh pages each time.
+        self.buffers: tuple[np.ndarray, ...] | None = None
         self.visited = _DenseMap(universe) if universe <= _DENSE_LIMIT else _HashMap()
         # A dense search finds at most ``universe`` states: allocate for (up to
         # 2**20 of) them at once instead of growing by copies; pages of an
@@ -316,8 +318,9 @@ class _Search:
         rows = max(1024, _PREALLOCATE_BYTES // (4 * max(n_events, 1)))
         capacity = min(universe, 1 << 20, rows) if dense else 1024
         self.codes = np.empty(capacity, dtype=np.int64)
-        # Component states of every found state (one component: the codes themselves).
-        self.comps = [np.empty(capacity, dtype=np.int64) for _ in sizes] if len(sizes) > 1 else []
+        # Component states of every found state (one component: the codes themselves),
+        # int32 like DFA tables: they become the index arrays of the product's names.
+        self.comps = [np.empty(capacity, dtype=np.int32) for _ in sizes] if len(sizes) > 1 else []
         self.parent = np.empty(capacity if parents else 0, dtype=np.int64)
         self.parent_event = np.empty(capacity if parents else 0, dtype=np.int64)
         self.table = np.empty((capacity if build_table else 0, n_events), dtype=np.int32)
@@ -362,14 +365,15 @@ class _Search:
         if self.comps:
             # code = sum(q_j * stride_j) with q_j < size_j: peel the components off
             # from the most significant one (integer division by a constant is
-            # cheap; a remainder is not).
+            # cheap; a remainder is not). Quotients go straight into the int32
+            # component arrays; the rest stays int64.
+            rows = slice(start, start + m)
             rest = codes
             for comp, stride in zip(self.comps[:-1], self.strides[:-1], strict=True):
-                q = rest // stride
-                comp[start : start + m] = q
-                q *= stride
-                rest = rest - q
-            self.comps[-1][start : start + m] = rest
+                q = comp[rows]
+                np.floor_divide(rest, stride, out=q)
+                rest = rest - np.multiply(q, stride, dtype=np.int64)
+            self.comps[-1][rows] = rest
         self.count = start + m
 
     def _check_stop(self, upto: int) -> bool:
@@ -425,7 +429,7 @@ class _Search:
         n_events = self.n_events
         # At most one new state per successor: no reallocation within the batch.
         self._reserve(min(self.count + (hi - lo) * n_events, self.universe))
-        flat = self._successor_codes(self._components(lo, hi)).reshape(-1)
+        flat = self._successor_codes(self._components(lo, hi), scratch=True).reshape(-1)
         visited = self.visited
         if self.build_table and isinstance(visited, _DenseMap):
             ids = self.table[lo:hi].reshape(-1)  # the ids go straight into the table
@@ -440,16 +444,23 @@ class _Search:
             # new successor the provisional number start + j and write them in
             # reverse, so each code keeps the number of its first occurrence; an
             # occurrence that reads its own number back is the first one.
-            provisional = np.arange(start, start + new_codes.size, dtype=np.int64)
+            provisional = np.arange(start, start + new_codes.size, dtype=visited.dtype)
             visited.assign(new_codes[::-1], provisional[::-1])
-            first = visited.lookup(new_codes) == provisional
+            seen = visited.lookup(new_codes)
+            first = seen == provisional
+            found_positions = new_positions
             if first.all():  # no code found twice (the common case): numbers are final
-                found_codes, found_positions = new_codes, new_positions
+                found_codes = new_codes
                 ids[new_positions] = provisional
             else:
-                found_codes, found_positions = new_codes[first], new_positions[first]
-                m = found_codes.size
-                visited.assign(found_codes, np.arange(start, start + m, dtype=np.int64))
+                found_codes = new_codes[first]
+                if self.parents:
+                    found_positions = new_positions[first]
+                # Renumber the first occurrences consecutively; every occurrence
+                # then reads its code's final number back.
+                visited.assign(
+                    found_codes, np.arange(start, start + found_codes.size, dtype=visited.dtype)
+                )
                 ids[new_positions] = visited.lookup(new_codes)
             m = found_codes.size
             if self.parents:
@@ -532,13 +543,38 @@ class _Search:
         self._check_stop(self.count)
         return index
 
-    def _successor_codes(self, components: list[np.ndarray]) -> np.ndarray:
-        """``(m, n_events)`` int64 codes of the successors of ``m`` states, given by components."""
-        succ = np.take(self.scaled[0], components[0], axis=0)
-        for scaled, states in zip(self.scaled[1:], components[1:], strict=True):
-            succ += np.take(scaled, states, axis=0)
-        # int64 indices: numpy's gathers convert any other index type first.
-        return succ if succ.dtype == np.int64 else succ.astype(np.int64)
+    def _successor_codes(self, components: list[np.ndarray], scratch: bool = False) -> np.ndarray:
+        """``(m, n_events)`` int64 codes of the successors of ``m`` states, given by components.
+
+        With ``scratch``, the codes are written into this search's batch buffers
+        (valid until the next call with ``scratch``).
+        """
+        m, scaled = components[0].shape[0], self.scaled
+        shape = (m, self.n_events)
+        if scratch and m <= self.batch:
+            if self.buffers is None:
+                rows = (self.batch, self.n_events)
+                self.buffers = (
+                    np.empty(rows, np.int64),
+                    np.empty(rows, scaled[0].dtype),
+                    np.empty(rows, scaled[0].dtype),
+                )
+            succ, part, other = (buffer[:m] for buffer in self.buffers)
+        else:
+            succ = np.empty(shape, np.int64)
+            part, other = np.empty(shape, scaled[0].dtype), np.empty(shape, scaled[0].dtype)
+        # mode="clip": the component states are in range, and "raise" would
+        # gather into a temporary and copy it into ``out``.
+        if len(scaled) == 1:
+            np.take(scaled[0], components[0], axis=0, out=succ, mode="clip")
+            return succ
+        np.take(scaled[0], components[0], axis=0, out=part, mode="clip")
+        np.take(scaled[1], components[1], axis=0, out=other, mode="clip")
+        np.add(part, other, out=succ)
+        for table, states in zip(scaled[2:], components[2:], strict=True):
+            np.take(table, states, axis=0, out=part, mode="clip")
+            succ += part
+        return succ
 
     def _fill_rows(self, n: int) -> None:
         """Table rows of the states the scalar loop expanded, in one vectorized pass."""
@@ -556,6 +592,8 @@ class _Search:
 
 class _DenseMap:
     """Visited map over a small code space: one ``int32`` slot per code (-1: unseen)."""
+
+    dtype = np.int32  # of the ids: product states are numbered below 2**31
 
     def __init__(self, universe: int) -> None:
         self.values = np.full(universe, -1, dtype=np.int32)
@@ -587,6 +625,7 @@ class _HashMap:
     """
 
     _MULTIPLIER = 0x9E3779B97F4A7C15  # Fibonacci hashing
+    dtype = np.int64  # of the ids
 
     def __init__(self, bits: int = 12) -> None:
         self._allocate(bits)
