@@ -15,7 +15,7 @@ delivered and the gate open; search-and-rescue's targets found, lifted or rescue
 multi-room's gates open), so segments of every sub-task, the last one included, are
 trained on; each robot's reward is the shaped environment reward of the sub-task its own GRU copy decodes
 (:class:`teamdfa.policies.rollout.SubtaskMap`) plus ``advance_bonus`` when its automaton
-moves deeper; the GRU copies keep stepping on the aggregated events, so a segment also
+moves deeper, minus ``violation_penalty`` when it enters a dead state; the GRU copies keep stepping on the aggregated events, so a segment also
 crosses sub-task boundaries.
 One policy thus covers every sub-task of the scenario, and selects its target from
 ``x_r`` alone (observations list every candidate target).
@@ -140,6 +140,11 @@ class MAPPOConfig:
     """Reward to a robot when its GRU copy moves to a deeper automaton state (nearer the
     task's end). It replaces the scenario's per-sub-task ``reach_bonus`` (set to 0 while
     training), which a robot could farm by leaving and re-entering its target region."""
+    violation_penalty: float = 2.0
+    """Penalty to a robot when its GRU copy enters a dead automaton state (a violated
+    constraint, e.g. rescuing the targets in the wrong order). Without it breaking the
+    order cost only the rewards that would have followed, heavily discounted in a short
+    segment, and the policy learned to ignore the order."""
     train_commands: bool = True
     """Sample the tasks' training paraphrases (False: the canonical command only; forced
     for compiled GRUs, which are exact on the canonical embeddings only)."""
@@ -716,14 +721,17 @@ class _Setup:
         self.reasoner.step(result.events, result.adjacency)
         if self.language_free is not None:
             self.language_free.step(result.events, result.adjacency)
-        if self.cfg.method == "vanilla-rl" or not self.cfg.advance_bonus:
+        cfg = self.cfg
+        if cfg.method == "vanilla-rl" or not (cfg.advance_bonus or cfg.violation_penalty):
             return np.zeros((self.n_envs, self.n_agents), dtype=np.float32)
-        after = self.reasoner.classes().numpy()
+        after = self.reasoner.classes().numpy()[..., None]
+        before = before[..., None]
         depth = self.map.depth[self.task_index]  # (B, N, n_classes)
-        gain = np.take_along_axis(depth, after[..., None], -1) > np.take_along_axis(
-            depth, before[..., None], -1
-        )
-        return (self.cfg.advance_bonus * gain[..., 0]).astype(np.float32)
+        gain = np.take_along_axis(depth, after, -1) > np.take_along_axis(depth, before, -1)
+        dead = self.map.dead[self.task_index]
+        broke = np.take_along_axis(dead, after, -1) & ~np.take_along_axis(dead, before, -1)
+        reward = cfg.advance_bonus * gain[..., 0] - cfg.violation_penalty * broke[..., 0]
+        return reward.astype(np.float32)
 
     def rewards(self, result) -> np.ndarray:
         """``(B, N)`` rewards of the step just taken (before the GRU copies step)."""

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from teamdfa.automata import live_mask
 from teamdfa.automata.library import Task
 
 __all__ = [
@@ -340,7 +341,12 @@ class SubtaskMap:
     """Task ids, in the first axis's order."""
     depth: np.ndarray | None = None
     """``(n_tasks, n_classes)`` int: events on a shortest path from the task's initial state
-    to the state class ``c`` names (-1 where it names none); rising depth = progress."""
+    to the state class ``c`` names (-1 where it names none, and for a dead state: a
+    violated constraint is a few events from the start too, but it is no progress);
+    rising depth = progress."""
+    dead: np.ndarray | None = None
+    """``(n_tasks, n_classes)`` bool: class ``c`` names a dead state of task ``t`` (no word
+    reaches acceptance from it, e.g. ``Constraint violated``)."""
 
     @classmethod
     def build(
@@ -355,15 +361,18 @@ class SubtaskMap:
         """Map every ``(task, robot, class)``; ``roles[r]`` picks robot ``r``'s role view."""
         weights = np.zeros((len(tasks), n_agents, len(classes), len(env_subtasks)), np.float32)
         depth = np.full((len(tasks), len(classes)), -1, dtype=np.int64)
+        dead = np.zeros((len(tasks), len(classes)), dtype=bool)
         for t, task in enumerate(tasks):
             names = {str(label): q for q, label in enumerate(task.dfa.labels)}
             names.update({text: q for q, text in enumerate(task.descriptions)})
             distance = {q: len(w) for q, w in shortest_words(task.dfa).items()}
+            live = live_mask(task.dfa)
             for c, name in enumerate(classes):
                 q = names.get(str(name))
                 if q is None:
                     continue
-                depth[t, c] = distance.get(q, -1)
+                dead[t, c] = not live[q]
+                depth[t, c] = distance.get(q, -1) if live[q] else -1
                 for r in range(n_agents):
                     label = task.dfa.labels[q]
                     if task.role_labels:
@@ -373,7 +382,7 @@ class SubtaskMap:
                     weights[t, r, c] = env_subtask_weights(
                         label, task.scenario, env_subtasks, env_config
                     )
-        return cls(weights, tuple(task.id for task in tasks), depth)
+        return cls(weights, tuple(task.id for task in tasks), depth, dead)
 
     def rewards(
         self, subtask_rewards: np.ndarray, task_index: np.ndarray, classes: np.ndarray

@@ -436,3 +436,33 @@ def test_segments_of_every_scenario_start_staged(scenario):
         for e in range(setup.n_envs):
             label = names[classes[e, 0]]
             assert gates[e].sum() == pressed.get(label, 3)
+
+
+def test_entering_a_violated_constraint_is_penalized_not_paid_as_progress():
+    """``sar/2-first``: finding target 1 is progress; lifting it before target 2 is
+    rescued breaks the order. The violated state is two events from the start, deeper
+    than where it came from, and used to earn the advance bonus like real progress."""
+    setup = _Setup(
+        MAPPOConfig(
+            scenario="search_rescue", tasks=("sar/2-first",), n_envs=4, n_minibatches=1,
+            max_prefix=0, embedder="hashing", progress=False, advance_bonus=1.0,
+            violation_penalty=3.0,
+        ),
+        None,
+    )  # fmt: skip
+    setup.reset_all(0, np.random.default_rng(0))
+    names = setup.model.config.subtasks
+    result = setup.envs.step(np.zeros((setup.n_envs, setup.n_agents, 2)))
+    result.adjacency = np.zeros_like(result.adjacency)
+    events = list(setup.envs.event_names)
+    rewards, labels = [], []
+    for event in ("Target 1 found", "Target 1 lifted", "Target 2 found"):
+        bits = np.zeros_like(result.events)
+        bits[..., events.index(event)] = True
+        result.events = bits
+        rewards.append(setup.step_gru(result))
+        labels.append({names[c] for c in setup.reasoner.classes().numpy().ravel()})
+    assert labels[1] == labels[2] == {"Constraint violated"}
+    np.testing.assert_array_equal(rewards[0], 1.0)  # progress
+    np.testing.assert_array_equal(rewards[1], -3.0)  # the order broken: no bonus
+    np.testing.assert_array_equal(rewards[2], 0.0)  # nothing left to gain or lose
