@@ -186,8 +186,8 @@ class Scenario:
     points_fields: ClassVar[tuple[str, ...]] = ()
     #: Whether ``_update`` needs the positions before the physics step.
     _needs_previous_pos: ClassVar[bool] = False
-    #: Extra per-robot distance columns a scenario keeps right after ``point_dist``
-    #: (in ``_dist_store``), so one gather can pick from landmarks and these alike.
+    #: Extra per-robot distance columns a scenario keeps after ``point_dist`` (in the
+    #: flat ``_dist_store``, as ``_extra_dist``), so one gather can pick from both.
     _extra_dist_columns: ClassVar[int] = 0
 
     def __init__(self, config: ArenaConfig, n_envs: int = 1, seed: int | None = None) -> None:
@@ -257,18 +257,45 @@ class Scenario:
         self._reward_index = np.zeros(E * N, dtype=np.int64)
         self._points = self._points_slice()
         n_points = (self._points.stop - self._points.start) // 2
-        self._tile = np.tile(np.arange(2), n_points)
-        self._rel = np.zeros((E, N, 2 * n_points))
+        # Points are handled as complex numbers x + iy (views of the float arrays, no
+        # copies): one complex subtraction is the two float subtractions, bit for bit,
+        # in a single numpy inner loop instead of one per robot and coordinate.
+        self._points_c = self.points.view(np.complex128).reshape(E, n_points)
+        self._pos_c = self.physics.pos.view(np.complex128).reshape(E, N)
+        self._vel_c = self.physics.vel.view(np.complex128).reshape(E, N)
+        self._rel_c = np.zeros((E, N, n_points), dtype=np.complex128)
+        self._rel = self._rel_c.view(np.float64)  # (E, N, 2 n_points): x, y per point
+        self._rel_square = np.zeros_like(self._rel)
+        self._obs_points = _float32_pairs(self.obs, self._points.start, n_points)
+        #: ``(n_envs, n_agents, width / 2)`` complex64 views of the observation fields of
+        #: even width: writing complex128 positions into one is the float copy, bit for bit.
+        self._obs_vectors = {
+            name: _float32_pairs(self.obs, field.start, (field.stop - field.start) // 2)
+            for name, field in layout.items()
+            if (field.stop - field.start) % 2 == 0
+        }
+        self._obs_position = self._obs_vectors["position"][..., 0]
+        self._obs_velocity = self._obs_vectors["velocity"][..., 0]
+        # Landmark distances first, contiguous, then a scenario's extra columns: a flat
+        # index ``q * n_points + k`` (robot row q) or ``E N n_points + q * extra + c``
+        # picks from both.
+        extra = self._extra_dist_columns
+        self._dist_store = np.zeros(E * N * (n_points + extra))
         #: ``(n_envs, n_agents, n_points)`` robot-landmark distances, this step.
-        self._dist_store = np.zeros((E, N, n_points + self._extra_dist_columns))
-        self.point_dist = self._dist_store[..., :n_points]
+        self.point_dist = self._dist_store[: E * N * n_points].reshape(E, N, n_points)
+        #: ``(n_envs, n_agents, extra)`` the scenario's extra distance columns.
+        self._extra_dist = self._dist_store[E * N * n_points :].reshape(E, N, extra)
         self._progress_value = np.zeros(E)
         self._not_self = ~np.eye(N, dtype=bool)
         # The graph is computed robot-major, (N, N, E), so numpy's inner loops run
         # over the copies instead of over 2 coordinates or N robots.
-        self._pair_delta = np.zeros((2, N, N, E))
+        self._pos_t = np.zeros((N, E), dtype=np.complex128)
+        self._pair_delta = np.zeros((N, N, E), dtype=np.complex128)
+        self._pair_distance = np.zeros((N, N, E))
         self._not_self_t = self._not_self[:, :, None].copy()
         self._pair_adjacency = np.zeros((N, N, E), dtype=bool)
+        self._command_square = np.zeros(E * N * 2)
+        self._command_scale = np.zeros((E * N, 2))
         self._event_column = {name: i for i, name in enumerate(self.event_names)}
         self._subtask_column = {name: i for i, name in enumerate(self.subtasks)}
         self.reset(seed=None)
@@ -321,12 +348,14 @@ class Scenario:
         cfg = self.config
         E, N = self.n_envs, self.n_agents
         command = np.asarray(actions, dtype=np.float64).reshape(E * N * 2)
-        square = command * command
-        scale = square[0::2] + square[1::2]
+        square = np.multiply(command, command, out=self._command_square)
+        pair_scale = self._command_scale  # (E N, 2): the same scale for x and y
+        scale = np.add(square[0::2], square[1::2], out=pair_scale[:, 0])
         np.maximum(scale, 1.0, out=scale)
         np.sqrt(scale, out=scale)
         np.divide(cfg.max_speed, scale, out=scale)
-        command = command * np.repeat(scale, 2)
+        pair_scale[:, 1] = scale
+        command = command * pair_scale.reshape(-1)
         previous = self.physics.pos.copy() if self._needs_previous_pos else None
         self.physics.step(command.reshape(E, N, 2))
         self.step_count += 1
@@ -397,7 +426,9 @@ class Scenario:
     def _gather_rewards(self, index: np.ndarray) -> np.ndarray:
         if index.dtype.kind not in "iu":
             raise EnvConfigError(f"sub-task indices must be integers, got dtype {index.dtype}")
-        if index.size and (index.min() < 0 or index.max() >= len(self.subtasks)):
+        # One unsigned maximum checks both bounds (a negative index wraps to a huge one).
+        unsigned = index.view(f"u{index.itemsize}") if index.dtype.kind == "i" else index
+        if index.size and unsigned.max() >= len(self.subtasks):
             raise EnvConfigError(
                 f"sub-task index out of range 0..{len(self.subtasks) - 1}: {index.max()}"
             )
@@ -488,34 +519,29 @@ class Scenario:
 
     def _sense(self) -> None:
         """Relative landmark positions into ``obs`` and their distances into ``point_dist``."""
-        # Broadcasting over a size-2 innermost axis is slow in numpy: tile the
-        # positions to (E, N, 2K) and subtract the flat (E, 1, 2K) landmarks instead.
-        E, _N = self.n_envs, self.n_agents
-        rel = np.subtract(
-            self.points.reshape(E, 1, -1), self.physics.pos[..., self._tile], out=self._rel
-        )
-        self.obs[..., self._points] = rel
-        np.multiply(rel, rel, out=rel)
-        np.add(rel[..., 0::2], rel[..., 1::2], out=self.point_dist)
+        np.subtract(self._points_c[:, None, :], self._pos_c[:, :, None], out=self._rel_c)
+        square = np.multiply(self._rel, self._rel, out=self._rel_square)
+        np.add(square[..., 0::2], square[..., 1::2], out=self.point_dist)
         np.sqrt(self.point_dist, out=self.point_dist)
+        self._hide_points(self._rel)
+        np.copyto(self._obs_points, self._rel_c, casting="same_kind")
         self._measure()
 
     def _refresh(self, sense: bool = True) -> None:
         """Rebuild the communication graph and the observations from the state."""
         if sense:
             self._sense()
-        pos = self.physics.pos
-        robot_major = pos.transpose(2, 1, 0)  # (2, N, E)
-        delta = np.subtract(
-            robot_major[:, :, None, :], robot_major[:, None, :, :], out=self._pair_delta
-        )
-        np.multiply(delta, delta, out=delta)
-        distance = np.add(delta[0], delta[1], out=delta[0])
+        robot_major = self._pos_t  # (N, E) complex positions
+        np.copyto(robot_major, self._pos_c.T)
+        delta = np.subtract(robot_major[:, None, :], robot_major[None, :, :], out=self._pair_delta)
+        square = delta.view(np.float64)  # (N, N, 2E): x, y per copy
+        np.multiply(square, square, out=square)
+        distance = np.add(square[..., 0::2], square[..., 1::2], out=self._pair_distance)
         pairs = np.less(distance, self.config.comm_radius**2, out=self._pair_adjacency)
         pairs &= self._not_self_t
         np.copyto(self.adjacency, pairs.transpose(2, 0, 1))
-        self.obs[..., 0:2] = pos
-        self.obs[..., 2:4] = self.physics.vel
+        np.copyto(self._obs_position, self._pos_c, casting="same_kind")
+        np.copyto(self._obs_velocity, self._vel_c, casting="same_kind")
         self._observe()
 
     def _mark_no_event(self) -> None:
@@ -606,6 +632,10 @@ class Scenario:
     def _move_points(self, previous_pos: np.ndarray | None) -> None:
         """After physics, before ``_sense``: move landmarks that move (carried objects)."""
 
+    def _hide_points(self, rel: np.ndarray) -> None:
+        """In ``_sense``, after the distances: edit ``rel`` ``(n_envs, n_agents, 2 n_points)``
+        (relative positions, x and y per point) before it is observed."""
+
     def _measure(self) -> None:
         """After ``_sense`` (at reset too): per-robot measurements beyond ``points``."""
 
@@ -654,6 +684,23 @@ def _check_positive(config: Any, name: str, allow_zero: bool = False) -> None:
 def config_fields(config_class: type) -> tuple[str, ...]:
     """Names of a config dataclass's fields."""
     return tuple(f.name for f in dataclasses.fields(config_class))
+
+
+def _float32_pairs(obs: np.ndarray, start: int, count: int) -> np.ndarray:
+    """``(n_envs, n_agents, count)`` complex64 view of float32 ``obs[..., start:start + 2 count]``.
+
+    Writing complex128 into it rounds the real and imaginary parts to float32 exactly as a
+    float64 to float32 copy would, in one inner loop per copy instead of per coordinate.
+    """
+    E, N, D = obs.shape
+    item = obs.itemsize
+    return np.ndarray(
+        (E, N, count),
+        dtype=np.complex64,
+        buffer=obs,
+        offset=start * item,
+        strides=(N * D * item, D * item, 2 * item),
+    )
 
 
 def norm(vectors: np.ndarray) -> np.ndarray:

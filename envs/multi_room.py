@@ -171,12 +171,18 @@ class MultiRoom(Scenario):
         source = np.where(r < t, n + r, n + r - 1)
         source[r == t] = t.repeat(R, axis=0)[r == t]
         source[:, n] = np.where(np.arange(R) == n, 2 * n, n + np.arange(R).clip(0, n - 1))
-        rows = np.arange(E * N)[:, None, None] * (2 * n + 1)
-        self._source = (rows + source[None]).reshape(E * N * R, R)
+        # Flat indices into the distance store: landmarks at q * 2n + column, the own
+        # goal (column 2n, the one extra column) after every landmark row, at E N 2n + q.
+        q = np.arange(E * N)[:, None, None]
+        flat = np.where(source[None] == 2 * n, E * N * 2 * n + q, q * (2 * n) + source[None])
+        self._source = flat.reshape(E * N * R, R)
         self._rest = np.zeros((E, N, R, R))
         self._room_rows = np.arange(E * N) * R
         self._room_index = np.zeros(E * N, dtype=np.int64)
+        self._room_starts = _room_starts(w, R)
+        self._observed_gates = b""
         self._goal_rel = np.zeros((E, N, 2))
+        self._goal_rel_c = self._goal_rel.view(np.complex128)[..., 0]
         self._goal_sq = np.zeros((E, N, 2))
         return (width, h), np.array(walls, dtype=float), np.array(gates, dtype=float)
 
@@ -236,13 +242,13 @@ class MultiRoom(Scenario):
     @property
     def _goal_dist(self):
         """``(n_envs, n_agents)`` distance of each robot to its own goal."""
-        return self._dist_store[..., -1]
+        return self._extra_dist[..., 0]
 
     def _measure(self):
         goal = np.subtract(self.goal_pos, self.physics.pos, out=self._goal_rel)
-        self.obs[..., self.observation_layout["goal"]] = goal
+        np.copyto(self._obs_vectors["goal"][..., 0], self._goal_rel_c, casting="same_kind")
         square = np.multiply(goal, goal, out=self._goal_sq)
-        distance = np.add(square[..., 0], square[..., 1], out=self._dist_store[..., -1])
+        distance = np.add(square[..., 0], square[..., 1], out=self._extra_dist[..., 0])
         np.sqrt(distance, out=distance)
 
     def _update(self, previous_pos):
@@ -278,16 +284,19 @@ class MultiRoom(Scenario):
         return ids[moved]
 
     def _observe(self):
-        self.obs[..., self.observation_layout["gates_open"]] = self.gate_open[:, None, :]
+        # The gates change in few steps: rewrite their (slow, per-robot) field only then.
+        gates = self.gate_open.tobytes()
+        if gates != self._observed_gates:
+            self.obs[..., self.observation_layout["gates_open"]] = self.gate_open[:, None, :]
+            self._observed_gates = gates
 
     def _potential(self):
         """Geodesic distance through the doors to each switch and to the own goal."""
-        cfg = self.config
-        R = cfg.n_rooms
-        room = np.floor_divide(self.physics.pos[..., 0].reshape(-1), cfg.room_width)
-        np.maximum(room, 0.0, out=room)
-        np.minimum(room, R - 1, out=room)
-        key = np.add(self._room_rows, room, out=self._room_index, casting="unsafe")
+        R = self.config.n_rooms
+        # The room, floor(x / room_width) clipped to 0..R-1, as the number of room starts
+        # at or left of x (the same integer; one search instead of a slow floor_divide).
+        room = self._room_starts.searchsorted(self.physics.pos[..., 0].reshape(-1), "right")
+        key = np.add(self._room_rows, room, out=self._room_index)
         phi = self._dist_store.reshape(-1).take(self._source.take(key, axis=0))
         phi += self._rest.reshape(-1, R).take(key, axis=0)
         return phi.reshape(self.n_envs, self.n_agents, R)
@@ -296,7 +305,10 @@ class MultiRoom(Scenario):
         return self.events[..., : len(self.subtasks)]
 
     def _progress(self):
-        return self.gate_open.sum(axis=1) + self._in_goal.sum(axis=1).astype(np.float64)
+        # Counts as einsums over int8 views: numpy's ``sum`` over a short axis is slower.
+        gates = np.einsum("eg->e", self.gate_open.view(np.int8), dtype=np.int64)
+        goals = np.einsum("en->e", self._in_goal.view(np.int8), dtype=np.int64)
+        return (gates + goals).astype(np.float64)
 
     def _success(self):
         return self._in_goal.all(axis=1)
@@ -310,3 +322,20 @@ class MultiRoom(Scenario):
             canvas.circle(
                 self.goal_pos[e, r], cfg.goal_radius, COLOURS["Green"], filled=False, width=2
             )
+
+
+def _room_starts(room_width: float, n_rooms: int) -> np.ndarray:
+    """``(n_rooms - 1,)`` the least x with ``floor_divide(x, room_width) >= k``, k = 1..n-1.
+
+    Found by stepping ulps from ``k * room_width``, so a search over them reproduces
+    numpy's floor division exactly, rounding at the room edges included.
+    """
+    starts = []
+    for k in range(1, n_rooms):
+        x = k * room_width
+        while np.floor_divide(x, room_width) < k:
+            x = np.nextafter(x, np.inf)
+        while np.floor_divide(np.nextafter(x, -np.inf), room_width) >= k:
+            x = np.nextafter(x, -np.inf)
+        starts.append(x)
+    return np.array(starts)

@@ -100,6 +100,12 @@ class PhysicsBatch:
         self._robot_offsets = np.repeat(self.offsets, self.n_agents, axis=0)
         self.pos = np.zeros((self.n_envs, self.n_agents, 2))
         self.vel = np.zeros((self.n_envs, self.n_agents, 2))
+        # The same arrays as complex x + iy, one element per robot: a complex subtraction
+        # or copy is the two float ones bit for bit, in one numpy inner loop.
+        n = self.n_envs * self.n_agents
+        self._robot_offsets_c = self._robot_offsets.view(np.complex128).reshape(n)
+        self._pos_c = self.pos.view(np.complex128).reshape(n)
+        self._vel_c = self.vel.view(np.complex128).reshape(n)
         self.rebuild()
 
     def rebuild(self) -> None:
@@ -167,6 +173,8 @@ class PhysicsBatch:
         self._pos_at = layout[pb.BodyFields.POSITION][0]
         self._vel_at = layout[pb.BodyFields.VELOCITY][0]
         self._stride = layout.float_stride
+        if self._pos_at % 2 or self._vel_at % 2 or self._stride % 2:
+            raise RuntimeError("pymunk body records do not hold x, y pairs at even offsets")
         self._get_buffer = pb.Buffer()
         self._force = np.zeros((self._n_records, 2))
         self._force_buffer = pb.Buffer()
@@ -235,8 +243,7 @@ class PhysicsBatch:
         self._get_buffer.clear()
         pb.get_space_bodies(self.space, self._state_fields, self._get_buffer)
         n = self.n_envs * self.n_agents
-        records = np.frombuffer(self._get_buffer.float_buf(), dtype=np.float64)
-        records = records.reshape(-1, self._stride)[:n]
-        pos = records[:, self._pos_at : self._pos_at + 2]
-        np.subtract(pos, self._robot_offsets, out=self.pos.reshape(n, 2))
-        np.copyto(self.vel.reshape(n, 2), records[:, self._vel_at : self._vel_at + 2])
+        records = np.frombuffer(self._get_buffer.float_buf(), dtype=np.complex128)
+        records = records.reshape(-1, self._stride // 2)[:n]
+        np.subtract(records[:, self._pos_at // 2], self._robot_offsets_c, out=self._pos_c)
+        np.copyto(self._vel_c, records[:, self._vel_at // 2])

@@ -189,6 +189,14 @@ class RetrieveFlag(Scenario):
         self._flag_status = np.zeros((E, 2 * F), dtype=bool)  # carried, delivered
         self._carrying = np.zeros(E * N * F, dtype=bool)
         self._goal_rel = np.zeros((E, N, 2))
+        # Complex x + iy views (see ``Scenario``): per-robot vector work in one inner loop.
+        self._goal_pos_c = self.goal_pos.view(np.complex128)[..., 0]
+        self._goal_rel_c = self._goal_rel.view(np.complex128)[..., 0]
+        self._goal_square = np.zeros((E, N, 2))
+        self._outside = np.zeros((E, N), dtype=bool)
+        self._waypoint_c = np.zeros((E, N), dtype=np.complex128)
+        self._door_c = complex(self.door[0], self.door[1])
+        self._observed_flags = b""
         return (W, H), np.array(walls, dtype=float), np.array(gates, dtype=float)
 
     def inject_flag_lost(self, env_ids=None) -> None:
@@ -262,13 +270,18 @@ class RetrieveFlag(Scenario):
 
     def flag_positions(self) -> np.ndarray:
         """``(n_envs, n_flags, 2)`` where each flag is now (place, carrier, or switch)."""
-        state = self.flag_state.reshape(-1)
+        return self._flag_positions_c().view(np.float64).reshape(self.flag_home.shape)
+
+    def _flag_positions_c(self) -> np.ndarray:
+        """``(n_envs, n_flags)`` flag positions as complex x + iy."""
+        state = self.flag_state
         rows = np.add(self._flag_rows, self.flag_carrier.reshape(-1))
-        carried = self.physics.pos.reshape(-1, 2).take(rows, axis=0).reshape(-1)
-        delivered = np.repeat(state == FLAG_DELIVERED, 2)
-        out = np.where(delivered, self._slot_pos.reshape(-1), self.flag_home.reshape(-1))
-        np.copyto(out, carried, where=np.repeat(state == FLAG_CARRIED, 2))
-        return out.reshape(self.flag_home.shape)
+        carried = self._pos_c.reshape(-1).take(rows).reshape(state.shape)
+        home = self.flag_home.view(np.complex128)[..., 0]
+        slot = self._slot_pos.view(np.complex128)[..., 0]
+        out = np.where(state == FLAG_DELIVERED, slot, home)
+        np.copyto(out, carried, where=state == FLAG_CARRIED)
+        return out
 
     def _reset_copies(self, ids):
         F, N = len(self.config.flags), self.n_agents
@@ -292,20 +305,22 @@ class RetrieveFlag(Scenario):
 
     def _move_points(self, previous_pos):
         if (self.flag_state == FLAG_CARRIED).any():
-            self.points[:, : len(self.config.flags)] = self.flag_positions()
+            self._points_c[:, : len(self.config.flags)] = self._flag_positions_c()
 
     def _measure(self):
-        goal = np.subtract(self.goal_pos, self.physics.pos, out=self._goal_rel)
-        self._goal_dist = norm(goal)
+        pos_c = self._pos_c
+        goal = np.subtract(self._goal_pos_c, pos_c, out=self._goal_rel_c)
+        square = np.multiply(self._goal_rel, self._goal_rel, out=self._goal_square)
+        np.add(square[..., 0], square[..., 1], out=self._goal_dist)
+        np.sqrt(self._goal_dist, out=self._goal_dist)
         # The goal field is the next waypoint of the geodesic the "go to goal" reward
         # measures: the door while outside the goal region, the own goal inside. Which
         # sub-task is current stays the policy's business; steering around the wall toward
         # a goal seen through it was what learned policies failed at.
-        view = self.obs[..., self.observation_layout["goal"]]
-        view[...] = goal
-        outside = self.physics.pos[..., 0] < self.wall_x
-        if outside.any():
-            view[outside] = (self.door - self.physics.pos)[outside]
+        outside = np.less(self.physics.pos[..., 0], self.wall_x, out=self._outside)
+        waypoint = np.subtract(self._door_c, pos_c, out=self._waypoint_c)
+        np.copyto(waypoint, goal, where=~outside)
+        np.copyto(self._obs_vectors["goal"][..., 0], waypoint, casting="same_kind")
 
     def _update(self, previous_pos):
         cfg = self.config
@@ -371,10 +386,16 @@ class RetrieveFlag(Scenario):
         np.logical_and(in_goal, ~self._in_goal, out=events[..., F + 2])
         self._in_goal = in_goal
         if changed:  # flags moved (picked, delivered, returned): observe them where they are
-            self.points[:, :F] = self.flag_positions()
+            self._points_c[:, :F] = self._flag_positions_c()
             self._sense()
 
     def _observe(self):
+        # These fields follow the flags and the gate, which change in few steps: rewrite
+        # their (slow, per-robot) fields only then.
+        key = self.flag_state.tobytes() + self.flag_carrier.tobytes() + self.gate_open.tobytes()
+        if key == self._observed_flags:
+            return
+        self._observed_flags = key
         layout = self.observation_layout
         F = len(self.config.flags)
         obs = self.obs

@@ -185,6 +185,12 @@ class SearchRescue(Scenario):
         self._progress_weight = np.array([1] * T + [1] * T + [2] * T, dtype=np.int8)
         self._to_bay = np.zeros((E, T))
         self._high = np.array([W, H]) - cfg.robot_radius
+        self._point_mask = np.ones((E, N, 2 * 3 * T))
+        self._target_dist = np.zeros((E, N, T))
+        self._is_carrier = np.zeros((E, N, T), dtype=bool)
+        self._is_carrier[:, cfg.scouts :] = True
+        self._mask_found = b""
+        self._observed_status = b""
         return (W, H), np.array(walls, dtype=float), np.zeros((0, 4))
 
     def _reset_copies(self, ids):
@@ -220,10 +226,19 @@ class SearchRescue(Scenario):
             np.clip(self.target_pos + moved / count, self._low, self._high, out=self.target_pos)
             self.points[:, : self.config.n_targets] = self.target_pos
 
+    def _hide_points(self, rel):
+        # Hidden (not yet found) targets are not observed: zero their relative position
+        # (times 0, which keeps the sign of zero a float32 product had). The mask over
+        # every point (1 elsewhere) makes it one contiguous product; it changes only when
+        # a target is found or an episode starts.
+        found = self.found.tobytes()
+        if found != self._mask_found:
+            T = self.config.n_targets
+            self._point_mask[:, :, : 2 * T] = np.repeat(self.found, 2, axis=1)[:, None, :]
+            self._mask_found = found
+        np.multiply(rel, self._point_mask, out=rel)
+
     def _measure(self):
-        # Hidden (not yet found) targets are not observed: zero their relative position.
-        targets = self.observation_layout["targets"]
-        self.obs[..., targets] *= np.repeat(self.found, 2, axis=1)[:, None, :]
         # Target-to-bay distances, for rescue and shaping (targets move only before this).
         self._to_bay = norm(self.target_pos - self.bay_pos)
 
@@ -232,7 +247,9 @@ class SearchRescue(Scenario):
         T = cfg.n_targets
         events = self.events
         S = cfg.scouts  # robots 0..S-1 are the scouts, the others carriers
-        distance = self.point_dist[..., :T]  # (E, N, T)
+        # (E, N, T), copied out of the wider point rows once so what follows runs contiguous.
+        distance = self._target_dist
+        np.copyto(distance, self.point_dist[..., :T])
         sense = distance < cfg.sensing_radius
         self._entered = sense & ~self._in_sense
         events[:, :S, :T] = self._entered[:, :S]
@@ -262,15 +279,20 @@ class SearchRescue(Scenario):
         """``(attached (E, N, T), lifted (E, T))`` from the robot-target distances: a
         carrier is attached to its nearest found, unrescued target within reach."""
         cfg = self.config
-        T, S = cfg.n_targets, cfg.scouts
-        attached = np.zeros(distance.shape, dtype=bool)
-        np.less(distance[:, S:], cfg.attach_radius, out=attached[:, S:])
-        attached &= (self.found & ~self.rescued)[:, None, :]
+        T = cfg.n_targets
+        attached = np.less(distance, cfg.attach_radius)
+        attached &= self._is_carrier
+        # Per copy, repeated per robot: one row copy, not a broadcast over a short axis.
+        eligible = self.found & ~self.rescued
+        attached &= np.repeat(eligible, self.n_agents, axis=0).reshape(attached.shape)
         if T > 1:
             nearest = distance[..., 0].copy()
             for t in range(1, T):  # over targets, not robots
                 np.minimum(nearest, distance[..., t], out=nearest)
-            attached &= distance <= nearest[..., None]
+            is_nearest = np.empty_like(attached)
+            for t in range(T):
+                np.less_equal(distance[..., t], nearest, out=is_nearest[..., t])
+            attached &= is_nearest
         carriers = np.einsum("ent->et", attached.view(np.int8), dtype=np.int64)
         return attached, carriers >= cfg.carriers_to_lift
 
@@ -360,6 +382,11 @@ class SearchRescue(Scenario):
         return ids[moved]
 
     def _observe(self):
+        # These fields change in few steps: rewrite their (slow, per-robot) fields only then.
+        key = b"".join(a.tobytes() for a in (self.found, self.lifted, self.rescued, self.attached))
+        if key == self._observed_status:
+            return
+        self._observed_status = key
         layout = self.observation_layout
         obs = self.obs
         obs[..., layout["is_scout"]] = self.is_scout[None, :, None]
