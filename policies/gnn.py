@@ -186,6 +186,12 @@ class TeamGNN(nn.Module):
         super().__init__()
         self.config = config
         self.cond_dim = cond_dim
+        self.observation_dim = obs_dim
+        if cond_dim:
+            # cond -> (cond - cond_shift) * cond_scale before anything reads it (see
+            # TeamPolicy.set_cond_normalization); the identity until set.
+            self.register_buffer("cond_shift", torch.zeros(cond_dim))
+            self.register_buffer("cond_scale", torch.ones(cond_dim))
         if cond_dim and config.cond_hidden:
             self.cond_projection: nn.Module = nn.Sequential(
                 nn.Linear(cond_dim, config.cond_hidden), nn.Tanh()
@@ -216,6 +222,29 @@ class TeamGNN(nn.Module):
             columns = torch.tensor([[c, c + 1] for c in config.target_columns])
             self.register_buffer("target_index", columns.reshape(-1), persistent=False)
 
+    def fold_cond_normalization(self) -> None:
+        """Fold ``cond_shift`` / ``cond_scale`` into the first layer that reads ``cond``
+        (and reset them to the identity): the same function, with weights that every
+        consumer reading ``cond_projection`` directly (numpy controller, onboard step, ONNX
+        export) uses as they are."""
+        if not self.cond_dim:
+            return
+        shift, scale = self.cond_shift.double(), self.cond_scale.double()
+        if isinstance(self.cond_projection, nn.Sequential):
+            layer, columns = self.cond_projection[0], slice(None)
+        elif self.film:
+            layer, columns = self.modulation, slice(None)
+        else:  # plain encoder over [obs ; cond]
+            layer, columns = self.encoder[0], slice(self.observation_dim, None)
+        with torch.no_grad():
+            weight = layer.weight.double()
+            block = weight[:, columns] * scale
+            layer.bias.copy_(layer.bias.double() - block @ shift)
+            weight[:, columns] = block
+            layer.weight.copy_(weight)
+            self.cond_shift.zero_()
+            self.cond_scale.fill_(1.0)
+
     def forward(
         self, obs: torch.Tensor, cond: torch.Tensor | None, adjacency: torch.Tensor | None
     ) -> torch.Tensor:
@@ -223,6 +252,8 @@ class TeamGNN(nn.Module):
         bool or None (complete graph) -> ``(B, N, out_dim)``."""
         if self.cond_dim and cond is None:
             raise GNNError(f"this network needs a conditioning vector of size {self.cond_dim}")
+        if self.cond_dim:
+            cond = (cond - self.cond_shift) * self.cond_scale
         if self.film:
             scale, shift = self.modulation(self.cond_projection(cond)).chunk(2, dim=-1)
             h = torch.tanh(self.observation(obs) * (1.0 + scale) + shift)
@@ -271,6 +302,32 @@ class TeamPolicy(nn.Module):
         with torch.no_grad():  # small initial actions: PPO's usual last-layer scaling
             self.actor_net.head[-1].weight.mul_(0.01)
             self.actor_net.head[-1].bias.zero_()
+
+    def set_cond_normalization(self, shift, scale) -> None:
+        """Both networks read ``(cond - shift) * scale``: per-dimension statistics of the
+        GRU states the policy will see. A GRU's hidden state is near-saturated (+-1 in
+        every dimension of a compiled one) and tasks differ in a few dimensions, so the raw
+        state drives ``cond_projection``'s tanh deep into saturation, where the policy
+        cannot tell the tasks apart."""
+        shift = torch.as_tensor(shift, dtype=torch.float32).reshape(self.cond_dim)
+        scale = torch.as_tensor(scale, dtype=torch.float32).reshape(self.cond_dim)
+        for net in (self.actor_net, self.critic_net):
+            net.cond_shift.copy_(shift)
+            net.cond_scale.copy_(scale)
+
+    def fold_cond_normalization(self) -> None:
+        """:meth:`TeamGNN.fold_cond_normalization` on both networks."""
+        self.actor_net.fold_cond_normalization()
+        self.critic_net.fold_cond_normalization()
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """As :meth:`torch.nn.Module.load_state_dict`; checkpoints written before the
+        conditioning normalization existed load with the identity."""
+        state = dict(state_dict)
+        for key, value in self.state_dict().items():
+            if key.endswith((".cond_shift", ".cond_scale")) and key not in state:
+                state[key] = value.clone()
+        return super().load_state_dict(state, strict=strict, assign=assign)
 
     def _ignore_inputs(self, columns: tuple[int, ...]) -> None:
         """Zero the actor's input weights on ``columns`` and keep them zero (zero gradient:

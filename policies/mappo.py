@@ -140,6 +140,12 @@ class MAPPOConfig:
     """Reward to a robot when its GRU copy moves to a deeper automaton state (nearer the
     task's end). It replaces the scenario's per-sub-task ``reach_bonus`` (set to 0 while
     training), which a robot could farm by leaving and re-entering its target region."""
+    normalize_cond: bool = True
+    """Center and scale the policy's conditioning input by per-dimension statistics of
+    the GRU states at segment starts (``TeamPolicy.set_cond_normalization``), computed
+    once before training. Without it the near-saturated hidden state of the search-and-
+    rescue policy's compiled GRU drove the conditioning layer's tanh into saturation: the
+    shipped policy's actions did not change at all between the four task families."""
     violation_penalty: float = 2.0
     """Penalty to a robot when its GRU copy enters a dead automaton state (a violated
     constraint, e.g. rescuing the targets in the wrong order). Without it breaking the
@@ -308,7 +314,11 @@ def train(cfg: MAPPOConfig, env_fn: EnvFn | None = None) -> TrainResult:
     if log_dir is not None and cfg.resume and (log_dir / "resume" / "state.json").is_file():
         first_update, frames = _load_resume(log_dir, policy, optimizer, value_norm, cfg)
     elif cfg.init is not None:
-        _load_init(Path(cfg.init), policy, value_norm)
+        normalized = _load_init(Path(cfg.init), policy, value_norm)
+        if cfg.normalize_cond and setup.cond_dim and not normalized:
+            policy.set_cond_normalization(*setup.cond_statistics(cfg.seed))
+    elif cfg.normalize_cond and setup.cond_dim:
+        policy.set_cond_normalization(*setup.cond_statistics(cfg.seed))
 
     # ---- storage (batch-first per step: (T, B, N, ...))
     T = cfg.rollout_steps
@@ -708,6 +718,21 @@ class _Setup:
                 words[i, r, : len(word)] = word
         return words
 
+    def cond_statistics(
+        self, seed: int, resets: int = 8, floor: float = 0.5
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(shift, scale)`` of the conditioning input over ``resets`` rounds of segment
+        starts (every robot of every copy; random start states of every task): the mean,
+        and ``1 / max(std, floor)`` (a dimension that never moved is only centered)."""
+        rng = np.random.default_rng(seed + 7_919)
+        samples = []
+        for k in range(resets):
+            self.reset_all(seed + 7_919 + k, rng)
+            samples.append(self.cond().reshape(-1, self.cond_dim).double().numpy())
+        states = np.concatenate(samples)
+        scale = 1.0 / np.maximum(states.std(axis=0), floor)
+        return states.mean(axis=0), scale
+
     # ---- per step
     def cond(self) -> torch.Tensor | None:
         if self.cfg.conditioning_input != "gru":
@@ -929,8 +954,9 @@ def _load_resume(log_dir: Path, policy, optimizer, value_norm, cfg) -> tuple[int
     return int(meta["update"]), int(meta["frames"])
 
 
-def _load_init(source: Path, policy, value_norm) -> None:
-    """Weights (and value normalization, when saved) of checkpoint ``source``."""
+def _load_init(source: Path, policy, value_norm) -> bool:
+    """Weights (and value normalization, when saved) of checkpoint ``source``; whether it
+    carried a conditioning normalization."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
@@ -951,6 +977,7 @@ def _load_init(source: Path, policy, value_norm) -> None:
         value_norm.mean, value_norm.var, value_norm.count = json.loads(meta.read_text())[
             "value_norm"
         ]
+    return any(key.endswith(".cond_shift") for key in state)
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -1022,6 +1049,9 @@ def load_policy(directory: str | Path) -> LoadedPolicy:
     except (RuntimeError, FileNotFoundError) as error:
         raise TrainError(f"{directory / 'policy.safetensors'}: {error}") from error
     model = load_model(directory / "gru").float().eval()
+    # Inference reads the first conditioning layer's weights directly (numpy controller,
+    # onboard step, ONNX export): fold the normalization into them.
+    policy.fold_cond_normalization()
     return LoadedPolicy(policy.eval(), cfg, model, tuple(data["task_ids"]))
 
 

@@ -84,3 +84,33 @@ def test_bad_config_and_missing_condition():
     policy = _policy()
     with pytest.raises(GNNError, match="conditioning"):
         policy.actor(torch.zeros(1, 2, 6), None, None)
+
+
+@pytest.mark.parametrize(
+    "overrides", [{}, {"film": False}, {"cond_hidden": 0}, {"cond_hidden": 0, "film": False}]
+)
+def test_folding_the_cond_normalization_keeps_the_function(overrides):
+    torch.manual_seed(0)
+    obs_dim, cond_dim = 6, 5
+    policy = TeamPolicy(obs_dim, cond_dim, GNNConfig(hidden=8, head_hidden=(8,), **overrides))
+    policy.set_cond_normalization(torch.randn(cond_dim), torch.rand(cond_dim) + 0.5)
+    obs, cond = torch.randn(2, 3, obs_dim), 3 * torch.randn(2, 3, cond_dim)
+    with torch.no_grad():
+        before = policy.actor(obs, cond, None)[0], policy.critic(obs, cond)
+        raw = policy.actor_net.cond_projection  # a consumer reading the layer directly
+        policy.fold_cond_normalization()
+        after = policy.actor(obs, cond, None)[0], policy.critic(obs, cond)
+    for b, a in zip(before, after, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    assert policy.actor_net.cond_projection is raw
+    assert torch.equal(policy.actor_net.cond_shift, torch.zeros(cond_dim))
+
+
+def test_a_checkpoint_without_cond_normalization_loads_as_the_identity():
+    policy = TeamPolicy(6, 5, GNNConfig(hidden=8, head_hidden=(8,)))
+    old = {k: v for k, v in policy.state_dict().items() if "cond_s" not in k}
+    fresh = TeamPolicy(6, 5, GNNConfig(hidden=8, head_hidden=(8,)))
+    fresh.load_state_dict(old)
+    assert torch.equal(fresh.critic_net.cond_scale, torch.ones(5))
+    with pytest.raises(RuntimeError):
+        fresh.load_state_dict({k: v for k, v in old.items() if "log_std" not in k})

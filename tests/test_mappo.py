@@ -64,7 +64,16 @@ def test_checkpoint_and_resume_after_interrupt_is_exact(tmp_path):
     config = json.loads((tmp_path / "resumed" / "config.json").read_text())
     assert config["schema"] == "teamdfa.policy/1" and config["mappo"]["scenario"] == "multi_room"
     loaded = load_policy(tmp_path / "resumed")
-    assert torch.equal(_parameters(loaded.policy), _parameters(resumed.policy))
+    # The same function (load_policy folds the conditioning normalization into weights).
+    torch.manual_seed(0)
+    obs = torch.randn(3, 4, loaded.policy.obs_dim)
+    cond = torch.randn(3, 4, loaded.policy.cond_dim)
+    with torch.no_grad():
+        for net in ("actor_net", "critic_net"):
+            want = getattr(resumed.policy, net)(obs, cond, None)
+            got = getattr(loaded.policy, net)(obs, cond, None)
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert resumed.policy.actor_net.cond_shift.abs().sum() > 0  # statistics were set
     # A changed setting refuses to resume into the same folder.
     with pytest.raises(TrainError, match="learning_rate"):
         train(MAPPOConfig(log_dir=str(tmp_path / "resumed"), **dict(base, learning_rate=1e-4)))
