@@ -274,7 +274,13 @@ def _distill(args: argparse.Namespace) -> int:
 def _distill_eval(args: argparse.Namespace) -> int:
     from teamdfa.verify.cli import CommandError, emit
 
-    from .checkpoint import CheckpointError, load_model, write_metrics
+    from .checkpoint import (
+        METRICS_FILE,
+        CheckpointError,
+        load_model,
+        read_checkpoint_json,
+        write_metrics,
+    )
     from .dataset import DatasetError, load_dataset
     from .distill_eval import EvalConfig, evaluate, plot_rollouts
 
@@ -286,7 +292,12 @@ def _distill_eval(args: argparse.Namespace) -> int:
     if model.config.events != data.event_names or model.config.subtasks != data.subtask_names:
         raise CommandError(f"{args.model}: the model's vocabulary differs from {args.dataset}'s")
     report = evaluate(model, data, EvalConfig(threads=args.threads))
-    write_metrics(args.model, {"eval": report.to_json()})
+    # Replace the "eval" section only: the training and verification sections stay.
+    try:
+        metrics = read_checkpoint_json(args.model, METRICS_FILE)
+    except CheckpointError:
+        metrics = {}
+    write_metrics(args.model, {**metrics, "eval": report.to_json()})
     if args.plot:
         plot_rollouts(model, data, args.plot)
     emit(args, report.summary, report.to_json())

@@ -142,6 +142,9 @@ def test_plot_and_cli(tmp_path, data, trained):
     assert metrics["train"]["steps"] == 20
     assert {"train", "val", "test", "heldout"} <= set(metrics["eval"]["splits"])
     assert main(["distill-eval", str(tmp_path / "model"), str(tmp_path / "data"), "--json"]) == 0
+    # Re-evaluating replaces the eval section and keeps what training wrote.
+    again = json.loads((tmp_path / "model" / "metrics.json").read_text())
+    assert again["train"] == metrics["train"] and set(again["eval"]) == set(metrics["eval"])
     assert main(["distill-eval", str(tmp_path / "nowhere"), str(tmp_path / "data")]) == 2
 
 
