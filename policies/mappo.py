@@ -15,8 +15,8 @@ delivered and the gate open; search-and-rescue's targets found, lifted or rescue
 multi-room's gates open), so segments of every sub-task, the last one included, are
 trained on; each robot's reward is the shaped environment reward of the sub-task its own GRU copy decodes
 (:class:`teamdfa.policies.rollout.SubtaskMap`) plus ``advance_bonus`` when its automaton
-moves deeper, minus ``violation_penalty`` when it enters a dead state; the GRU copies keep stepping on the aggregated events, so a segment also
-crosses sub-task boundaries.
+moves deeper, minus ``violation_penalty`` when it enters a dead state; the GRU copies keep
+stepping on the aggregated events, so a segment also crosses sub-task boundaries.
 One policy thus covers every sub-task of the scenario, and selects its target from
 ``x_r`` alone (observations list every candidate target).
 
@@ -311,13 +311,15 @@ def train(cfg: MAPPOConfig, env_fn: EnvFn | None = None) -> TrainResult:
     n_updates = math.ceil(cfg.total_frames / (B * cfg.rollout_steps))
     first_update, frames = 0, 0
     log_dir = Path(cfg.log_dir) if cfg.log_dir else None
+    # Conditioning statistics: a resumed run has them, an init checkpoint may.
+    needs_statistics = bool(cfg.normalize_cond and setup.cond_dim)
     if log_dir is not None and cfg.resume and (log_dir / "resume" / "state.json").is_file():
         first_update, frames = _load_resume(log_dir, policy, optimizer, value_norm, cfg)
+        needs_statistics = False
     elif cfg.init is not None:
-        normalized = _load_init(Path(cfg.init), policy, value_norm)
-        if cfg.normalize_cond and setup.cond_dim and not normalized:
-            policy.set_cond_normalization(*setup.cond_statistics(cfg.seed))
-    elif cfg.normalize_cond and setup.cond_dim:
+        if _load_init(Path(cfg.init), policy, value_norm):
+            needs_statistics = False
+    if needs_statistics:
         policy.set_cond_normalization(*setup.cond_statistics(cfg.seed))
 
     # ---- storage (batch-first per step: (T, B, N, ...))
