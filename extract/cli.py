@@ -65,6 +65,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     distill.add_argument("--contraction-target", type=float, default=None)
     distill.add_argument(
+        "--contraction-norm",
+        choices=["random", "linf"],
+        default=None,
+        help="gain penalised: along a random direction, or the row sums of |J| (boxes)",
+    )
+    distill.add_argument(
         "--attractor-weight", type=float, default=None, help="per-state hidden spread penalty"
     )
     distill.add_argument("--mine-every", type=int, default=None, help="hard-example mining")
@@ -194,6 +200,7 @@ def _distill(args: argparse.Namespace) -> int:
                 "saturation_warmup_fraction": args.saturation_warmup,
                 "contraction_weight": args.contraction_weight,
                 "contraction_target": args.contraction_target,
+                "contraction_norm": args.contraction_norm,
                 "attractor_weight": args.attractor_weight,
                 "mine_every": args.mine_every,
                 "mine_walks": args.mine_walks,

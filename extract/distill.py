@@ -61,7 +61,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -155,6 +155,15 @@ class TrainConfig:
     disables)."""
     contraction_target: float = 0.3
     """Gains below this are not penalised."""
+    contraction_norm: Literal["random", "linf"] = "random"
+    """What ``contraction_weight`` penalises: ``"random"`` the gain along a random
+    direction (above); ``"linf"`` the excess of every row sum of ``|J_k|`` (the exact
+    Jacobian, at ``contraction_samples`` random visited steps) above
+    ``contraction_target``, summed over the rows: a row sum is the factor by which
+    interval bounds widen a box per step, so a target below 1 makes certificate boxes
+    shrink under the step (:mod:`teamdfa.verify.certify`)."""
+    contraction_samples: int = 256
+    """Visited steps per minibatch part at which ``"linf"`` evaluates the Jacobian."""
     saturation_warmup_fraction: float = 0.3
     """The saturation, contraction and attractor penalties ramp up linearly over this
     fraction of ``steps`` (first learn the automata, then saturate them)."""
@@ -422,6 +431,11 @@ def train(
                     unsaturated, gain = _attractor_terms(
                         model, inputs, mb_projected, hidden, cfg.contraction_target
                     )
+                    if cfg.contraction_norm == "linf":
+                        gain = _box_gain(
+                            model, inputs, mb_projected, hidden, cfg.contraction_target,
+                            cfg.contraction_samples, rng,
+                        )  # fmt: skip
                     loss = loss + weight * (saturation * unsaturated + contraction * gain)
                 if attractor > 0:
                     groups = part.task[:, None] * data.walk.table.shape[1] + part.states
@@ -637,6 +651,33 @@ def _attractor_terms(model: Distiller, inputs, projected, hidden, target: float)
     here = (1 - update) * candidate + update * previous
     gain = ((moved - here) / eps).pow(2).sum(-1)
     return unsaturated, torch.relu(gain - target**2).mean()
+
+
+def _jacobian(model: Distiller, inputs, previous):
+    """The exact one-step Jacobians ``d x_k / d x_{k-1}``, ``(S, hidden, hidden)``, at
+    step inputs ``(S, n_events + command_dim)`` and states ``previous (S, hidden)``."""
+    reset, update, candidate = model.gates(inputs, previous)
+    w_r, w_z, w_n = model.gru.weight_hh_l0.chunk(3, dim=0)
+    h_n = nn.functional.linear(previous, w_n, model.gru.bias_hh_l0.chunk(3)[2])
+    # x_k = (1 - z) n + z x:  J = diag(z) + diag((x - n) z') W_z + diag((1 - z) n') dn
+    d_update = ((previous - candidate) * update * (1 - update)).unsqueeze(-1) * w_z
+    d_pre = reset.unsqueeze(-1) * w_n + (h_n * reset * (1 - reset)).unsqueeze(-1) * w_r
+    d_candidate = ((1 - update) * (1 - candidate.pow(2))).unsqueeze(-1) * d_pre
+    return torch.diag_embed(update) + d_update + d_candidate
+
+
+def _box_gain(model: Distiller, inputs, projected, hidden, target: float, samples: int, rng):
+    """The excess ``sum_i relu(sum_j |J_ij| - target)`` of the rows of the exact Jacobian,
+    averaged over ``samples`` random visited steps of a batch (shapes as
+    :func:`_attractor_terms`): every row that widens a box costs, not only the widest."""
+    batch, steps, _ = inputs.shape
+    step_inputs = torch.cat([inputs, projected.unsqueeze(1).expand(batch, steps, -1)], dim=-1)
+    start = model.initial_state.expand(batch, 1, -1)
+    previous = torch.cat([start, hidden[:, :-1]], dim=1)
+    flat = previous.reshape(batch * steps, -1)
+    pick = torch.as_tensor(rng.integers(0, flat.shape[0], size=min(samples, flat.shape[0])))
+    jac = _jacobian(model, step_inputs.reshape(batch * steps, -1)[pick], flat[pick])
+    return torch.relu(jac.abs().sum(-1) - target).sum(-1).mean()
 
 
 class _Batch(NamedTuple):

@@ -330,6 +330,35 @@ def test_contraction_term_is_the_jacobian_gain():
     torch.testing.assert_close(gain, jv.pow(2).sum(-1).mean(), rtol=0.05, atol=1e-4)
 
 
+def test_box_gain_uses_the_exact_jacobian():
+    """``_jacobian`` equals autograd's Jacobian of the cell; the linf penalty is its
+    row sums of |J| above the target."""
+    from teamdfa.extract.distill import _box_gain, _jacobian
+
+    model = _token_model(2)
+    events = model.one_hot(torch.tensor([[2, 0, 1]]))
+    projected = torch.randn(1, 4, dtype=torch.float64)
+    _, hidden = model(events, None, projected=projected)
+    previous = torch.cat([model.initial_state.expand(1, 1, -1), hidden[:, :-1]], dim=1)[0]
+    inputs = torch.cat([events, projected[:, None].expand(1, 3, 4)], dim=-1)[0]
+
+    def cell(x, k):
+        _, z, n = model.gates(inputs[k], x)
+        return (1 - z) * n + z * x
+
+    exact = _jacobian(model, inputs, previous)
+    for k in range(3):
+        auto = torch.func.jacrev(cell)(previous[k], k)
+        torch.testing.assert_close(exact[k], auto, rtol=1e-6, atol=1e-9)
+    rows = exact.abs().sum(-1)
+    rng = np.random.default_rng(0)
+    gain = _box_gain(model, events, projected, hidden, 0.5, samples=10**6, rng=rng)
+    excess = torch.relu(rows - 0.5).sum(-1)  # per step; the penalty averages draws of it
+    assert float(excess.min()) - 1e-12 <= float(gain) <= float(excess.max()) + 1e-12
+    zero = _box_gain(model, events, projected, hidden, float(rows.max()) + 1, 64, rng)
+    assert float(zero) == 0.0
+
+
 def test_attractor_penalty_collapses_each_state_to_a_point(data, trained):
     """Hidden states of one (task, spec state) end much closer together, accuracy kept."""
     from teamdfa.extract.distill import _spread
