@@ -15,6 +15,15 @@ order, so product state ``i`` is the ``i``-th state in shortlex order of its
 least access word: the same exploration gives :mod:`.search` its shortest,
 lexicographically least counterexamples and :func:`.ops.canonical` its numbering.
 
+With numba installed (the ``fast`` extra), a search of one or two components
+over a dense visited array that has found :data:`_COMPILED_AFTER` states hands
+its queue to a compiled loop (:mod:`._kernels`) that expands the states one by
+one, in the same order: the numbering, table and parents are the numpy path's,
+which remains the fallback (``TEAMDFA_NO_NUMBA=1`` forces it) and the only path
+for more components and for hashed visited sets. numba is loaded (about a second,
+once) only after the process has done about a second of such work with numpy
+(:data:`_COMPILED_LOAD`), or by :func:`._kernels.load`.
+
 The product's state names and labels (tuples of the components') and its
 accepting set are lazy (:class:`~.dfa.TupleNames`, :class:`~.dfa.IndexSet`):
 equal to, hashing and printing like the tuples and the frozenset, and built on
@@ -46,6 +55,7 @@ from typing import Literal
 
 import numpy as np
 
+from . import _kernels
 from .dfa import DFA, IndexSet, TupleNames
 from .errors import SpecError
 
@@ -63,6 +73,19 @@ _STOP_BATCH = 4096
 _BATCH_SUCCESSORS = 1 << 16
 #: A dense search allocates its product table for at most this many bytes up front.
 _PREALLOCATE_BYTES = 1 << 28
+#: A dense search of one or two components hands its queue to the compiled kernel
+#: (:mod:`._kernels`, with numba installed) once it has found this many states.
+_COMPILED_AFTER = 1 << 12
+#: numba is loaded once this process's two-component searches have found this many
+#: states with numpy (about a second of numpy work): importing it and loading the
+#: cached kernel cost about a second once (compiling it, the first time, about
+#: two) and the kernel saves about a third, so a process that explores less never
+#: pays for it and one that explores more pays at most about twice the best choice.
+_COMPILED_LOAD = 1 << 23
+#: States found with numpy so far by searches the kernel could have taken (see above).
+_numpy_work = 0
+_NEVER = 1 << 62
+_NO_STATES = np.empty(0, dtype=np.int32)
 
 
 def product(
@@ -200,6 +223,8 @@ class Exploration:
         states: one ``(n,)`` integer array per component (int32; for a single
             component, ``codes`` itself): the component state of every found state
             (the decoded ``codes``).
+        compiled: whether the compiled kernel (:mod:`._kernels`, numba) expanded
+            part of the queue; the result is the same either way.
     """
 
     codes: np.ndarray
@@ -209,6 +234,7 @@ class Exploration:
     parent_event: np.ndarray | None
     hit: int = -1
     states: list[np.ndarray] | None = None
+    compiled: bool = False
 
     def components(self, sizes: Sequence[int]) -> list[np.ndarray]:
         """One ``(n,)`` state-index array per component (``sizes``: the components' sizes)."""
@@ -311,6 +337,10 @@ class _Search:
         # every batch: fresh arrays of this size would be fresh pages each time.
         self.buffers: tuple[np.ndarray, ...] | None = None
         self.visited = _DenseMap(universe) if universe <= _DENSE_LIMIT else _HashMap()
+        self.tables = tables
+        self.compiled_after = self._compiled_after()
+        self.compiled_tables: list[np.ndarray] | None = None
+        self.compiled = False
         # A dense search finds at most ``universe`` states: allocate for (up to
         # 2**20 of) them at once instead of growing by copies; pages of an
         # np.empty array that are never written cost no memory.
@@ -390,6 +420,7 @@ class _Search:
 
     # ------------------------------------------------------------------ search
     def run(self, initials: list[int]) -> Exploration:
+        global _numpy_work
         code = sum(q * s for q, s in zip(initials, self.strides, strict=True))
         self._reserve(1)
         if self.parents:
@@ -400,13 +431,17 @@ class _Search:
         done = 0  # states [0, done) are expanded
         if not self._check_stop(1):
             while done < self.count:
-                if (self.count - done) * self.n_events <= _SCALAR_FRONTIER:
+                if self.count >= self.compiled_after:
+                    done = self._compiled(done)
+                elif (self.count - done) * self.n_events <= _SCALAR_FRONTIER:
                     done = self._scalar(done)
                 else:
                     done = self._expand(done, min(self.count, done + self.batch))
                 if self.hit >= 0 or self._check_stop(self.count):
                     break
         n = self.count
+        if not self.compiled and self.compiled_after < _NEVER:
+            _numpy_work += n  # unlocked: a lost update only delays loading numba
         table = None
         if self.build_table:
             self._fill_rows(n)
@@ -422,7 +457,74 @@ class _Search:
             parent_event=self.parent_event[:n] if self.parents else None,
             hit=self.hit,
             states=states,
+            compiled=self.compiled,
         )
+
+    def _compiled_after(self) -> int:
+        """How many found states hand the queue to the compiled kernel (:data:`_NEVER`: none).
+
+        The kernel covers a dense visited map with one or two components. Before it
+        is loaded, a two-component search loads it once the process's numpy work
+        reaches :data:`_COMPILED_LOAD` states (counting this search's); a single
+        component (canonical form, reachability) gains less and only uses a kernel
+        already loaded.
+        """
+        if len(self.sizes) > 2 or not isinstance(self.visited, _DenseMap) or _kernels.disabled():
+            return _NEVER
+        if _kernels.loaded():
+            return _COMPILED_AFTER
+        if len(self.sizes) == 1:
+            return _NEVER
+        return max(_COMPILED_AFTER, _COMPILED_LOAD - _numpy_work)
+
+    def _compiled(self, done: int) -> int:
+        """Expand the queue from ``done`` with the compiled kernel; returns the new ``done``.
+
+        Returns when the queue is empty or, with a stop predicate, after about
+        :data:`_STOP_BATCH` new states; grows the storage as needed. If the kernel
+        cannot be loaded, the search stays with numpy.
+        """
+        kernel = _kernels.load()
+        if kernel is None:
+            self.compiled_after = _NEVER
+            return done
+        self.compiled = True
+        if self.compiled_tables is None:
+            self.compiled_tables = []
+            for t in self.tables:
+                flat = np.ascontiguousarray(t, dtype=np.int32).reshape(-1)  # a view: no copy
+                flat.setflags(write=False)  # the kernel's signature: read-only tables
+                self.compiled_tables.append(flat)
+        single = len(self.sizes) == 1
+        first = self.compiled_tables[0]
+        second = first if single else self.compiled_tables[1]
+        stride = 1 if single else self.strides[0]
+        until = self.count + _STOP_BATCH if self.stop is not None else _NEVER
+        while True:
+            # One component: its states are the codes; the component arrays are unused.
+            first_states, second_states = (_NO_STATES, _NO_STATES) if single else self.comps
+            done, self.count = kernel(
+                first,
+                second,
+                self.n_events,
+                stride,
+                self.visited.values,
+                self.codes,
+                first_states,
+                second_states,
+                self.parent,
+                self.parent_event,
+                self.table.reshape(-1),
+                done,
+                self.count,
+                until,
+                single,
+                self.build_table,
+                self.parents,
+            )
+            if done >= self.count or self.count >= until:
+                return done
+            self._reserve(min(self.count + self.n_events, self.universe))
 
     def _expand(self, lo: int, hi: int) -> int:
         """Expand states ``[lo, hi)`` with numpy; returns ``hi``."""

@@ -5,6 +5,11 @@ Workloads (all seeded, 8 events unless noted):
 * ``minimize``: random complete DFAs (n = 1e3, 1e4, 1e5, 1e6), chains and
   counters (2,000 and 100,000 states; the worst case of round-based refinement);
 * ``product``: the reachable intersection of two random 200- and 1e3-state DFAs;
+  with numba installed (``teamdfa[fast]``) a large product runs in a compiled
+  kernel: the row gives the time of the path used and, beside it, the numpy
+  fallback's (``TEAMDFA_NO_NUMBA=1``); the kernel is loaded before the first
+  product large enough for it (numba import, then compile or on-disk cache
+  load, reported once) and an untimed first call precedes the timed ones;
 * ``equivalence``: a random DFA against a shuffled copy of itself (equivalent, so
   every procedure explores everything); ours returns the shortest counterexample
   (here: None), the peers their plain answer or any counterexample.
@@ -75,6 +80,8 @@ class Row:
     ours: float
     ours_result: object
     peers: dict[str, str | float] = field(default_factory=dict)
+    #: Our time on the numpy path when ``ours`` was measured with the compiled kernel.
+    fallback: float | None = None
 
 
 # ------------------------------------------------------------------- workloads
@@ -116,6 +123,50 @@ def run_ours(case: Case, dfas) -> object:
     if case.task == "product":
         return product(*dfas, accept="and").n_states
     return find_counterexample(*dfas)
+
+
+def kernel_used(case: Case, dfas) -> bool:
+    """Whether our ``case`` runs in the compiled kernel, after an untimed first call.
+
+    With numba installed and a product large enough for the kernel, the kernel
+    is loaded first (in a process of its own, teamdfa loads it after about a
+    second of numpy product work) and the time that took (numba import plus
+    compile or cache load) is printed once.
+    """
+    if case.task != "product":
+        return False
+    from teamdfa.automata import _kernels
+    from teamdfa.automata.product import _COMPILED_AFTER, align, explore
+
+    _, tables = align(dfas)
+    initials = [d.initial for d in dfas]
+    found = explore(tables, initials, parents=False)
+    if found.compiled or found.codes.size < _COMPILED_AFTER or _kernels.loaded():
+        return found.compiled
+    kernel = _kernels.load()
+    if kernel is None:
+        return False
+    how = "cache load" if sum(kernel.stats.cache_hits.values()) else "compile"
+    print(
+        f"  numba kernel loaded in {_kernels.load_seconds():.2f} s wall "
+        f"(numba import + {how}; not in the times below)",
+        flush=True,
+    )
+    return explore(tables, initials, parents=False).compiled
+
+
+def numpy_fallback_time(case: Case, dfas, repeats: int, clock: str) -> float:
+    """Our time for ``case`` with the compiled kernel turned off (``TEAMDFA_NO_NUMBA=1``)."""
+    previous = os.environ.get("TEAMDFA_NO_NUMBA")
+    os.environ["TEAMDFA_NO_NUMBA"] = "1"
+    try:
+        seconds, _ = median_time(lambda: run_ours(case, dfas), repeats, clock=clock)
+    finally:
+        if previous is None:
+            del os.environ["TEAMDFA_NO_NUMBA"]
+        else:
+            os.environ["TEAMDFA_NO_NUMBA"] = previous
+    return seconds
 
 
 #: ``"cpu"``: process CPU time (robust on a shared, loaded machine: every
@@ -335,11 +386,15 @@ def main(argv: list[str] | None = None) -> int:
     for case in cases:
         dfas = build(case)
         repeats = args.repeats if case.n <= 10_000 else 3
+        compiled = kernel_used(case, dfas)
         seconds, result = median_time(
             lambda c=case, d=dfas: run_ours(c, d), repeats, clock=args.clock
         )
-        rows.append(Row(case, seconds, result))
-        print(f"  ours  {case.title:<34} {format_seconds(seconds):>10}", flush=True)
+        row = Row(case, seconds, result)
+        if compiled:
+            row.fallback = numpy_fallback_time(case, dfas, repeats, args.clock)
+        rows.append(row)
+        print(f"  ours  {case.title:<34} {ours_cell(row):>10}", flush=True)
     for peer in peers:
         if args.quick:
             results = in_subprocess(peer, cases, 1, args.timeout, args.clock)
@@ -385,7 +440,7 @@ def print_table(rows: list[Row], peers: tuple[str, ...], clock: str = "cpu") -> 
     header = ["case", "ours", *peers, *(["target"] if with_targets else [])]
     lines = [header]
     for row in rows:
-        cells = [row.case.title, format_seconds(row.ours)]
+        cells = [row.case.title, ours_cell(row)]
         for peer in peers:
             value = row.peers.get(peer, "-")
             if isinstance(value, float):
@@ -405,6 +460,21 @@ def print_table(rows: list[Row], peers: tuple[str, ...], clock: str = "cpu") -> 
         print("  ".join(cell.ljust(w) for cell, w in zip(line, widths, strict=True)).rstrip())
         if i == 0:
             print("  ".join("-" * w for w in widths))
+    if any(row.fallback is not None for row in rows):
+        print(
+            "ours (numba; numpy T: r): the compiled kernel's time, the numpy fallback's "
+            "(TEAMDFA_NO_NUMBA=1) and fallback / kernel"
+        )
+
+
+def ours_cell(row: Row) -> str:
+    """``"70.2 ms"``, or with the kernel ``"70.2 ms (numba; numpy 121.0 ms: 1.7x)"``."""
+    if row.fallback is None:
+        return format_seconds(row.ours)
+    return (
+        f"{format_seconds(row.ours)} (numba; numpy {format_seconds(row.fallback)}: "
+        f"{row.fallback / row.ours:.1f}x)"
+    )
 
 
 def target_cell(row: Row) -> str:
