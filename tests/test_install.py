@@ -44,4 +44,5 @@ def test_wheel_contains_the_namespace(tmp_path):
     assert "teamdfa/policies/pretrained/retrieve-flag/policy.safetensors" in names
     assert "teamdfa/policies/pretrained/retrieve-flag/gru/weights.safetensors" in names
     assert "teamdfa/policies/pretrained/search-rescue/policy.safetensors" in names
+    assert "teamdfa/policies/pretrained/multi-room/policy.safetensors" in names
     assert not any(n.startswith("automata/") for n in names)

@@ -204,3 +204,23 @@ def test_cli_train_rollout_and_report_files(tmp_path, capsys):
         {"ours": str(out)}, tmp_path / "eval" / "curve.png", "episode_return"
     )
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_shipped_multi_room_policy_loads_and_solves_room_four():
+    """The packaged multi-room policy (ORIGIN.json says how it was trained): from room 4
+    (next to the goal) it reaches the goal in every episode, with no contact."""
+    from importlib.resources import files
+
+    from teamdfa.policies.evaluate import evaluate_tasks
+
+    folder = files("teamdfa.policies") / "pretrained" / "multi-room"
+    origin = json.loads((folder / "ORIGIN.json").read_text())
+    assert (
+        origin["frames"] > 1_000_000 and "teamdfa train --scenario multi_room" in origin["command"]
+    )
+    loaded = load_policy(str(folder))
+    assert loaded.config.scenario == "multi_room"
+    (row,) = evaluate_tasks(
+        loaded, ["multi-room"], episodes=4, max_steps=80, env_overrides={"start": "room4"}
+    )
+    assert row.success == 1.0 and row.contacts_per_1000 == 0.0
