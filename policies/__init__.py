@@ -29,6 +29,8 @@ _LAZY = {
     "EvalRow": "evaluate",
     "write_report": "evaluate",
     "plot_learning_curves": "evaluate",
+    "write_comparison": "evaluate",
+    "plot_comparison": "evaluate",
     "BASELINES": "baselines",
     "baseline_config": "baselines",
     "export_onnx": "export",

@@ -13,6 +13,7 @@ Torch is imported inside the handlers only (the CLI starts fast).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 __all__ = ["register"]
 
@@ -56,10 +57,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--no-progress", action="store_true")
     train.set_defaults(handler=_train)
 
-    evaluate = subparsers.add_parser("eval", help="paper tables for a trained policy")
-    evaluate.add_argument("checkpoint", help="policy checkpoint folder")
+    evaluate = subparsers.add_parser(
+        "eval", help="paper tables for a trained policy (several: side by side)"
+    )
     evaluate.add_argument(
-        "-o", "--output", default=None, help="report folder (default: <ckpt>/eval)"
+        "checkpoint",
+        nargs="+",
+        help="policy checkpoint folder; several (same scenario, e.g. ours and the "
+        "baselines) also get a comparison table, bar chart and learning curves",
+    )
+    evaluate.add_argument(
+        "-o",
+        "--output",
+        default=None,
+        help="report folder (default: <first ckpt>/eval; with several, one subfolder each)",
     )
     evaluate.add_argument("--episodes", type=int, default=None, help="episodes per row")
     evaluate.add_argument("--seed", type=int, default=0)
@@ -166,35 +177,60 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from teamdfa.verify.cli import emit
 
-    from .evaluate import REPORTS, plot_learning_curves, write_report
-    from .mappo import load_policy
+    from .evaluate import (
+        REPORTS,
+        plot_comparison,
+        plot_learning_curves,
+        write_comparison,
+        write_report,
+    )
+    from .mappo import TrainError, load_policy
 
-    loaded = load_policy(args.checkpoint)
-    scenario = loaded.config.scenario
-    output = Path(args.output or Path(args.checkpoint) / "eval")
+    checkpoints = list(args.checkpoint)
+    loaded = [load_policy(c) for c in checkpoints]
+    scenarios = {item.config.scenario for item in loaded}
+    if len(scenarios) > 1:
+        raise TrainError(f"eval compares checkpoints of one scenario, got {sorted(scenarios)}")
+    scenario = scenarios.pop()
+    output = Path(args.output or Path(checkpoints[0]) / "eval")
+    labels = _labels(checkpoints, loaded)
     kwargs = {"seed": args.seed}
     if args.episodes is not None:
         kwargs["episodes"] = args.episodes
-    report = REPORTS[scenario](loaded, **kwargs)
-    markdown = write_report(report, output, scenario)
+    reports, markdowns = {}, []
+    for label, item in zip(labels, loaded, strict=True):
+        folder = output if len(loaded) == 1 else output / label
+        reports[label] = REPORTS[scenario](item, **kwargs)
+        markdowns.append(write_report(reports[label], folder, scenario))
+    runs = {
+        label: c
+        for label, c in zip(labels, checkpoints, strict=True)
+        if (Path(c) / "scalars.csv").is_file()
+    }
     plots = []
-    if (Path(args.checkpoint) / "scalars.csv").is_file():
+    if runs:
         for metric in ("success_rate", "episode_return"):
-            plots.append(
-                str(
-                    plot_learning_curves(
-                        {loaded.config.method: args.checkpoint},
-                        output / f"learning_{metric}.png",
-                        metric,
-                    )
-                )
-            )
-    emit(args, markdown.read_text(), {"report": str(markdown), "plots": plots})
+            plots.append(str(plot_learning_curves(runs, output / f"learning_{metric}.png", metric)))
+    data = {"report": str(markdowns[0]), "plots": plots}
+    text = markdowns[0].read_text()
+    if len(loaded) > 1:
+        comparison = write_comparison(reports, output, "comparison")
+        plots.append(str(plot_comparison(reports, output / "comparison.png", scenario)))
+        data.update(reports=[str(m) for m in markdowns], comparison=str(comparison))
+        text = comparison.read_text()
+    emit(args, text, data)
     return 0
+
+
+def _labels(checkpoints, loaded) -> list[str]:
+    """One label per checkpoint: its method, or the folder name where methods repeat."""
+    methods = [item.config.method for item in loaded]
+    if len(set(methods)) == len(methods):
+        return methods
+    names = [Path(c).name for c in checkpoints]
+    return names if len(set(names)) == len(names) else [f"{i}-{n}" for i, n in enumerate(names)]
 
 
 def _rollout(args: argparse.Namespace) -> int:

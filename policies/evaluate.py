@@ -15,7 +15,8 @@ and returns one :class:`EvalRow` per task; the family reports build on it:
   configurations.
 
 :func:`write_report` writes ``<name>.md`` and ``<name>.json``; :func:`plot_learning_curves`
-turns ``scalars.csv`` files into a PNG.
+turns ``scalars.csv`` files into a PNG; :func:`write_comparison` and :func:`plot_comparison`
+put the reports of several checkpoints (the paper's methods) side by side.
 
 Examples:
     >>> row = EvalRow(task="t", split="train", n_robots=3, max_steps=10, episodes=2,
@@ -45,9 +46,11 @@ __all__ = [
     "evaluate_tasks",
     "markdown_table",
     "multi_room_report",
+    "plot_comparison",
     "plot_learning_curves",
     "retrieve_flag_report",
     "search_rescue_report",
+    "write_comparison",
     "write_report",
 ]
 
@@ -319,6 +322,80 @@ def write_report(report: dict[str, list[EvalRow]], directory: str | Path, name: 
     data = {k: [dataclasses.asdict(r) for r in rows] for k, rows in report.items()}
     (directory / f"{name}.json").write_text(json.dumps(data, indent=2))
     return markdown
+
+
+def _comparison_rows(reports: dict[str, dict[str, list[EvalRow]]]):
+    """``[(section, row label, {method: success})]`` over the sections and rows that
+    every report has (rows keyed by task, setting, split, robots and budget)."""
+
+    def key(row: EvalRow) -> tuple:
+        return (row.task, row.setting, row.split, row.n_robots, row.max_steps, row.event_drop)
+
+    first = next(iter(reports.values()))
+    out = []
+    for section, rows in first.items():
+        by_method = {
+            m: {key(r): r.success for r in report.get(section, [])} for m, report in reports.items()
+        }
+        for row in rows:
+            k = key(row)
+            if all(k in found for found in by_method.values()):
+                label = " ".join(str(x) for x in (row.task, row.setting) if x)
+                out.append((section, label, {m: found[k] for m, found in by_method.items()}))
+    return out
+
+
+def write_comparison(
+    reports: dict[str, dict[str, list[EvalRow]]], directory: str | Path, name: str
+) -> Path:
+    """Success of several checkpoints' reports (``{method: report}``, same scenario) side by
+    side: ``<name>.md`` (one column per method) and ``<name>.json``; returns the Markdown."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    methods = list(reports)
+    lines = [f"# {name}\n", "| section | row | " + " | ".join(methods) + " |"]
+    lines.append("|---|---|" + "---|" * len(methods))
+    data = []
+    for section, label, success in _comparison_rows(reports):
+        cells = " | ".join(f"{100 * success[m]:.1f}%" for m in methods)
+        lines.append(f"| {section} | {label} | {cells} |")
+        data.append({"section": section, "row": label, "success": success})
+    markdown = directory / f"{name}.md"
+    markdown.write_text("\n".join(lines) + "\n")
+    (directory / f"{name}.json").write_text(json.dumps(data, indent=2))
+    return markdown
+
+
+def plot_comparison(
+    reports: dict[str, dict[str, list[EvalRow]]], path: str | Path, title: str = ""
+) -> Path:
+    """Grouped bars of success per row (x) and method (colour), as the paper's Fig. 4
+    (right); writes a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = _comparison_rows(reports)
+    methods = list(reports)
+    width = 0.8 / max(len(methods), 1)
+    figure, axis = plt.subplots(figsize=(max(6.0, 0.9 * len(rows) + 2), 4))
+    x = np.arange(len(rows))
+    for i, method in enumerate(methods):
+        values = [100 * success[method] for _, _, success in rows]
+        axis.bar(x + (i - (len(methods) - 1) / 2) * width, values, width, label=method)
+    axis.set_xticks(x, [label for _, label, _ in rows], rotation=30, ha="right")
+    axis.set_ylabel("success (%)")
+    axis.set_ylim(0, 105)
+    axis.set_title(title)
+    axis.legend()
+    axis.grid(alpha=0.3, axis="y")
+    figure.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
 
 
 def plot_learning_curves(

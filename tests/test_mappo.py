@@ -2,6 +2,7 @@
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -204,6 +205,38 @@ def test_cli_train_rollout_and_report_files(tmp_path, capsys):
         {"ours": str(out)}, tmp_path / "eval" / "curve.png", "episode_return"
     )
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_cli_eval_compares_methods_side_by_side(tmp_path, capsys):
+    """`teamdfa eval A B`: a report per checkpoint, the comparison table (one success
+    column per method, rows shared by both), its bar chart and the learning curves."""
+    from teamdfa.verify.cli import main
+
+    runs = []
+    for method in ("ours", "vanilla-rl"):
+        out = tmp_path / method
+        argv = ["train", "--scenario", "multi_room", "--tasks", "multi-room/from-room-4",
+                "--frames", "64", "--envs", "4", "--embedder", "hashing", "--method", method,
+                "--set", "start=room4", "-o", str(out), "--no-progress"]  # fmt: skip
+        assert main(argv) == 0
+        runs.append(str(out))
+    capsys.readouterr()
+    report = tmp_path / "cmp"
+    argv = ["eval", *runs, "--episodes", "2", "-o", str(report), "--json"]
+    assert main(argv) == 0
+    data = json.loads(capsys.readouterr().out)
+    rows = json.loads((report / "comparison.json").read_text())
+    assert len(rows) == 6 and {r["row"] for r in rows} >= {"multi-room room4", "multi-room even"}
+    for row in rows:
+        assert set(row["success"]) == {"ours", "vanilla-rl"}
+        assert all(0.0 <= v <= 1.0 for v in row["success"].values())
+    own = json.loads((report / "vanilla-rl" / "multi_room.json").read_text())["configurations"]
+    assert [r["success"] for r in own] == [r["success"]["vanilla-rl"] for r in rows]
+    assert "| configurations | multi-room room1 |" in (report / "comparison.md").read_text()
+    for png in data["plots"]:
+        assert Path(png).read_bytes()[:4] == b"\x89PNG"
+    assert {Path(p).name for p in data["plots"]} >= {"comparison.png", "learning_success_rate.png"}
+    assert main(["eval", runs[0], str(tmp_path / "missing")]) == 2
 
 
 def test_the_shipped_multi_room_policy_loads_and_solves_room_four():
