@@ -386,9 +386,9 @@ def plot_comparison(
         axis.bar(x + (i - (len(methods) - 1) / 2) * width, values, width, label=method)
     axis.set_xticks(x, [label for _, label, _ in rows], rotation=30, ha="right")
     axis.set_ylabel("success (%)")
-    axis.set_ylim(0, 105)
+    axis.set_ylim(0, 119)  # room above the bars for the legend
     axis.set_title(title)
-    axis.legend()
+    axis.legend(loc="upper center", ncol=len(methods))
     axis.grid(alpha=0.3, axis="y")
     figure.tight_layout()
     path = Path(path)
