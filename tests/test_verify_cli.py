@@ -175,3 +175,22 @@ def test_json_stays_parseable_with_the_progress_bar_on(models, capsys):
     assert main(["verify", str(models["good"]), *_builtin(*with_bar, "--json")]) == 0
     data = json.loads(capsys.readouterr().out)
     assert data["counts"]["verified"] == 2
+
+
+def test_procedural_library_tasks(tmp_path, capsys):
+    """TASKS = procedural:N: the generated library of `dataset build --library
+    procedural:N`, narrowed with --task; a model compiled from two of its tasks verifies
+    on those two and fails on a third it was not compiled for; unknown ids exit 2."""
+    from teamdfa.automata.procedural import generate_tasks
+
+    tasks = list(generate_tasks(5, seed=0))
+    embeddings = HashingEmbedder(DIM).embed([t.command for t in tasks[:2]])
+    model = save_model(compile_dfas([t.dfa for t in tasks[:2]], embeddings), tmp_path / "m")
+    picked = ["--task", tasks[0].id, "--task", tasks[1].id]
+    assert main(["verify", str(model), "procedural:5", *picked, *FAST]) == 0
+    assert "**VERIFIED**: 2 of 2" in capsys.readouterr().out
+    assert main(["verify", str(model), "procedural:5", "--task", tasks[2].id, *FAST]) == 1
+    capsys.readouterr()
+    assert main(["verify", str(model), "procedural:5", "--task", "procedural/nope", *FAST]) == 2
+    assert "unknown task ids ['procedural/nope'] in procedural:5" in capsys.readouterr().err
+    assert main(["verify", str(model), "procedural:x", *FAST]) == 2

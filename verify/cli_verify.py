@@ -2,7 +2,7 @@
 
 ``MODEL`` is a model folder (``teamdfa distill`` or :func:`teamdfa.extract.checkpoint.save_model`).
 ``TASKS`` is ``builtin`` (the built-in task library, optionally narrowed with ``--task ID``),
-a spec file (YAML/JSON; its ``description`` is the command, or give ``--command``), or a
+``procedural:N`` (the N generated tasks a ``--library procedural:N`` dataset holds), a spec file (YAML/JSON; its ``description`` is the command, or give ``--command``), or a
 folder of spec files. Each task goes through :func:`teamdfa.verify.checks.verify_task`;
 the table per task is printed as Markdown (``--json``: the JSON report) and, with
 ``--report DIR``, written to ``DIR/report.md``, ``DIR/report.json`` and side-by-side PNGs of
@@ -42,7 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("model", help="model folder")
     parser.add_argument(
-        "tasks", help="'builtin', a spec file (YAML/JSON) or a folder of spec files"
+        "tasks",
+        help="'builtin', 'procedural:N' (the generated library of `teamdfa dataset build "
+        "--library procedural:N`), a spec file (YAML/JSON) or a folder of spec files",
     )
     parser.add_argument(
         "--task",
@@ -173,8 +175,19 @@ def load_tasks(source: str, *, ids: list[str] | None = None) -> list:
         if unknown:
             raise CommandError(f"unknown task ids {unknown} (known: {', '.join(library.ids)})")
         return [library[i] for i in ids]
+    if source.startswith("procedural:"):
+        from teamdfa.extract.cli import _library
+
+        tasks = _library(source, CommandError)  # the tasks `dataset build --library` uses
+        if not ids:
+            return tasks
+        by_id = {t.id: t for t in tasks}
+        unknown = [i for i in ids if i not in by_id]
+        if unknown:
+            raise CommandError(f"unknown task ids {unknown} in {source}")
+        return [by_id[i] for i in ids]
     if ids:
-        raise CommandError("--task selects built-in tasks; use it with TASKS = 'builtin'")
+        raise CommandError("--task selects library tasks; use it with TASKS = 'builtin'")
     from .cli_automata import read_automaton
 
     path = Path(source)
