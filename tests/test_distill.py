@@ -350,13 +350,14 @@ def test_box_gain_uses_the_exact_jacobian():
     for k in range(3):
         auto = torch.func.jacrev(cell)(previous[k], k)
         torch.testing.assert_close(exact[k], auto, rtol=1e-6, atol=1e-9)
-    rows = exact.abs().sum(-1)
+    rows = exact.detach().abs().sum(-1)
     rng = np.random.default_rng(0)
     gain = _box_gain(model, events, projected, hidden, 0.5, samples=10**6, rng=rng)
     excess = torch.relu(rows - 0.5).sum(-1)  # per step; the penalty averages draws of it
-    assert float(excess.min()) - 1e-12 <= float(gain) <= float(excess.max()) + 1e-12
+    gain = float(gain.detach())
+    assert float(excess.min()) - 1e-12 <= gain <= float(excess.max()) + 1e-12
     zero = _box_gain(model, events, projected, hidden, float(rows.max()) + 1, 64, rng)
-    assert float(zero) == 0.0
+    assert float(zero.detach()) == 0.0
 
 
 def test_attractor_penalty_collapses_each_state_to_a_point(data, trained):
