@@ -38,6 +38,11 @@ from .model import Distiller
 
 __all__ = ["EvalConfig", "EvalReport", "evaluate", "plot_rollouts", "predict", "rollout"]
 
+#: Most logits (batch x steps x sub-tasks) one forward pass of :func:`predict` holds: a
+#: 1,000-task library has ~10^4 sub-task classes, and its 100x-length walks would
+#: otherwise ask for tens of GB at once.
+_LOGIT_BUDGET = 1 << 26
+
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -128,6 +133,8 @@ def predict(
     Returns:
         ``(N, T)`` int64 predicted sub-task classes.
     """
+    per_row = max(1, events.shape[1] * len(model.config.subtasks))
+    batch_size = max(1, min(batch_size, _LOGIT_BUDGET // per_row))
     model.eval()
     dtype = model.decoder.weight.dtype
     device = model.decoder.weight.device

@@ -595,3 +595,25 @@ def test_token_dropout_keeps_a_nonempty_prefix_in_order():
             values = moved[row, : lengths[row], 0]
             assert (values[1:] > values[:-1]).all()  # original order
             assert mask[row][(values - 6 * row).long()].all()  # only real tokens
+
+
+def test_predict_caps_the_logits_it_holds(data, trained, monkeypatch):
+    """A large library's long walks are decoded in row batches that fit the logit budget;
+    the predictions do not depend on the batching."""
+    from teamdfa.extract import distill_eval
+
+    rows = data.indices("test")[:40]
+    whole = distill_eval.predict(trained.model, data, data.events[rows], data.command[rows])
+    monkeypatch.setattr(distill_eval, "_LOGIT_BUDGET", 3 * data.events.shape[1])
+    calls = []
+    forward = type(trained.model).forward
+
+    def counted(self, *args, **kwargs):
+        calls.append(args[0].shape[0])
+        return forward(self, *args, **kwargs)
+
+    monkeypatch.setattr(type(trained.model), "forward", counted)
+    capped = distill_eval.predict(trained.model, data, data.events[rows], data.command[rows])
+    np.testing.assert_array_equal(capped, whole)
+    n_classes = len(trained.model.config.subtasks)
+    assert max(calls) == max(1, 3 // n_classes) and sum(calls) == len(rows)
