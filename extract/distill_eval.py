@@ -39,7 +39,7 @@ from .model import Distiller
 __all__ = ["EvalConfig", "EvalReport", "evaluate", "plot_rollouts", "predict", "rollout"]
 
 #: Most logits (batch x steps x sub-tasks) one forward pass of :func:`predict` holds: a
-#: 1,000-task library has ~10^4 sub-task classes, and its 100x-length walks would
+#: 1,000-task library has ~3,000 sub-task classes, and its 100x-length walks would
 #: otherwise ask for tens of GB at once.
 _LOGIT_BUDGET = 1 << 26
 
