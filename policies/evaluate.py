@@ -366,6 +366,17 @@ def write_comparison(
     return markdown
 
 
+def _save(figure, path: str | Path, **options) -> Path:
+    """Write a matplotlib figure to ``path`` (folders made), close it, return the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, **{"dpi": 120, **options})
+    plt.close(figure)
+    return path
+
+
 def plot_comparison(
     reports: dict[str, dict[str, list[EvalRow]]], path: str | Path, title: str = ""
 ) -> Path:
@@ -391,11 +402,7 @@ def plot_comparison(
     axis.legend(loc="upper center", ncol=len(methods))
     axis.grid(alpha=0.3, axis="y")
     figure.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
+    return _save(figure, path)
 
 
 def plot_learning_curves(
@@ -421,11 +428,7 @@ def plot_learning_curves(
     axis.legend()
     axis.grid(alpha=0.3)
     figure.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
+    return _save(figure, path)
 
 
 def plot_team_trajectory(stats, path: str | Path, *, title: str = "") -> Path:
@@ -454,7 +457,4 @@ def plot_team_trajectory(stats, path: str | Path, *, title: str = "") -> Path:
     axes.legend(fontsize=7, loc="upper right")
     outcome = "success" if bool(stats.success[0]) else "not done"
     axes.set_title(f"{title} ({outcome} in {int(stats.steps[0])} steps)", fontsize=9)
-    path = Path(path)
-    figure.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(figure)
-    return path
+    return _save(figure, path, dpi=110, bbox_inches="tight")
