@@ -429,13 +429,9 @@ def train(
                     loss = loss + cfg.stability_weight * weight * (same * drift).mean()
                 if saturation > 0 or contraction > 0:
                     unsaturated, gain = _attractor_terms(
-                        model, inputs, mb_projected, hidden, cfg.contraction_target
-                    )
-                    if cfg.contraction_norm == "linf":
-                        gain = _box_gain(
-                            model, inputs, mb_projected, hidden, cfg.contraction_target,
-                            cfg.contraction_samples, rng,
-                        )  # fmt: skip
+                        model, inputs, mb_projected, hidden, cfg.contraction_target,
+                        cfg.contraction_norm, cfg.contraction_samples, rng,
+                    )  # fmt: skip
                     loss = loss + weight * (saturation * unsaturated + contraction * gain)
                 if attractor > 0:
                     groups = part.task[:, None] * data.walk.table.shape[1] + part.states
@@ -633,16 +629,35 @@ def _learning_rate(cfg: TrainConfig, step: int) -> float:
     return floor + (cfg.lr - floor) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
-def _attractor_terms(model: Distiller, inputs, projected, hidden, target: float):
-    """``(mean(1 - x_k^2) + mean(1 - n_k^2), mean(relu(|J_k v|^2 - target^2)))`` over a
-    batch: ``inputs (B, T, n_events)``, ``projected (B, command_dim)``, ``hidden (B, T,
-    hidden)``; ``J_k v`` by a finite difference along a random unit ``v`` per step."""
+def _attractor_terms(
+    model: Distiller,
+    inputs,
+    projected,
+    hidden,
+    target: float,
+    norm: str = "random",
+    samples: int = 256,
+    rng: np.random.Generator | None = None,
+):
+    """``(unsaturated, gain)`` over a batch: ``inputs (B, T, n_events)``, ``projected (B,
+    command_dim)``, ``hidden (B, T, hidden)``. ``unsaturated`` is ``mean(1 - x_k^2) +
+    mean(1 - n_k^2)``; ``gain`` (see ``TrainConfig.contraction_norm``) is, for
+    ``"random"``, ``mean(relu(|J_k v|^2 - target^2))`` with ``J_k v`` a finite difference
+    along a random unit ``v`` per step, and for ``"linf"`` the row excess
+    ``sum_i relu(sum_j |J_ij| - target)`` of the exact Jacobian, averaged over ``samples``
+    visited steps drawn with ``rng``: every row that widens a box costs, not only the
+    widest."""
     batch, steps, _ = inputs.shape
     step_inputs = torch.cat([inputs, projected.unsqueeze(1).expand(batch, steps, -1)], dim=-1)
     start = model.initial_state.expand(batch, 1, -1)
     previous = torch.cat([start, hidden[:, :-1]], dim=1)
     _, update, candidate = model.gates(step_inputs, previous)
     unsaturated = (1 - hidden.pow(2)).mean() + (1 - candidate.pow(2)).mean()
+    if norm == "linf":
+        flat = previous.reshape(batch * steps, -1)
+        pick = torch.as_tensor(rng.integers(0, flat.shape[0], size=min(samples, flat.shape[0])))
+        jac = _jacobian(model, step_inputs.reshape(batch * steps, -1)[pick], flat[pick])
+        return unsaturated, torch.relu(jac.abs().sum(-1) - target).sum(-1).mean()
     direction = torch.randn_like(previous)
     direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     eps = 1e-2
@@ -664,20 +679,6 @@ def _jacobian(model: Distiller, inputs, previous):
     d_pre = reset.unsqueeze(-1) * w_n + (h_n * reset * (1 - reset)).unsqueeze(-1) * w_r
     d_candidate = ((1 - update) * (1 - candidate.pow(2))).unsqueeze(-1) * d_pre
     return torch.diag_embed(update) + d_update + d_candidate
-
-
-def _box_gain(model: Distiller, inputs, projected, hidden, target: float, samples: int, rng):
-    """The excess ``sum_i relu(sum_j |J_ij| - target)`` of the rows of the exact Jacobian,
-    averaged over ``samples`` random visited steps of a batch (shapes as
-    :func:`_attractor_terms`): every row that widens a box costs, not only the widest."""
-    batch, steps, _ = inputs.shape
-    step_inputs = torch.cat([inputs, projected.unsqueeze(1).expand(batch, steps, -1)], dim=-1)
-    start = model.initial_state.expand(batch, 1, -1)
-    previous = torch.cat([start, hidden[:, :-1]], dim=1)
-    flat = previous.reshape(batch * steps, -1)
-    pick = torch.as_tensor(rng.integers(0, flat.shape[0], size=min(samples, flat.shape[0])))
-    jac = _jacobian(model, step_inputs.reshape(batch * steps, -1)[pick], flat[pick])
-    return torch.relu(jac.abs().sum(-1) - target).sum(-1).mean()
 
 
 class _Batch(NamedTuple):

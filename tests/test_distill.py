@@ -333,7 +333,7 @@ def test_contraction_term_is_the_jacobian_gain():
 def test_box_gain_uses_the_exact_jacobian():
     """``_jacobian`` equals autograd's Jacobian of the cell; the linf penalty is its
     row sums of |J| above the target."""
-    from teamdfa.extract.distill import _box_gain, _jacobian
+    from teamdfa.extract.distill import _attractor_terms, _jacobian
 
     model = _token_model(2)
     events = model.one_hot(torch.tensor([[2, 0, 1]]))
@@ -352,11 +352,13 @@ def test_box_gain_uses_the_exact_jacobian():
         torch.testing.assert_close(exact[k], auto, rtol=1e-6, atol=1e-9)
     rows = exact.detach().abs().sum(-1)
     rng = np.random.default_rng(0)
-    gain = _box_gain(model, events, projected, hidden, 0.5, samples=10**6, rng=rng)
+    _, gain = _attractor_terms(model, events, projected, hidden, 0.5, "linf", 10**6, rng)
     excess = torch.relu(rows - 0.5).sum(-1)  # per step; the penalty averages draws of it
     gain = float(gain.detach())
     assert float(excess.min()) - 1e-12 <= gain <= float(excess.max()) + 1e-12
-    zero = _box_gain(model, events, projected, hidden, float(rows.max()) + 1, 64, rng)
+    _, zero = _attractor_terms(
+        model, events, projected, hidden, float(rows.max()) + 1, "linf", 64, rng
+    )
     assert float(zero.detach()) == 0.0
 
 
