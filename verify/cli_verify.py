@@ -2,7 +2,8 @@
 
 ``MODEL`` is a model folder (``teamdfa distill`` or :func:`teamdfa.extract.checkpoint.save_model`).
 ``TASKS`` is ``builtin`` (the built-in task library, optionally narrowed with ``--task ID``),
-``procedural:N`` (the N generated tasks a ``--library procedural:N`` dataset holds), a spec file (YAML/JSON; its ``description`` is the command, or give ``--command``), or a
+``procedural:N`` (the N generated tasks a ``--library procedural:N`` dataset holds), a
+spec file (YAML/JSON; its ``description`` is the command, or give ``--command``), or a
 folder of spec files. Each task goes through :func:`teamdfa.verify.checks.verify_task`;
 the table per task is printed as Markdown (``--json``: the JSON report) and, with
 ``--report DIR``, written to ``DIR/report.md``, ``DIR/report.json`` and side-by-side PNGs of
@@ -165,17 +166,7 @@ def load_tasks(source: str, *, ids: list[str] | None = None) -> list:
         CommandError: no such file or folder, an empty folder, unknown ids.
         SpecError: a malformed spec file (its message names the file and line).
     """
-    if source == "builtin":
-        from teamdfa.automata.library import load_library
-
-        library = load_library()
-        if not ids:
-            return list(library)
-        unknown = [i for i in ids if i not in library]
-        if unknown:
-            raise CommandError(f"unknown task ids {unknown} (known: {', '.join(library.ids)})")
-        return [library[i] for i in ids]
-    if source.startswith("procedural:"):
+    if source == "builtin" or source.startswith("procedural:"):
         from teamdfa.extract.cli import _library
 
         tasks = _library(source, CommandError)  # the tasks `dataset build --library` uses
@@ -184,10 +175,13 @@ def load_tasks(source: str, *, ids: list[str] | None = None) -> list:
         by_id = {t.id: t for t in tasks}
         unknown = [i for i in ids if i not in by_id]
         if unknown:
-            raise CommandError(f"unknown task ids {unknown} in {source}")
+            where = f"(known: {', '.join(by_id)})" if source == "builtin" else f"in {source}"
+            raise CommandError(f"unknown task ids {unknown} {where}")
         return [by_id[i] for i in ids]
     if ids:
-        raise CommandError("--task selects library tasks; use it with TASKS = 'builtin'")
+        raise CommandError(
+            "--task selects library tasks; use it with TASKS = 'builtin' or 'procedural:N'"
+        )
     from .cli_automata import read_automaton
 
     path = Path(source)
