@@ -25,6 +25,7 @@ _LAZY = {
     "rollout_command": "rollout",
     "EpisodeStats": "rollout",
     "or_aggregate": "rollout",
+    "RelayAggregator": "rollout",
     "evaluate_tasks": "evaluate",
     "EvalRow": "evaluate",
     "write_report": "evaluate",

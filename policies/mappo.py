@@ -66,6 +66,7 @@ from teamdfa.automata.ops import live_mask
 
 from .gnn import GNNConfig, TeamPolicy
 from .rollout import (
+    AGGREGATORS,
     RolloutError,
     SubtaskMap,
     TeamReasoner,
@@ -113,7 +114,9 @@ class MAPPOConfig:
     embedder: str = "minilm"
     """Command embedder: ``"minilm"`` (the bundled all-MiniLM-L6-v2) or ``"hashing"`` (tests)."""
     aggregate: str = "or"
-    """Event aggregation over neighbours for the GRU copies (``rollout.AGGREGATORS``)."""
+    """Event aggregation over neighbours for the GRU copies: a name of
+    ``rollout.AGGREGATORS`` (``"or"``, ``"own"``) or ``"relay"`` (store-and-forward,
+    ``rollout.RelayAggregator``: events also reach robots out of range when they fired)."""
     event_drop: float = 0.0
     """Probability of dropping each event bit the GRU copies see during training."""
     n_envs: int = 64
@@ -213,6 +216,11 @@ class MAPPOConfig:
             object.__setattr__(self, "gnn", GNNConfig(**self.gnn))
         if self.method not in METHODS:
             raise TrainError(f"MAPPOConfig.method must be one of {METHODS}, got {self.method!r}")
+        if self.aggregate not in (*AGGREGATORS, "relay"):
+            raise TrainError(
+                f"MAPPOConfig.aggregate must be one of {[*AGGREGATORS, 'relay']}, "
+                f"got {self.aggregate!r}"
+            )
         if self.embedder not in ("minilm", "hashing"):
             raise TrainError(f"MAPPOConfig.embedder must be minilm or hashing: {self.embedder!r}")
         for name in ("n_envs", "rollout_steps", "total_frames", "segment_steps"):

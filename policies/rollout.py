@@ -3,8 +3,9 @@
 Each robot ``r`` carries its own copy of the distiller GRU (paper, Sec. IV-C): its state
 ``x_r`` is stepped on the *aggregated* events ``p_bar_r = (+)({p_r'}_{r' in N_r u {r}})``,
 OR over the neighbours' event bits by default (:data:`AGGREGATORS`; any function
-``(events (B, N, E) bool, adjacency (B, N, N) bool) -> (B, N, E) bool`` plugs in), and the
-policy acts on ``(o_r, neighbours, x_r)``. The GRU never sees the environment's sub-task
+``(events (B, N, E) bool, adjacency (B, N, N) bool) -> (B, N, E) bool`` plugs in), or
+``"relay"`` (:class:`RelayAggregator`: store-and-forward, so an event also reaches robots
+that were out of range when it fired), and the policy acts on ``(o_r, neighbours, x_r)``. The GRU never sees the environment's sub-task
 and the policy never sees a sub-task id: it reads ``x_r``.
 
 Pieces:
@@ -53,6 +54,7 @@ from teamdfa.automata.library import Task
 __all__ = [
     "AGGREGATORS",
     "EpisodeStats",
+    "RelayAggregator",
     "RolloutError",
     "SubtaskMap",
     "TeamReasoner",
@@ -95,6 +97,63 @@ def own_events(events: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
 AGGREGATORS: dict[str, Aggregator] = {"or": or_aggregate, "own": own_events}
 
 
+class RelayAggregator:
+    """Store-and-forward event sharing: each robot keeps, per event, the latest step at
+    which it knows the event fired, and takes the newest of its neighbours' records every
+    step (one hop per step, as robots that meet exchange what they know). A robot's GRU
+    steps on an event when its record of that event gets newer: at once for its own and its
+    neighbours' events (what ``"or"`` delivers), later for events that fired out of range.
+
+    With ``"or"`` a carrier that was out of range when a scout found a target never learns
+    it (events fire once) and waits for good; the search-and-rescue policy spent most of its
+    failed episodes so. Several events learned in one step reach the GRU in the order they
+    fired (:attr:`times`), not in alphabet order, so a late report cannot fake an order
+    violation. An occurrence repeated while a robot was away reaches it once.
+
+    Stateful: one instance per :class:`TeamReasoner` (``aggregate="relay"`` makes one),
+    cleared per copy by :meth:`reset`.
+
+    Examples:
+        >>> relay = RelayAggregator()
+        >>> events = np.zeros((1, 3, 1), dtype=bool); events[0, 0, 0] = True
+        >>> chain = np.zeros((1, 3, 3), dtype=bool); chain[0, 1, 0] = chain[0, 0, 1] = True
+        >>> relay(events, chain)[0, :, 0].tolist()  # robot 2 is out of range
+        [True, True, False]
+        >>> chain[0, 1, 2] = chain[0, 2, 1] = True  # robot 2 meets robot 1 a step later
+        >>> relay(np.zeros_like(events), chain)[0, :, 0].tolist()
+        [False, False, True]
+    """
+
+    def __init__(self) -> None:
+        self.known: np.ndarray | None = None
+        """``(B, N, E)`` int64: the latest step each robot knows each event fired (-1: never)."""
+        self.times: np.ndarray | None = None
+        """``(B, N, E)`` int64: for the events delivered by the last call, when they fired."""
+        self._clock = 0
+
+    def reset(self, env_ids: np.ndarray | None = None) -> None:
+        """Forget everything (``env_ids`` None) or what the copies ``env_ids`` knew."""
+        if env_ids is None or self.known is None:
+            self.known = None
+        else:
+            self.known[np.asarray(env_ids)] = -1
+
+    def __call__(self, events: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+        events = np.asarray(events, dtype=bool)
+        adjacency = np.asarray(adjacency, dtype=bool)
+        if self.known is None or self.known.shape != events.shape:
+            self.known = np.full(events.shape, -1, dtype=np.int64)
+        self._clock += 1
+        own = np.where(events, self._clock, self.known)
+        # Newest record over the robot and its neighbours: (B, N, N, E) -> (B, N, E).
+        offered = np.where(adjacency[..., None], own[:, None, :, :], -1).max(axis=2)
+        merged = np.maximum(own, offered)
+        heard = merged > self.known
+        self.times = np.where(heard, merged, -1)
+        self.known = merged
+        return heard
+
+
 class TeamReasoner:
     """Per-robot copies of a frozen distiller GRU, stepped on aggregated events.
 
@@ -102,7 +161,10 @@ class TeamReasoner:
         model: the frozen :class:`teamdfa.extract.model.Distiller` (compiled or distilled).
         env_event_names: the environment's event columns; each is mapped onto the GRU's
             alphabet by name (columns the GRU does not know are ignored).
-        aggregate: ``"or"``, ``"own"``, or a function (see the module docstring).
+        aggregate: ``"or"``, ``"own"``, ``"relay"`` (a new :class:`RelayAggregator`), or a
+            function (see the module docstring); an object with a ``reset(env_ids)``
+            method is reset with the copies, and one with a ``times`` array orders the
+            events it delivers in one step by it.
         event_drop: probability of dropping each set event bit before the GRU sees it.
         seed: seed of the event-drop generator.
     """
@@ -116,9 +178,13 @@ class TeamReasoner:
         seed: int | None = None,
     ) -> None:
         if isinstance(aggregate, str):
-            if aggregate not in AGGREGATORS:
-                raise RolloutError(f"unknown aggregate {aggregate!r}; known: {sorted(AGGREGATORS)}")
-            aggregate = AGGREGATORS[aggregate]
+            if aggregate == "relay":
+                aggregate = RelayAggregator()
+            elif aggregate in AGGREGATORS:
+                aggregate = AGGREGATORS[aggregate]
+            else:
+                known = sorted([*AGGREGATORS, "relay"])
+                raise RolloutError(f"unknown aggregate {aggregate!r}; known: {known}")
         if not 0.0 <= event_drop <= 1.0:
             raise RolloutError(f"event_drop must be in [0, 1], got {event_drop!r}")
         self.model = model.eval()
@@ -177,6 +243,9 @@ class TeamReasoner:
         else:
             self.projected[torch.as_tensor(env_ids)] = projected
         ids = torch.as_tensor(np.asarray(env_ids), dtype=torch.long)
+        reset_aggregate = getattr(self.aggregate, "reset", None)
+        if reset_aggregate is not None:
+            reset_aggregate(None if len(ids) == self.state.shape[0] else np.asarray(env_ids))
         init = self.model.initial_state.to(self.dtype)
         self.state[ids] = init.expand(len(ids), self.state.shape[1], -1)
         no_event = torch.zeros(len(ids), self.state.shape[1], self.n_model_events, dtype=self.dtype)
@@ -218,7 +287,12 @@ class TeamReasoner:
         bits[..., self.no_event] = ~bits.any(axis=-1)
         if self.event_drop > 0:
             bits &= self.rng.random(bits.shape) >= self.event_drop
-        for inputs, active in _one_hot_steps(bits, self.no_event):
+        times = getattr(self.aggregate, "times", None)
+        order = None
+        if times is not None:
+            order = np.full(bits.shape, np.iinfo(np.int64).max, dtype=np.int64)
+            order[..., self._model_columns] = times[..., self._env_columns]
+        for inputs, active in _one_hot_steps(bits, self.no_event, order):
             inputs_t = torch.as_tensor(inputs, dtype=self.dtype, device=self.device)
             new = self._cell(inputs_t, self.state, self.projected)
             if active is None:
@@ -240,14 +314,15 @@ class TeamReasoner:
         return self.cell(x, state.reshape(B * N, -1)).reshape(B, N, -1)
 
 
-def _one_hot_steps(bits: np.ndarray, no_event: int):
+def _one_hot_steps(bits: np.ndarray, no_event: int, key: np.ndarray | None = None):
     """Split multi-hot GRU inputs into one-hot steps: ``[(inputs (..., E), active (...) | None)]``.
 
     A robot that hears several events in one environment step (its own and its
-    neighbours', OR-aggregated) steps its GRU once per event, in the GRU alphabet's order;
-    the others keep their state during the extra steps (``active`` False). The distiller
-    is trained, and a compiled GRU is exact, on one-hot (or all-zero, dropped) inputs
-    only: a multi-hot vector drove compiled GRUs into states of no automaton.
+    neighbours', OR-aggregated) steps its GRU once per event, in the GRU alphabet's order
+    (or by ascending ``key``, same shape as ``bits``, ties in alphabet order: a relay's
+    firing times); the others keep their state during the extra steps (``active`` False).
+    The distiller is trained, and a compiled GRU is exact, on one-hot (or all-zero,
+    dropped) inputs only: a multi-hot vector drove compiled GRUs into states of no automaton.
     """
     events = bits.copy()
     events[..., no_event] = False
@@ -255,7 +330,12 @@ def _one_hot_steps(bits: np.ndarray, no_event: int):
     if counts.max(initial=0) <= 1:
         return [(bits, None)]
     steps = []
-    order = np.cumsum(events, axis=-1)  # rank of each set bit among the robot's events
+    if key is None:
+        order = np.cumsum(events, axis=-1)  # rank of each set bit among the robot's events
+    else:  # rank by key among the set bits (unset bits sort last)
+        masked = np.where(events, key, np.iinfo(np.int64).max)
+        rank = np.argsort(np.argsort(masked, axis=-1, kind="stable"), axis=-1, kind="stable")
+        order = np.where(events, rank + 1, 0)
     first = bits.copy()
     first[events] = False
     first |= events & (order == 1)

@@ -10,6 +10,7 @@ from teamdfa.envs import make_batched
 from teamdfa.extract.compile import compile_dfa
 from teamdfa.policies.gnn import GNNConfig, TeamPolicy
 from teamdfa.policies.rollout import (
+    RelayAggregator,
     RolloutError,
     SubtaskMap,
     TeamReasoner,
@@ -38,6 +39,86 @@ def test_or_aggregate_matches_loops(b, n, e, seed):
                 if adjacency[i, r, j]:
                     expected[i, r] |= events[i, j]
     assert np.array_equal(or_aggregate(events, adjacency), expected)
+
+
+def _random_episode(rng, b, n, e, steps):
+    events = rng.random((steps, b, n, e)) < 0.15
+    adjacency = rng.random((steps, b, n, n)) < 0.3
+    adjacency |= np.swapaxes(adjacency, -1, -2)
+    return events, adjacency
+
+
+@settings(max_examples=30, deadline=None)
+@given(b=st.integers(1, 3), n=st.integers(1, 5), e=st.integers(1, 4), seed=st.integers(0, 999))
+def test_relay_delivers_what_or_does_and_each_firing_at_most_once(b, n, e, seed):
+    rng = np.random.default_rng(seed)
+    events, adjacency = _random_episode(rng, b, n, e, steps=12)
+    relay = RelayAggregator()
+    delivered = np.zeros((b, n, e), dtype=np.int64)
+    for k in range(len(events)):
+        heard = relay(events[k], adjacency[k])
+        assert not (or_aggregate(events[k], adjacency[k]) & ~heard).any()
+        assert (relay.times[heard] == k + 1).sum() == or_aggregate(events[k], adjacency[k]).sum()
+        delivered += heard
+    # A robot hears an event at most once per step in which it fired somewhere.
+    fired_steps = events.any(axis=2).sum(axis=0)  # (b, e)
+    assert (delivered <= fired_steps[:, None, :]).all()
+
+
+@settings(max_examples=20, deadline=None)
+@given(n=st.integers(2, 6), seed=st.integers(0, 999))
+def test_relay_floods_a_chain_one_hop_per_step(n, seed):
+    """On a path graph 0 - 1 - ... - n-1, robot r hears robot 0's event r - 1 steps later."""
+    rng = np.random.default_rng(seed)
+    adjacency = np.zeros((1, n, n), dtype=bool)
+    for r in range(n - 1):
+        adjacency[0, r, r + 1] = adjacency[0, r + 1, r] = True
+    event = int(rng.integers(3))
+    relay = RelayAggregator()
+    first = np.full(n, -1)
+    for k in range(n + 2):
+        events = np.zeros((1, n, 3), dtype=bool)
+        events[0, 0, event] = k == 0
+        heard = relay(events, adjacency)[0, :, event]
+        assert not (heard & (first >= 0)).any()  # once only
+        first[heard] = k
+    assert first.tolist() == [0] + [r - 1 for r in range(1, n)]
+
+
+def test_relay_forgets_on_reset_of_a_copy():
+    relay = RelayAggregator()
+    events = np.zeros((2, 2, 1), dtype=bool)
+    events[:, 0, 0] = True
+    relay(events, np.zeros((2, 2, 2), dtype=bool))
+    relay.reset(np.array([1]))
+    heard = relay(np.zeros_like(events), np.ones((2, 2, 2), dtype=bool))
+    assert heard[:, 1, 0].tolist() == [True, False]
+
+
+def test_relayed_events_reach_the_gru_in_firing_order():
+    """A robot out of range learns five search-and-rescue events at once; in alphabet order
+    "Target 2 lifted" would precede "Target 1 rescued" and break 1-first's order."""
+    task = LIBRARY["sar/1-first"]
+    model = compile_dfa(task.dfa, dtype=torch.float32)
+    env_events = model.config.events
+    word = ["Target 1 found", "Target 2 found", "Target 1 lifted", "Target 1 rescued",
+            "Target 2 lifted"]  # fmt: skip
+    for aggregate, expected in (("relay", task.dfa.run_labels(word)[-1]), ("or", None)):
+        reasoner = TeamReasoner(model, env_events, aggregate=aggregate)
+        reasoner.reset(reasoner.project(np.zeros((1, 2, model.config.embed_dim))))
+        apart = np.zeros((1, 2, 2), dtype=bool)
+        for event in word:
+            events = np.zeros((1, 2, len(env_events)), dtype=bool)
+            events[0, 0, env_events.index(event)] = True
+            reasoner.step(events, apart)
+        quiet = np.zeros((1, 2, len(env_events)), dtype=bool)
+        reasoner.step(quiet, ~np.eye(2, dtype=bool)[None])
+        names = [model.config.subtasks[int(c)] for c in reasoner.classes()[0]]
+        assert names[0] == task.dfa.run_labels(word)[-1]
+        if expected is not None:
+            assert names[1] == expected
+        else:  # "or" never tells robot 1
+            assert names[1] == task.dfa.run_labels([])[-1]
 
 
 @settings(max_examples=15, deadline=None)
