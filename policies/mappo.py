@@ -67,6 +67,7 @@ from teamdfa.automata.ops import live_mask
 from .gnn import GNNConfig, TeamPolicy
 from .rollout import (
     AGGREGATORS,
+    RELAYS,
     RolloutError,
     SubtaskMap,
     TeamReasoner,
@@ -115,8 +116,9 @@ class MAPPOConfig:
     """Command embedder: ``"minilm"`` (the bundled all-MiniLM-L6-v2) or ``"hashing"`` (tests)."""
     aggregate: str = "or"
     """Event aggregation over neighbours for the GRU copies: a name of
-    ``rollout.AGGREGATORS`` (``"or"``, ``"own"``) or ``"relay"`` (store-and-forward,
-    ``rollout.RelayAggregator``: events also reach robots out of range when they fired)."""
+    ``rollout.AGGREGATORS`` (``"or"``, ``"own"``) or of ``rollout.RELAYS`` (``"relay"``,
+    ``"relay-flood"``: store-and-forward, ``rollout.RelayAggregator``; events also reach
+    robots that were out of range when they fired)."""
     event_drop: float = 0.0
     """Probability of dropping each event bit the GRU copies see during training."""
     n_envs: int = 64
@@ -216,9 +218,9 @@ class MAPPOConfig:
             object.__setattr__(self, "gnn", GNNConfig(**self.gnn))
         if self.method not in METHODS:
             raise TrainError(f"MAPPOConfig.method must be one of {METHODS}, got {self.method!r}")
-        if self.aggregate not in (*AGGREGATORS, "relay"):
+        if self.aggregate not in (*AGGREGATORS, *RELAYS):
             raise TrainError(
-                f"MAPPOConfig.aggregate must be one of {[*AGGREGATORS, 'relay']}, "
+                f"MAPPOConfig.aggregate must be one of {[*AGGREGATORS, *RELAYS]}, "
                 f"got {self.aggregate!r}"
             )
         if self.embedder not in ("minilm", "hashing"):

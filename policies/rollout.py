@@ -97,6 +97,10 @@ def own_events(events: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
 AGGREGATORS: dict[str, Aggregator] = {"or": or_aggregate, "own": own_events}
 
 
+#: Named store-and-forward aggregators (:class:`RelayAggregator`): hops per step.
+RELAYS: dict[str, int] = {"relay": 1, "relay-flood": 1 << 30}
+
+
 class RelayAggregator:
     """Store-and-forward event sharing: each robot keeps, per event, the latest step at
     which it knows the event fired, and takes the newest of its neighbours' records every
@@ -110,8 +114,11 @@ class RelayAggregator:
     fired (:attr:`times`), not in alphabet order, so a late report cannot fake an order
     violation. An occurrence repeated while a robot was away reaches it once.
 
-    Stateful: one instance per :class:`TeamReasoner` (``aggregate="relay"`` makes one),
-    cleared per copy by :meth:`reset`.
+    ``hops > 1`` also forwards a record over up to ``hops`` links within a step (a
+    multi-hop radio network; ``n_agents - 1`` floods each connected component).
+
+    Stateful: one instance per :class:`TeamReasoner` (``aggregate="relay"`` makes one with
+    one hop, ``"relay-flood"`` one that floods), cleared per copy by :meth:`reset`.
 
     Examples:
         >>> relay = RelayAggregator()
@@ -124,7 +131,11 @@ class RelayAggregator:
         [False, False, True]
     """
 
-    def __init__(self) -> None:
+    def __init__(self, hops: int = 1) -> None:
+        if not isinstance(hops, int) or hops < 1:
+            raise RolloutError(f"RelayAggregator hops must be an int >= 1, got {hops!r}")
+        self.hops = hops
+        """Hops a record travels per step (1: robots that meet; more: multi-hop radio)."""
         self.known: np.ndarray | None = None
         """``(B, N, E)`` int64: the latest step each robot knows each event fired (-1: never)."""
         self.times: np.ndarray | None = None
@@ -144,10 +155,14 @@ class RelayAggregator:
         if self.known is None or self.known.shape != events.shape:
             self.known = np.full(events.shape, -1, dtype=np.int64)
         self._clock += 1
-        own = np.where(events, self._clock, self.known)
-        # Newest record over the robot and its neighbours: (B, N, N, E) -> (B, N, E).
-        offered = np.where(adjacency[..., None], own[:, None, :, :], -1).max(axis=2)
-        merged = np.maximum(own, offered)
+        merged = np.where(events, self._clock, self.known)
+        for _ in range(min(self.hops, events.shape[1] - 1)):
+            # Newest record over the robot and its neighbours: (B, N, N, E) -> (B, N, E).
+            offered = np.where(adjacency[..., None], merged[:, None, :, :], -1).max(axis=2)
+            update = np.maximum(merged, offered)
+            if np.array_equal(update, merged):
+                break
+            merged = update
         heard = merged > self.known
         self.times = np.where(heard, merged, -1)
         self.known = merged
@@ -178,12 +193,12 @@ class TeamReasoner:
         seed: int | None = None,
     ) -> None:
         if isinstance(aggregate, str):
-            if aggregate == "relay":
-                aggregate = RelayAggregator()
+            if aggregate in RELAYS:
+                aggregate = RelayAggregator(hops=RELAYS[aggregate])
             elif aggregate in AGGREGATORS:
                 aggregate = AGGREGATORS[aggregate]
             else:
-                known = sorted([*AGGREGATORS, "relay"])
+                known = sorted([*AGGREGATORS, *RELAYS])
                 raise RolloutError(f"unknown aggregate {aggregate!r}; known: {known}")
         if not 0.0 <= event_drop <= 1.0:
             raise RolloutError(f"event_drop must be in [0, 1], got {event_drop!r}")

@@ -66,15 +66,16 @@ def test_relay_delivers_what_or_does_and_each_firing_at_most_once(b, n, e, seed)
 
 
 @settings(max_examples=20, deadline=None)
-@given(n=st.integers(2, 6), seed=st.integers(0, 999))
-def test_relay_floods_a_chain_one_hop_per_step(n, seed):
-    """On a path graph 0 - 1 - ... - n-1, robot r hears robot 0's event r - 1 steps later."""
+@given(n=st.integers(2, 6), hops=st.integers(1, 6), seed=st.integers(0, 999))
+def test_relay_floods_a_chain_hops_per_step(n, hops, seed):
+    """On a path graph 0 - 1 - ... - n-1, robot r hears robot 0's event after
+    ceil(r / hops) - 1 steps."""
     rng = np.random.default_rng(seed)
     adjacency = np.zeros((1, n, n), dtype=bool)
     for r in range(n - 1):
         adjacency[0, r, r + 1] = adjacency[0, r + 1, r] = True
     event = int(rng.integers(3))
-    relay = RelayAggregator()
+    relay = RelayAggregator(hops=hops)
     first = np.full(n, -1)
     for k in range(n + 2):
         events = np.zeros((1, n, 3), dtype=bool)
@@ -82,7 +83,9 @@ def test_relay_floods_a_chain_one_hop_per_step(n, seed):
         heard = relay(events, adjacency)[0, :, event]
         assert not (heard & (first >= 0)).any()  # once only
         first[heard] = k
-    assert first.tolist() == [0] + [r - 1 for r in range(1, n)]
+    assert first.tolist() == [0] + [-(-r // hops) - 1 for r in range(1, n)]
+    with pytest.raises(RolloutError, match="hops"):
+        RelayAggregator(hops=0)
 
 
 def test_relay_forgets_on_reset_of_a_copy():
