@@ -13,6 +13,7 @@ Torch is imported inside the handlers only (the CLI starts fast).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 __all__ = ["register"]
@@ -74,6 +75,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     evaluate.add_argument("--episodes", type=int, default=None, help="episodes per row")
     evaluate.add_argument("--seed", type=int, default=0)
+    evaluate.add_argument(
+        "--aggregate",
+        default=None,
+        help="event sharing of the GRU copies instead of the checkpoint's own: or, own, "
+        "relay, relay-flood (e.g. an or-trained policy run with relay)",
+    )
     evaluate.set_defaults(handler=_eval)
 
     rollout = subparsers.add_parser("rollout", help="run a policy from a natural-language command")
@@ -190,6 +197,9 @@ def _eval(args: argparse.Namespace) -> int:
 
     checkpoints = list(args.checkpoint)
     loaded = [load_policy(c) for c in checkpoints]
+    if args.aggregate is not None:
+        for item in loaded:  # validated by MAPPOConfig
+            item.config = dataclasses.replace(item.config, aggregate=args.aggregate)
     scenarios = {item.config.scenario for item in loaded}
     if len(scenarios) > 1:
         raise TrainError(f"eval compares checkpoints of one scenario, got {sorted(scenarios)}")

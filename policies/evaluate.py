@@ -90,6 +90,8 @@ class EvalRow:
     violated: float | None = None
     """Fraction of episodes whose team events broke the task automaton (a dead state:
     search-and-rescue's ordering constraints); None where no team-level spec applies."""
+    aggregate: str = "or"
+    """How the GRU copies shared events (``MAPPOConfig.aggregate``: or, relay, ...)."""
 
 
 def evaluate_tasks(
@@ -182,6 +184,7 @@ def evaluate_tasks(
                 event_drop=event_drop,
                 setting=setting,
                 violated=None if stats.violated is None else float(stats.violated.mean()),
+                aggregate=cfg.aggregate,
             )
         )
     return rows

@@ -237,6 +237,12 @@ def test_cli_eval_compares_methods_side_by_side(tmp_path, capsys):
         assert Path(png).read_bytes()[:4] == b"\x89PNG"
     assert {Path(p).name for p in data["plots"]} >= {"comparison.png", "learning_success_rate.png"}
     assert main(["eval", runs[0], str(tmp_path / "missing")]) == 2
+    assert main(["eval", runs[0], "--aggregate", "xor"]) == 2
+    assert "aggregate" in capsys.readouterr().err
+    argv = ["eval", runs[0], "--aggregate", "relay", "--episodes", "1", "-o", str(report / "r")]
+    assert main([*argv, "--json"]) == 0
+    rows = json.loads((report / "r" / "multi_room.json").read_text())["configurations"]
+    assert {r["aggregate"] for r in rows} == {"relay"}
 
 
 def test_the_shipped_multi_room_policy_loads_and_solves_room_four():
