@@ -6,7 +6,8 @@ assigned bay. Every target has a *report*, a position every robot observes from 
 start (a casualty call), and lies hidden within ``report_radius`` of it. A target is
 *found* for good once a scout comes within ``sensing_radius``; until then no robot
 observes the target itself. A carrier within
-``attach_radius`` of a found target is attached to it (to its nearest one only); a
+``attach_radius`` of a found target is attached to it (to its nearest one only) and
+stays attached within ``hold_radius`` (a grasp, not a proximity test); a
 target is *lifted* while ``carriers_to_lift`` carriers are attached together, and
 then moves with the mean displacement of its attached carriers. A lifted target
 within ``bay_radius`` of its bay is *rescued* and stays there.
@@ -71,6 +72,11 @@ class SearchRescueConfig(ArenaConfig):
     """A scout this close to a target finds it; robots this close see a rescue."""
     attach_radius: float = 0.3
     """A carrier this close to a found target is attached to it (metres)."""
+    hold_radius: float | None = 0.45
+    """An attached carrier stays attached while this close (metres; grasp hysteresis:
+    a carrier that drifts a few centimetres mid-carry does not drop the target, as the
+    carry needs the carriers' velocities in step). None: ``attach_radius``, attachment
+    recomputed from scratch every step."""
     carriers_to_lift: int = 2
     """Carriers that must be attached together for a target to move."""
     bay_radius: float = 0.3
@@ -100,6 +106,11 @@ class SearchRescueConfig(ArenaConfig):
             raise EnvConfigError(
                 f"n_robots {self.n_robots} with {scouts} scouts leaves fewer carriers than "
                 f"carriers_to_lift={self.carriers_to_lift}"
+            )
+        if self.hold_radius is not None and not self.hold_radius >= self.attach_radius:
+            raise EnvConfigError(
+                f"hold_radius {self.hold_radius} must be at least attach_radius "
+                f"{self.attach_radius} (or None)"
             )
         if self.attach_radius <= self.robot_radius:
             raise EnvConfigError(
@@ -277,10 +288,13 @@ class SearchRescue(Scenario):
 
     def _attachment(self, distance):
         """``(attached (E, N, T), lifted (E, T))`` from the robot-target distances: a
-        carrier is attached to its nearest found, unrescued target within reach."""
+        carrier is attached to its nearest found, unrescued target within reach
+        (``attach_radius``, or ``hold_radius`` for one attached already)."""
         cfg = self.config
         T = cfg.n_targets
         attached = np.less(distance, cfg.attach_radius)
+        if cfg.hold_radius is not None and cfg.hold_radius > cfg.attach_radius:
+            attached |= self.attached & np.less(distance, cfg.hold_radius)
         attached &= self._is_carrier
         # Per copy, repeated per robot: one row copy, not a broadcast over a short axis.
         eligible = self.found & ~self.rescued
@@ -342,6 +356,7 @@ class SearchRescue(Scenario):
         self.points[ids, :T] = self.target_pos[ids]
         self.physics.set_state(ids, pos)
         self._sense()
+        self.attached[ids] = False  # staged from scratch: no grasp held over
         attached, now_lifted = self._attachment(self.point_dist[..., :T])
         self.attached[ids] = attached[ids]
         self.lifted[ids] = now_lifted[ids]

@@ -362,12 +362,16 @@ def _one_hot_steps(bits: np.ndarray, no_event: int, key: np.ndarray | None = Non
 
 # ------------------------------------------------------------------- sub-task mapping
 def env_subtask_weights(
-    label: str, scenario: str, env_subtasks: Sequence[str], env_config=None
+    label: str, scenario: str, env_subtasks: Sequence[str], env_config=None, team_label=None
 ) -> np.ndarray:
     """``(n_env_subtasks,)`` weights: the environment reward(s) a library sub-task means.
 
-    Zero weights (no shaped reward) for waiting sub-tasks (``"Hold position"``, ``"Wait for
-    a found target"``, ``"Constraint violated"``, search-and-rescue's ``"Task complete"``).
+    Zero weights (no shaped reward) for waiting sub-tasks (``"Hold position"``,
+    ``"Constraint violated"``, search-and-rescue's ``"Task complete"``). A search-and-rescue
+    carrier's ``"Wait for a found target"`` is rewarded, given the ``team_label`` of the
+    state, for nearing the reports of the targets the team is searching for: that is where
+    the next target turns up, so the carriers hear its ``found`` event and are near it
+    (with no reward they idled anywhere, often out of range of every scout).
     ``"Task complete"`` in the navigation scenarios keeps the ``"go to goal"`` reward: a
     robot that heard a teammate's ``Goal`` event must still reach its own goal.
     """
@@ -412,7 +416,10 @@ def env_subtask_weights(
         carry = re.fullmatch(r"Carry target (\d+) to bay \d+", text)
         if carry:
             return add(f"carry target {carry.group(1)} to bay")
-        if text in ("Hold position", "Wait for a found target", "Constraint violated"):
+        if text == "Wait for a found target":
+            searched = re.findall(r"Search for target (\d+)", str(team_label or ""))
+            return add(*(f"find target {i}" for i in searched)) if searched else weights
+        if text in ("Hold position", "Constraint violated"):
             return weights
         if text == "Task complete":
             return weights
@@ -475,7 +482,7 @@ class SubtaskMap:
                             raise RolloutError(f"task {task.id!r} has roles; pass roles")
                         label = dict(task.role_labels)[roles[r]][q]
                     weights[t, r, c] = env_subtask_weights(
-                        label, task.scenario, env_subtasks, env_config
+                        label, task.scenario, env_subtasks, env_config, task.dfa.labels[q]
                     )
         return cls(weights, tuple(task.id for task in tasks), depth, dead)
 

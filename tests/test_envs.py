@@ -23,6 +23,7 @@ from teamdfa.envs import (
 )
 from teamdfa.envs.render import ffmpeg_available
 from teamdfa.envs.retrieve_flag import FLAG_AT_HOME, FLAG_CARRIED, FLAG_DELIVERED
+from teamdfa.envs.search_rescue import TARGET_HIDDEN, TARGET_LIFTED
 
 EVENT_NAMES = {
     "multi_room": ("Yellow switch", "Orange switch", "Violet switch", "Goal", "No event"),
@@ -379,6 +380,25 @@ def test_search_rescue_hidden_targets_lift_and_rescue():
         assert not (core.lifted[0] & ~core.found[0]).any()
     assert core.rescued[0].all() and result.success[0]
     assert set(EVENT_NAMES["search_rescue"][:-1]) <= seen
+
+
+@pytest.mark.parametrize("hold", [None, 0.45])
+def test_search_rescue_grasp_holds_within_hold_radius(hold):
+    """A lifted target stays lifted while its carriers drift out to 0.4 m (between
+    attach_radius 0.3 and hold_radius 0.45), and only then; a new grasp still needs 0.3."""
+    core = make_scenario("search_rescue", n_envs=1, seed=2, hold_radius=hold)
+    core.stage_targets([0], [[TARGET_LIFTED, TARGET_HIDDEN]])
+    assert core.lifted[0, 0]
+    carriers = np.flatnonzero(core.attached[0, :, 0])
+    target = core.target_pos[0, 0].copy()
+    pos = core.pos.copy()
+    away = pos[0, carriers] - target
+    pos[0, carriers] = target + 0.4 * away / np.linalg.norm(away, axis=-1, keepdims=True)
+    core.physics.set_state(np.array([0]), pos)
+    core.step(np.zeros((1, core.n_agents, 2)), autoreset=False)
+    assert core.lifted[0, 0] == (hold is not None)
+    with pytest.raises(EnvConfigError, match="hold_radius"):
+        make_scenario("search_rescue", hold_radius=0.2)
 
 
 def test_search_rescue_reports_are_observed_and_a_scout_there_finds_the_target():

@@ -164,14 +164,17 @@ def test_every_library_subtask_maps_to_an_environment_reward(task_id):
     classes = tuple(str(label) for label in dict.fromkeys(task.dfa.labels))
     roles = scenario_roles(env)
     sub_map = SubtaskMap.build([task], classes, env.subtasks, env.n_agents, roles, env.config)
-    waiting = {"Hold position", "Wait for a found target", "Constraint violated", "Task complete"}
+    waiting = {"Hold position", "Constraint violated", "Task complete"}
     for c, name in enumerate(classes):
         for r in range(env.n_agents):
             label = (
                 task.role_view(task.dfa.states[classes.index(name)])[roles[r]] if roles else name
             )
             total = sub_map.weights[0, r, c].sum()
-            assert total == pytest.approx(0.0 if (roles and label in waiting) else 1.0), (name, r)
+            idle = label in waiting or (label == "Wait for a found target" and "Search" not in name)
+            assert total == pytest.approx(0.0 if (roles and idle) else 1.0), (name, r)
+            if label == "Wait for a found target" and "Search for target 1" in name:
+                assert sub_map.weights[0, r, c, env.subtasks.index("find target 1")] > 0
     if task.scenario == "retrieve_flag":
         assert set(env.config.task_flags) <= set(env.config.flags)
 
