@@ -1,4 +1,4 @@
-"""Optional compiled kernel for :mod:`.product`: the breadth-first product search, in numba.
+"""Optional compiled kernels for :mod:`.product`: the product searches, in numba.
 
 The automata layer depends on numpy alone; with the ``fast`` extra
 (``pip install teamdfa[fast]``, numba) a large exploration of one or two
@@ -7,6 +7,17 @@ compiled by numba, which expands the remaining states one by one, exactly as
 the numpy batches would: FIFO order, events in alphabet order, a new state
 numbered on its first appearance. The result (numbering, table, parents) is the
 numpy path's, which stays the reference and the fallback.
+
+A plain product of two DFAs (no stop predicate, no parents) has a second
+kernel pair, :func:`_reach_pairs` then :func:`_number_pairs`, which numbers the
+reachable pairs in lexicographic order of ``(q_first, q_second)`` instead of
+breadth-first order, so that both passes can work one first-component row at
+a time: the states ``(p, q)`` of one row ``p`` have their successors on event
+``e`` in the one row ``first[p, e]``, and the visited and id entries of those
+few rows stay in cache, where a breadth-first loop reads the whole
+``n_first * n_second`` id map at random (a memory-bound loop once that map
+outgrows the second-level cache). :mod:`.product` reproduces that numbering with
+numpy when numba is off.
 
 numba is imported by :func:`load`, which :mod:`.product` calls only once the
 process has done about a second of such searches with numpy (importing numba
@@ -28,7 +39,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["HAVE_NUMBA", "disabled", "load", "load_seconds", "loaded"]
+__all__ = ["HAVE_NUMBA", "disabled", "load", "load_pairs", "load_seconds", "loaded"]
 
 
 def _findable(name: str) -> bool:
@@ -43,6 +54,8 @@ HAVE_NUMBA = _findable("numba")
 
 #: The compiled kernel once :func:`load` succeeded, ``False`` once it failed, else ``None``.
 _kernel: Callable | bool | None = None
+#: The compiled :func:`_reach_pairs` and :func:`_number_pairs`, compiled with ``_kernel``.
+_pair_kernels: tuple[Callable, Callable] | None = None
 _load_seconds: float | None = None
 _lock = threading.Lock()  # one thread imports and compiles; the others wait for it
 
@@ -69,7 +82,7 @@ def load() -> Callable | None:
     on-disk cache); any exception there, or numba's ``NUMBA_DISABLE_JIT``, turns
     the kernel off for the rest of the process.
     """
-    global _kernel, _load_seconds
+    global _kernel, _pair_kernels, _load_seconds
     if disabled():
         return None
     if _kernel is None:
@@ -77,7 +90,7 @@ def load() -> Callable | None:
             if _kernel is None:
                 start = time.perf_counter()
                 try:
-                    kernel = _compile()
+                    kernels = _compile()
                 except Exception as error:  # any failure means the numpy path, never a crash
                     _kernel = False
                     warnings.warn(
@@ -87,13 +100,21 @@ def load() -> Callable | None:
                         stacklevel=2,
                     )
                 else:
-                    if kernel:
+                    if kernels:
                         _load_seconds = time.perf_counter() - start
-                    _kernel = kernel
+                        _pair_kernels = kernels[1:]
+                        _kernel = kernels[0]
+                    else:
+                        _kernel = False
     return _kernel or None
 
 
-def _compile() -> Callable | bool:
+def load_pairs() -> tuple[Callable, Callable] | None:
+    """The compiled ``(_reach_pairs, _number_pairs)``, or None; loads them as :func:`load` does."""
+    return _pair_kernels if load() is not None else None
+
+
+def _compile() -> tuple[Callable, Callable, Callable] | bool:
     import numba
     from numba import types
 
@@ -105,12 +126,40 @@ def _compile() -> Callable | bool:
         tables, tables, types.int64, types.int64, i32, i64, i32, i32, i64, i64, i32,
         types.int64, types.int64, types.int64, types.boolean, types.boolean, types.boolean,
     )  # fmt: skip
+    _overload_trailing_zeros()
+    u8, u64 = types.uint8[::1], types.uint64[::1]
+    n = types.int64
+    reach_signature = types.int64(tables, tables, n, n, n, n, n, u8, u64, u8, i32)
+    number_signature = types.int64(tables, tables, n, n, n, u8, i32, i32, i32, i32)
+    functions = (
+        (signature, _breadth_first),
+        (reach_signature, _reach_pairs),
+        (number_signature, _number_pairs),
+    )
     options = {"nogil": True, "cache": True}
     try:
-        return numba.njit(signature, **options)(_breadth_first)
+        return tuple(numba.njit(sig, **options)(fn) for sig, fn in functions)
     except RuntimeError:  # "cannot cache function ...: no locator available": no writable dir
         options["cache"] = False
-        return numba.njit(signature, **options)(_breadth_first)
+        return tuple(numba.njit(sig, **options)(fn) for sig, fn in functions)
+
+
+def _overload_trailing_zeros() -> None:
+    """Give :func:`_trailing_zeros` numba's count-trailing-zeros intrinsic, once."""
+    global _overloaded
+    if _overloaded:
+        return
+    from numba.cpython.unsafe.numbers import trailing_zeros
+    from numba.extending import overload
+
+    @overload(_trailing_zeros)
+    def _compiled_trailing_zeros(word):
+        return lambda word: trailing_zeros(word)
+
+    _overloaded = True
+
+
+_overloaded = False
 
 
 def _breadth_first(
@@ -196,3 +245,148 @@ def _breadth_first(
                 table[row + event] = found
         head += 1
     return head, count
+
+
+def _reach_pairs(
+    first: np.ndarray,
+    second: np.ndarray,
+    n_events: int,
+    n_first: int,
+    n_second: int,
+    initial_first: int,
+    initial_second: int,
+    visited: np.ndarray,
+    pending: np.ndarray,
+    queued: np.ndarray,
+    queue: np.ndarray,
+) -> int:
+    """Mark the pairs reachable from ``(initial_first, initial_second)``; returns their number.
+
+    A worklist of first-component rows: a row ``p`` is queued while it has pending
+    (found, not yet expanded) states, and expanding it takes all of them at once,
+    so that on each event its successors fall in the single row ``first[p, e]``.
+
+    Args:
+        first, second: the components' successor tables, flattened
+            ``(n_i * n_events,)`` read-only ``int32``.
+        n_events, n_first, n_second: the number of events and of component states.
+        initial_first, initial_second: the initial pair.
+        visited: ``(n_first * n_second,)`` ``uint8`` zeros; on return, 1 at the
+            code ``p * n_second + q`` of every reachable pair.
+        pending: ``(n_first * words,)`` ``uint64`` zeros, ``words = ceil(n_second / 64)``:
+            one bit row per first-component state (all zero again on return).
+        queued: ``(n_first,)`` ``uint8`` zeros (all zero again on return).
+        queue: ``(n_first,)`` ``int32`` scratch: a ring of the queued rows.
+    """
+    # Unsigned indices: numba then skips the negative-index wraparound on every access.
+    width = np.uint64(n_events)
+    radix = np.uint64(n_second)
+    words = (n_second + 63) // 64
+    per_row = np.uint64(words)
+    one, six, low_bits = np.uint64(1), np.uint64(6), np.uint64(63)
+    rows = np.empty(n_second, np.uint64)  # the pending states of the row being expanded
+    target_row = np.empty(n_events, np.uint64)  # first[p, e], for each event e
+    target_code = np.empty(n_events, np.uint64)  # first[p, e] * n_second
+    p0, q0 = np.uint64(initial_first), np.uint64(initial_second)
+    visited[p0 * radix + q0] = 1
+    pending[p0 * per_row + (q0 >> six)] |= one << (q0 & low_bits)
+    queue[0] = initial_first
+    queued[p0] = 1
+    head, size, count = 0, 1, 1
+    while size > 0:
+        p = np.uint64(queue[head])
+        head = head + 1 if head + 1 < n_first else 0
+        size -= 1
+        queued[p] = 0
+        taken = 0
+        base = p * per_row
+        for w in range(words):
+            word = pending[base + np.uint64(w)]
+            if word:
+                pending[base + np.uint64(w)] = 0
+                offset = np.uint64(w) << six
+                while word:
+                    rows[taken] = offset + np.uint64(_trailing_zeros(word))
+                    taken += 1
+                    word &= word - one
+        start = p * width
+        for e in range(n_events):
+            x = np.uint64(first[start + np.uint64(e)])
+            target_row[e] = x
+            target_code[e] = x * radix
+        for i in range(taken):
+            b = rows[i] * width
+            for e in range(n_events):
+                y = np.uint64(second[b + np.uint64(e)])
+                code = target_code[e] + y
+                if not visited[code]:
+                    visited[code] = 1
+                    count += 1
+                    x = target_row[e]
+                    pending[x * per_row + (y >> six)] |= one << (y & low_bits)
+                    if not queued[x]:
+                        queued[x] = 1
+                        tail = head + size
+                        queue[tail if tail < n_first else tail - n_first] = np.int32(x)
+                        size += 1
+    return count
+
+
+def _number_pairs(
+    first: np.ndarray,
+    second: np.ndarray,
+    n_events: int,
+    n_first: int,
+    n_second: int,
+    visited: np.ndarray,
+    ids: np.ndarray,
+    first_states: np.ndarray,
+    second_states: np.ndarray,
+    table: np.ndarray,
+) -> int:
+    """Number the ``visited`` pairs in code order and fill their table; returns their number.
+
+    Args:
+        first, second, n_events, n_first, n_second: as for :func:`_reach_pairs`.
+        visited: its result.
+        ids: ``(n_first * n_second,)`` ``int32`` scratch; on return, the number of
+            every visited code (other entries undefined).
+        first_states, second_states: ``(count,)`` ``int32``: the pairs, in code order.
+        table: flattened ``(count * n_events,)`` ``int32`` product table.
+    """
+    width = np.uint64(n_events)
+    radix = np.uint64(n_second)
+    count = 0
+    code = 0
+    for p in range(n_first):
+        for q in range(n_second):
+            if visited[code]:
+                ids[code] = count
+                first_states[count] = p
+                second_states[count] = q
+                count += 1
+            code += 1
+    # The states of one row p are consecutive: their successors on event e all
+    # lie in the row first[p, e] of ``ids``.
+    target_code = np.empty(n_events, np.uint64)
+    current = np.uint64(n_first)  # the row of target_code (none yet)
+    row = np.uint64(0)
+    for i in range(count):
+        x = np.uint64(first_states[i])
+        if x != current:
+            current = x
+            start = x * width
+            for e in range(n_events):
+                target_code[e] = np.uint64(first[start + np.uint64(e)]) * radix
+        b = np.uint64(second_states[i]) * width
+        for e in range(n_events):
+            event = np.uint64(e)
+            table[row + event] = ids[target_code[e] + np.uint64(second[b + event])]
+        row += width
+    return count
+
+
+def _trailing_zeros(word) -> int:
+    """The index of the lowest set bit of a nonzero ``uint64`` (compiled: one instruction)."""
+    word = int(word)
+    return (word & -word).bit_length() - 1

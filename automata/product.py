@@ -15,6 +15,16 @@ order, so product state ``i`` is the ``i``-th state in shortlex order of its
 least access word: the same exploration gives :mod:`.search` its shortest,
 lexicographically least counterexamples and :func:`.ops.canonical` its numbering.
 
+:func:`product` of two DFAs (the common case: ``&``, ``|``, ``^``, ``-``) numbers
+its states differently: in code order, i.e. in lexicographic order of the pairs
+of component states (:func:`_pairs_in_code_order`). That numbering needs no
+breadth-first order, so the compiled kernels can find the reachable pairs and
+fill the table one first-component row at a time: the successors of the states
+``(p, q)`` on an event ``e`` all lie in the row ``first[p, e]``, whose few
+visited and id entries stay in cache, where a breadth-first loop reads a map
+over all ``n_first * n_second`` codes at random (memory-bound). Without numba,
+numpy marks the reachable codes level by level and numbers them the same way.
+
 With numba installed (the ``fast`` extra), a search of one or two components
 over a dense visited array that has found :data:`_COMPILED_AFTER` states hands
 its queue to a compiled loop (:mod:`._kernels`) that expands the states one by
@@ -49,6 +59,7 @@ Examples:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -106,8 +117,11 @@ def product(
 
     Returns:
         A DFA whose states are the reachable tuples of component states, named
-        and labelled by the tuples of the components' names and labels, numbered in
-        breadth-first order from the tuple of initial states.
+        and labelled by the tuples of the components' names and labels. The
+        states of a product of two DFAs are numbered in lexicographic order of
+        their pairs of component states (so the initial pair is in general not
+        state 0); those of other products in breadth-first order from the tuple
+        of initial states (events in alphabet order).
 
     Examples:
         >>> from teamdfa.automata.dfa import DFA
@@ -126,8 +140,13 @@ def product(
             raise SpecError(f"product operands must be DFAs, got {type(d).__name__}", item=d)
     events, tables = align(dfas, alphabet=alphabet)
     accept_fn = _acceptance(accept, len(dfas))
-    result = explore(tables, [d.initial for d in dfas], parents=False)
-    components = result.components([d.n_states for d in dfas])
+    initials = [d.initial for d in dfas]
+    sizes = [d.n_states for d in dfas]
+    if len(dfas) == 2:
+        table, components, initial = _pairs_in_code_order(tables, initials)
+    else:
+        result = explore(tables, initials, parents=False)
+        table, components, initial = result.table, result.components(sizes), 0
     masks = [np.take(d.accepting_mask(), c) for d, c in zip(dfas, components, strict=True)]
     accepting_mask = np.array(accept_fn(masks), dtype=bool)
     accepting_mask.setflags(write=False)
@@ -142,8 +161,8 @@ def product(
     return DFA._unchecked(
         events=events,
         states=names,
-        table=result.table,
-        initial=0,
+        table=table,
+        initial=initial,
         accepting=IndexSet(accepting_mask),
         labels=labels,
     )
@@ -203,6 +222,202 @@ def align(
             table[:, j] = identity if column is None else d.table[:, column]
         tables.append(table)
     return events, tables
+
+
+def _pairs_in_code_order(
+    tables: Sequence[np.ndarray], initials: Sequence[int]
+) -> tuple[np.ndarray, list[np.ndarray], int]:
+    """The reachable part of a product of two DFAs, its states in code order.
+
+    State ``i`` is the ``i``-th reachable pair ``(p, q)`` in lexicographic order
+    (ascending code ``p * n_second + q``), so the initial pair is in general not
+    state 0. Over a dense code space the compiled kernels
+    (:func:`._kernels._reach_pairs`, :func:`._kernels._number_pairs`) expand one
+    first-component row at a time; without them numpy marks the reachable codes
+    level by level (:func:`_reachable_codes`) and numbers them the same way. A
+    hashed code space takes the breadth-first :func:`explore` and sorts.
+
+    Returns:
+        ``(table, [first_states, second_states], initial)``: the ``(n, n_events)``
+        ``int32`` product table, the read-only ``int32`` component states of every
+        product state, and the number of the initial pair.
+    """
+    global _numpy_work
+    n_first, n_second = (int(t.shape[0]) for t in tables)
+    n_events = int(tables[0].shape[1])
+    universe = n_first * n_second
+    if universe > _DENSE_LIMIT:
+        return _sorted_exploration(explore(tables, initials, parents=False))
+    initial_code = int(initials[0]) * n_second + int(initials[1])
+    ids = np.empty(universe, dtype=np.int32)  # the number of every reachable code
+    kernels = _pair_kernels()
+    if kernels is not None:
+        reach, number = kernels
+        first, second = (_read_only_flat(t) for t in tables)
+        visited = np.zeros(universe, dtype=np.uint8)
+        count = reach(
+            first,
+            second,
+            n_events,
+            n_first,
+            n_second,
+            int(initials[0]),
+            int(initials[1]),
+            visited,
+            np.zeros(n_first * ((n_second + 63) // 64), dtype=np.uint64),
+            np.zeros(n_first, dtype=np.uint8),
+            np.empty(n_first, dtype=np.int32),
+        )
+        states = [np.empty(count, dtype=np.int32) for _ in range(2)]
+        table = np.empty((count, n_events), dtype=np.int32)
+        number(first, second, n_events, n_first, n_second, visited, ids, *states, table.reshape(-1))
+    else:
+        first = np.asarray(tables[0], dtype=np.int64) * n_second
+        second = np.asarray(tables[1], dtype=np.int64)
+        buffers = _Buffers(n_events)
+        reachable = _reachable_codes(first, second, initial_code, buffers)
+        np.cumsum(reachable, dtype=np.int32, out=ids)
+        ids -= 1  # at a reachable code: the number of reachable codes before it
+        codes = np.flatnonzero(reachable)
+        count = codes.size
+        rows = codes // n_second
+        columns = codes - rows * n_second
+        # Successor codes batch by batch, their ids straight into the table; the
+        # states are sorted, so a batch reads few rows of ``ids``.
+        table = np.empty((count, n_events), dtype=np.int32)
+        for lo in range(0, count, buffers.batch):
+            hi = min(count, lo + buffers.batch)
+            successors = buffers.successors(first, second, rows[lo:hi], columns[lo:hi])
+            np.take(ids, successors, out=table[lo:hi], mode="clip")
+        states = [rows.astype(np.int32), columns.astype(np.int32)]
+        if not _kernels.disabled():
+            _numpy_work += count  # unlocked: a lost update only delays loading numba
+    for array in states:
+        array.setflags(write=False)
+    return table, states, int(ids[initial_code])
+
+
+def _reachable_codes(
+    first: np.ndarray, second: np.ndarray, initial: int, buffers: _Buffers
+) -> np.ndarray:
+    """``(n_first * n_second,)`` bool mask of the codes reachable from ``initial``.
+
+    Args:
+        first: ``(n_first, n_events)`` ``int64`` successor table times ``n_second``.
+        second: ``(n_second, n_events)`` ``int64`` successor table.
+        buffers: scratch for the batches.
+
+    Breadth-first by levels in numpy, in batches; a level small enough for
+    :data:`_SCALAR_FRONTIER` is expanded by a scalar loop instead (depth first,
+    while the pending states stay few), so deep products do not pay numpy's
+    per-call overhead once per level. Only the set matters, not the order.
+    """
+    n_second, n_events = second.shape
+    universe = first.shape[0] * n_second
+    visited = np.zeros(universe, dtype=bool)
+    visited[initial] = True
+    fresh = None  # the successors of a large level
+    frontier = np.array([initial], dtype=np.int64)
+    limit = _SCALAR_FRONTIER // max(n_events, 1) + 1
+    while frontier.size:
+        if frontier.size <= limit:
+            frontier = _reach_scalar(first, second, visited, frontier.tolist(), limit)
+            continue
+        if frontier.size * n_events * 16 >= universe:
+            # A large level: mark every successor, then take the marked codes not
+            # yet visited with a few passes over the code space (no compaction).
+            if fresh is None:
+                fresh = np.zeros(universe, dtype=bool)
+            for lo in range(0, frontier.size, buffers.batch):
+                codes = frontier[lo : lo + buffers.batch]
+                rows = codes // n_second
+                successors = buffers.successors(first, second, rows, codes - rows * n_second)
+                fresh[successors.reshape(-1)] = True
+            np.greater(fresh, visited, out=fresh)  # marked and not visited
+            frontier = np.flatnonzero(fresh)
+            visited |= fresh
+            fresh[:] = False
+            continue
+        found = []
+        for lo in range(0, frontier.size, buffers.batch):
+            codes = frontier[lo : lo + buffers.batch]
+            rows = codes // n_second
+            successors = buffers.successors(first, second, rows, codes - rows * n_second)
+            successors = successors.reshape(-1)
+            unseen = np.logical_not(np.take(visited, successors))
+            new = np.compress(unseen, successors)
+            visited[new] = True  # later batches skip them; this one may repeat them
+            found.append(new)
+        new = np.concatenate(found)
+        new.sort()  # then drop repeats (np.unique hashes first: slower on many small levels)
+        frontier = new[np.concatenate(([True], new[1:] != new[:-1]))] if new.size else new
+    return visited
+
+
+class _Buffers:
+    """Scratch rows for the successor codes of batches of pairs, reused by every batch."""
+
+    def __init__(self, n_events: int) -> None:
+        self.batch = max(1, _BATCH_SUCCESSORS // max(n_events, 1))
+        self.rows = np.empty((self.batch, n_events), dtype=np.int64)
+        self.other = np.empty((self.batch, n_events), dtype=np.int64)
+
+    def successors(self, first, second, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
+        """``(m, n_events)`` codes of the successors of pairs ``(rows, columns)`` (m <= batch)."""
+        m = rows.shape[0]
+        out, other = self.rows[:m], self.other[:m]
+        # mode="clip": the states are in range, and "raise" gathers into a temporary.
+        np.take(first, rows, axis=0, out=out, mode="clip")
+        np.take(second, columns, axis=0, out=other, mode="clip")
+        out += other
+        return out
+
+
+def _reach_scalar(first, second, visited, pending: list[int], limit: int) -> np.ndarray:
+    """Mark what ``pending`` reaches, depth first, until more than ``limit`` states pend."""
+    n_second, n_events = second.shape
+    first_view = memoryview(np.ascontiguousarray(first).reshape(-1))
+    second_view = memoryview(np.ascontiguousarray(second).reshape(-1))
+    seen = memoryview(visited)
+    while pending and len(pending) <= limit:
+        row, column = divmod(pending.pop(), n_second)
+        a, b = row * n_events, column * n_events
+        for e in range(n_events):
+            code = first_view[a + e] + second_view[b + e]
+            if not seen[code]:
+                seen[code] = True
+                pending.append(code)
+    return np.array(pending, dtype=np.int64)
+
+
+def _sorted_exploration(found: Exploration) -> tuple[np.ndarray, list[np.ndarray], int]:
+    """:func:`_pairs_in_code_order`'s result from a breadth-first exploration (sorting it)."""
+    order = np.argsort(found.codes, kind="stable")
+    renumber = np.empty(order.size, dtype=np.int32)
+    renumber[order] = np.arange(order.size, dtype=np.int32)
+    table = renumber[found.table[order]]
+    states = [c[order] for c in found.states]
+    for array in states:
+        array.setflags(write=False)
+    return table, states, int(renumber[0])
+
+
+def _pair_kernels():
+    """The compiled code-order kernels, or None while numpy is the better choice.
+
+    As for the breadth-first kernel (:data:`_COMPILED_LOAD`), numba is loaded once
+    this process has found enough states with numpy; the choice is made before
+    the search, which then runs on one path.
+    """
+    if _kernels.disabled() or (not _kernels.loaded() and _numpy_work < _COMPILED_LOAD):
+        return None
+    return _kernels.load_pairs()
+
+
+def _read_only_flat(table: np.ndarray) -> np.ndarray:
+    flat = np.ascontiguousarray(table, dtype=np.int32).reshape(-1)  # a view when possible
+    flat.setflags(write=False)  # the kernels' signature: read-only tables
+    return flat
 
 
 # ------------------------------------------------------------------- exploration
@@ -857,16 +1072,17 @@ def _acceptance(accept: Accept, k: int) -> Callable[[list[np.ndarray]], np.ndarr
             )
 
         return scalar_accept
+    # Pairwise ufunc calls: ``ufunc.reduce`` of a list first stacks it into a copy.
     if accept == "and":
-        return lambda masks: np.logical_and.reduce(masks)
+        return lambda masks: functools.reduce(np.logical_and, masks)
     if accept == "or":
-        return lambda masks: np.logical_or.reduce(masks)
+        return lambda masks: functools.reduce(np.logical_or, masks)
     if accept == "xor":
-        return lambda masks: np.logical_xor.reduce(masks)
+        return lambda masks: functools.reduce(np.logical_xor, masks)
     if accept == "diff":
         if k == 1:
             return lambda masks: masks[0].copy()
-        return lambda masks: masks[0] & ~np.logical_or.reduce(masks[1:])
+        return lambda masks: masks[0] & ~functools.reduce(np.logical_or, masks[1:])
     raise SpecError(
         f"accept must be 'and', 'or', 'xor', 'diff' or a callable, got {accept!r}", item=accept
     )

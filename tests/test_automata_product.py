@@ -74,11 +74,10 @@ def test_commutative_and_associative(pair, c):
 
 @SETTINGS
 @given(pair=dfa_pairs())
-def test_product_is_reachable_and_in_bfs_order(pair):
+def test_product_is_reachable_and_in_pair_order(pair):
     a, b = pair
     p = a & b
-    assert reference_bfs_order(p) == list(range(p.n_states))
-    # Exactly the reachable pairs (plain BFS over pairs).
+    # Exactly the reachable pairs (plain BFS over pairs), in lexicographic order.
     seen, queue = {(a.initial, b.initial)}, [(a.initial, b.initial)]
     for x, y in queue:
         for e in range(a.n_events):
@@ -86,8 +85,13 @@ def test_product_is_reachable_and_in_bfs_order(pair):
             if t not in seen:
                 seen.add(t)
                 queue.append(t)
-    found = {(a.states.index(s[0]), b.states.index(s[1])) for s in p.states}
-    assert found == seen
+    found = [(a.states.index(s[0]), b.states.index(s[1])) for s in p.states]
+    assert found == sorted(seen)
+    assert found[p.initial] == (a.initial, b.initial)
+    # Products of one or of three DFAs keep the breadth-first numbering.
+    for other in (product(a), product(a, b, a)):
+        assert other.initial == 0
+        assert reference_bfs_order(other) == list(range(other.n_states))
 
 
 @SETTINGS
@@ -111,9 +115,10 @@ def test_explore_deep_chain_mixes_scalar_and_vector_paths():
 def test_large_sparse_product_uses_hash_map(make):
     a = make(5000, 3, seed=0)  # 2.5e7 pairs: above the dense visited-array limit
     p = a & a  # only the diagonal is reachable
-    order = reference_bfs_order(a)
+    order = sorted(reference_bfs_order(a))  # a product of two: in pair order
     assert p.states == tuple((a.states[q], a.states[q]) for q in order)
-    assert reference_bfs_order(p) == list(range(p.n_states))
+    assert np.array_equal(p.table, np.searchsorted(order, a.table[order]))
+    assert p.states[p.initial] == (a.states[a.initial],) * 2
 
 
 @SETTINGS

@@ -6,7 +6,8 @@ once numba is installed. These tests hand every search to it from the first stat
 finds with ``TEAMDFA_NO_NUMBA=1``: numbering, tables, parents, component states,
 names, labels and accepting sets, on random pairs over aligned alphabets (events
 missing from one operand), with the storage grown mid-search, and with a stop
-predicate. Skipped without numba.
+predicate; and that the kernels behind products of two DFAs (numbered in pair
+order) build what numpy builds. Skipped without numba.
 """
 
 import importlib
@@ -158,6 +159,36 @@ def test_stop_predicates_find_the_same_state(pair, data):
     # Up to the hit, everything found agrees (the numpy path may find more after it).
     n = min(fast.codes.size, slow.codes.size)
     assert np.array_equal(fast.codes[:n], slow.codes[:n])
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    sizes=st.tuples(st.integers(1, 200), st.integers(1, 200)),
+    events=st.integers(1, 5),
+    initials=st.tuples(st.integers(0, 199), st.integers(0, 199)),
+    seed=st.integers(0, 2**16),
+)
+def test_pair_kernels_match_the_numpy_path(sizes, events, initials, seed):
+    # Rows of up to four 64-bit words, partial last words, any initial pair.
+    a = random_dfa(sizes[0], events, seed=seed)
+    b = random_dfa(sizes[1], events, seed=seed + 1)
+    a = a.replace(initial=initials[0] % a.n_states)
+    b = b.replace(initial=initials[1] % b.n_states)
+    calls = []
+    reach, number = _kernels.load_pairs()
+
+    def spy(name, kernel):
+        def call(*args):
+            calls.append(name)
+            return kernel(*args)
+
+        return call
+
+    with mock.patch.object(_kernels, "_pair_kernels", (spy("reach", reach), spy("number", number))):
+        fast, slow = both_paths(lambda: product(a, b, accept="or"))
+    assert calls == ["reach", "number"]  # the compiled path ran, once
+    assert_same_dfa(fast, slow)
+    assert slow.states[slow.initial] == (a.initial, b.initial)
 
 
 def test_large_seeded_product_uses_the_kernel_by_default():

@@ -3,8 +3,8 @@
 :func:`teamdfa.automata.product.product` keeps the state names and labels of a product
 as :class:`~teamdfa.automata.dfa.TupleNames` and its accepting set as an
 :class:`~teamdfa.automata.dfa.IndexSet`, built on first use. These tests check that
-such a DFA is observably the DFA a plain breadth-first product with tuples and a
-frozenset builds (equality both ways, hashing, JSON, spec text, pickling,
+such a DFA is observably the DFA a plain product with tuples and a frozenset
+builds (equality both ways, hashing, JSON, spec text, pickling,
 minimization), and they force the vectorized exploration (batches, duplicate
 successors, the hash-map visited set) onto the small automata hypothesis draws, which
 the scalar path would otherwise take.
@@ -55,7 +55,11 @@ def vector_path(batch: int = 3, hashed: bool = False):
 
 
 def eager_product(dfas_, accept="and") -> DFA:
-    """The reachable product by a plain FIFO BFS over tuples, through the public constructor."""
+    """The reachable product by a plain FIFO BFS over tuples, through the public constructor.
+
+    Numbered as :func:`product` documents: a product of two DFAs in lexicographic
+    order of its pairs of state indices, any other in FIFO breadth-first order.
+    """
     events = tuple(dict.fromkeys(e for d in dfas_ for e in d.events))
     rows = [d.table.tolist() for d in dfas_]
 
@@ -66,17 +70,17 @@ def eager_product(dfas_, accept="and") -> DFA:
         )
 
     start = tuple(d.initial for d in dfas_)
-    order, index = [start], {start: 0}
-    table = []
+    order, found = [start], {start}
     for q in order:  # grows while iterating: FIFO
-        row = []
         for event in events:
             target = step(q, event)
-            if target not in index:
-                index[target] = len(order)
+            if target not in found:
+                found.add(target)
                 order.append(target)
-            row.append(index[target])
-        table.append(row)
+    if len(dfas_) == 2:
+        order.sort()
+    index = {q: i for i, q in enumerate(order)}
+    table = [[index[step(q, event)] for event in events] for q in order]
     fn = ACCEPT[accept] if isinstance(accept, str) else accept
     accepting = [
         i
@@ -89,7 +93,7 @@ def eager_product(dfas_, accept="and") -> DFA:
         events=events,
         states=tuple(names),
         table=np.array(table, dtype=np.int32).reshape(len(order), len(events)),
-        initial=0,
+        initial=index[start],
         accepting=frozenset(accepting),
         labels=tuple(labels),
     )
@@ -143,8 +147,9 @@ def _check_equal_to_eager(make, eager: DFA) -> None:
 def test_vectorized_product_equals_eager_construction(pair, accept, batch):
     eager = eager_product(pair, accept)
     _check_equal_to_eager(lambda: product(*pair, accept=accept), eager)  # scalar path
-    with vector_path(batch):
-        _check_equal_to_eager(lambda: product(*pair, accept=accept), eager)
+    for hashed in (False, True):
+        with vector_path(batch, hashed=hashed):
+            _check_equal_to_eager(lambda: product(*pair, accept=accept), eager)
 
 
 @settings(max_examples=25, deadline=None)
@@ -210,17 +215,20 @@ def test_product_of_two_thousand_state_dfas_equals_eager_tuples():
     assert p.n_states > 20_000  # several batches, duplicates within batches
     eager_names = tuple(zip(p.states._index[0].tolist(), p.states._index[1].tolist(), strict=True))
     assert p.states == eager_names
+    assert list(eager_names) == sorted(eager_names)  # the states are indices: pair order
+    assert eager_names[p.initial] == (a.initial, b.initial)
     fresh = product(a, b, accept="diff")
     assert fresh == DFA(
         events=p.events,
         states=eager_names,
         table=p.table.copy(),
-        initial=0,
+        initial=p.initial,
         accepting=frozenset(np.flatnonzero(p.accepting_mask()).tolist()),
     )
-    # the numbering is the plain FIFO BFS one
-    with vector_path(batch=1 << 16):
-        assert product(a, b, accept="diff") == fresh
+    # the same numbering through the numpy batches and through the sorted exploration
+    for hashed in (False, True):
+        with vector_path(batch=1 << 16, hashed=hashed):
+            assert product(a, b, accept="diff") == fresh
 
 
 # ------------------------------------------------------------- the lazy containers
