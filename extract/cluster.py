@@ -4,19 +4,32 @@ Algorithm (after Omlin & Giles 1996 and Wang et al. 2018, "An empirical evaluati
 extraction from recurrent neural networks", with the refinement of Weiss et al. 2018's
 partitioning in mind):
 
-1. **Explore** (:func:`explore`): breadth-first over the GRU, one batched cell step per
-   layer for every frontier state and every alphabet symbol. A successor within
-   ``merge_distance`` (Euclidean) of a known state *with the same decoded label* is that
-   state (hidden states never repeat exactly, so rounding never closes; distance-based
-   merging does); otherwise it is new. When ``max_states`` is reached, the successors of
-   the unexpanded states go to their nearest known state of the same label.
-2. **Cluster** within each decoder-label group (k-means from scikit-learn, over-clustered:
-   ``clusters_per_label`` per group). Clustering across labels is what merges states:
-   states of one DFA state can lie further apart than states of two different ones.
-3. **Refine**: a cluster whose members disagree on a successor cluster (beyond
-   ``conflict_tolerance``) is split by successor, until transition-consistent; the
-   remaining disagreements are majority votes, reported as :class:`Conflict` (never "the
-   last observed transition wins").
+1. **Explore** (:func:`explore`): one batched cell step per round for every new
+   representative and every alphabet symbol. A successor within ``merge_distance``
+   (Euclidean) of a known state *with the same decoded label* is that state (hidden
+   states never repeat exactly, so rounding never closes; distance-based merging does);
+   otherwise it waits to become one. Waiting states are promoted by uniform cost, the
+   cost of a word being its *drift*, the steps that show no label new to the word: a
+   trained GRU's state drifts a little on every symbol it ignores, and breadth-first
+   layers over a large alphabet fill any budget with such copies long before the deep
+   states (the third flag, the second rescue) are reached, while the GRU stays closest
+   to its training on the short, purposeful words. When ``max_states`` is reached, the
+   waiting successors go to their nearest known state of the same label.
+2. **Cluster** within each decoder-label group: k-means from scikit-learn,
+   over-clustering it (``clusters_per_label`` per group, 8 by default; the trap of
+   k = number of spec states is that it merges states), or the group itself
+   (``clusters_per_label=1``: the coarsest start, no seed dependence; refinement then
+   splits exactly what the explored transitions tell apart). Clustering across labels is
+   what merges states: states of one DFA state can lie further apart than states of two
+   different ones. Over-clustered DFA states come back together in step 4.
+3. **Refine** (Moore's partition refinement on the explored graph, i.e. grouping the
+   states by their label trajectories, a Nerode-style signature): a cluster whose
+   members disagree on a successor cluster is split by successor, until
+   transition-consistent, unless at least ``1 - conflict_tolerance`` of its members
+   agree (default 5%: a trained GRU's far-drifted states flip a label now and then;
+   a cluster of fewer than 20 members is split on any disagreement). The remaining
+   disagreements are majority votes, reported as :class:`Conflict` (never "the last
+   observed transition wins").
 4. **Quotient and minimize** with :func:`teamdfa.automata.minimize.minimize` (``by="labels"``).
 
 Examples:
@@ -51,10 +64,11 @@ class Conflict:
 
     Attributes:
         state: the extracted (minimized) state whose members disagreed.
-        access_word: a shortest explored word reaching that state.
+        access_word: an explored word reaching that state (of its first-explored member).
         event: the symbol.
         votes: ``((successor state, number of explored members), ...)``, largest first;
-            the first is the transition taken.
+            the first is the transition taken (``-1``: a successor that only minority
+            votes reached, so not a state of the DFA).
     """
 
     state: int
@@ -71,8 +85,9 @@ class Exploration:
         hidden: ``(N, H)`` representative hidden states; row 0 is the initial state.
         labels: ``(N,)`` decoded sub-task indices.
         successors: ``(N, A)`` index of the representative each symbol leads to.
-        access: ``(N,)`` parent representative (-1 for the root) and ``access_symbol``
-            ``(N,)`` the symbol from the parent: the BFS tree, i.e. shortest access words.
+        parent: ``(N,)`` parent representative (-1 for the root) and ``access_symbol``
+            ``(N,)`` the symbol from the parent: the exploration tree (parents come
+            before children), whose words are the cheapest in :func:`explore`'s order.
         closed: whether the BFS closed within ``max_states`` (no successor mapped by force).
         n_steps: GRU cell steps used.
     """
@@ -86,7 +101,7 @@ class Exploration:
     n_steps: int
 
     def access_word(self, index: int) -> tuple[int, ...]:
-        """Symbol indices of the BFS-tree word reaching representative ``index``."""
+        """Symbol indices of the exploration-tree word reaching representative ``index``."""
         word = []
         while self.parent[index] >= 0:
             word.append(int(self.access_symbol[index]))
@@ -120,21 +135,39 @@ def explore(
     max_states: int = 2000,
     max_depth: int | None = None,
 ) -> Exploration:
-    """Batched BFS over the GRU's hidden states with distance-based deduplication.
+    """Uniform-cost exploration of the GRU's hidden states with distance-based dedup.
+
+    Every representative is stepped on every symbol (one batched cell step per round). A
+    successor within ``merge_distance`` (Euclidean) of a representative with the same
+    decoded label is that representative (hidden states never repeat exactly, so rounding
+    never closes; distance-based merging does); the others wait, and become
+    representatives in order of their *drift*: the number of steps of their word that
+    reached no label new to the word, then its length. A step to a label the word has
+    not shown yet costs nothing; one that keeps the label (a symbol the state ignores,
+    after which a trained GRU's state only drifts) or returns to an earlier one costs
+    one. So the budget goes first to every state reachable by words that show a new
+    label at every step, however deep, then to those with one, two, ... other steps,
+    instead of filling breadth-first layers with drifted copies of the first states.
+    Each round promotes the waiting successors of the cheapest (drift, length), greedily
+    deduplicated among themselves.
 
     Args:
         system: the GRU for one command; its ``events`` are the symbols explored.
-        merge_distance: a successor this close (Euclidean) to a known state with the same
-            label is that state.
-        max_states: at most this many representatives; then the BFS stops and unexpanded
-            states' successors go to the nearest known state of their label.
-        max_depth: stop after this many BFS layers (same fallback); ``None`` = no limit.
+        merge_distance: a successor this close to a known state with the same label is
+            that state; the exploration closes when every successor is.
+        max_states: at most this many representatives; then the waiting successors go
+            to their nearest representative of the same label (of any label if none has
+            it).
+        max_depth: representatives have access words of at most this length (deeper
+            successors go to their nearest representative); ``None`` = no limit.
 
     Returns:
         The :class:`Exploration`.
     """
     n_symbols = len(system.events)
     capacity = max(1, int(max_states))
+    deepest = np.inf if max_depth is None else int(max_depth)
+    threshold = float(merge_distance) ** 2
     hidden = np.empty((capacity, system.hidden_size))
     hidden[0] = system.initial_hidden()
     labels = np.empty(capacity, dtype=np.int64)
@@ -142,52 +175,47 @@ def explore(
     successors = np.full((capacity, n_symbols), -1, dtype=np.int64)
     parent = np.full(capacity, -1, dtype=np.int64)
     access_symbol = np.full(capacity, -1, dtype=np.int64)
-    count, frontier, depth, steps = 1, np.array([0]), 0, 0
-    threshold = float(merge_distance) ** 2
-    closed = True
-    while frontier.size:
-        if count >= capacity or (max_depth is not None and depth >= max_depth):
-            closed = False
-            break
-        sources = np.repeat(frontier, n_symbols)
-        symbols = np.tile(np.arange(n_symbols), frontier.size)
+    depth = np.zeros(capacity, dtype=np.int64)
+    drift = np.zeros(capacity, dtype=np.int64)
+    shown = np.zeros((capacity, len(system.subtasks)), dtype=bool)  # labels on the word
+    shown[0, labels[0]] = True
+    pool = _Pool(system.hidden_size)
+    count, promoted, steps = 1, np.array([0]), 0
+    while True:
+        pool.approach(hidden[promoted], labels[promoted], promoted)
+        sources = np.repeat(promoted, n_symbols)
+        symbols = np.tile(np.arange(n_symbols), promoted.size)
         nxt = system.step_symbols(hidden[sources], symbols)
+        steps += sources.size
         nxt_labels = system.labels(nxt)
-        steps += sources.size
-        target, _ = _nearest(nxt, nxt_labels, hidden[:count], labels[:count], threshold)
-        start = count
-        # New states, deduplicated among themselves greedily in BFS order within each
-        # label group (deterministic).
-        fresh = np.flatnonzero(target < 0)
-        for label in np.unique(nxt_labels[fresh]):
-            pending = fresh[nxt_labels[fresh] == label]
-            while pending.size and count < capacity:
-                i = pending[0]
-                hidden[count], labels[count] = nxt[i], label
-                parent[count], access_symbol[count] = sources[i], symbols[i]
-                close = ((nxt[pending] - nxt[i]) ** 2).sum(1) <= threshold
-                close[0] = True
-                target[pending[close]] = count
-                pending = pending[~close]
-                count += 1
-        unplaced = target < 0
-        if unplaced.any():
-            closed = False
-            target[unplaced] = _nearest(
-                nxt[unplaced], nxt_labels[unplaced], hidden[:count], labels[:count], np.inf
-            )[0]
-        successors[sources, symbols] = target
-        frontier = np.arange(start, count)
-        depth += 1
-    if frontier.size:
-        # Budget spent: step the unexpanded states once and map their successors to the
-        # nearest known state of the same label (of any label if none has it).
-        sources = np.repeat(frontier, n_symbols)
-        symbols = np.tile(np.arange(n_symbols), frontier.size)
-        nxt = system.step_symbols(hidden[sources], symbols)
-        steps += sources.size
-        successors[sources, symbols] = _nearest(
-            nxt, system.labels(nxt), hidden[:count], labels[:count], np.inf
+        near, d2 = _nearest(nxt, nxt_labels, hidden[:count], labels[:count], np.inf)
+        cost = drift[sources] + shown[sources, nxt_labels]
+        pool.add(nxt, nxt_labels, sources, symbols, near, d2, cost)
+        placed = pool.d2 <= threshold
+        successors[pool.source[placed], pool.symbol[placed]] = pool.near[placed]
+        pool.keep(~placed)
+        promotable = depth[pool.source] + 1 <= deepest
+        if not pool.size or count >= capacity or not promotable.any():
+            break
+        chosen = _cheapest(pool, promotable, depth, capacity - count, threshold)
+        promoted = np.arange(count, count + chosen.size)
+        hidden[promoted], labels[promoted] = pool.hidden[chosen], pool.label[chosen]
+        parent[promoted], access_symbol[promoted] = pool.source[chosen], pool.symbol[chosen]
+        depth[promoted] = depth[pool.source[chosen]] + 1
+        drift[promoted] = pool.cost[chosen]
+        shown[promoted] = shown[pool.source[chosen]]
+        shown[promoted, labels[promoted]] = True
+        successors[pool.source[chosen], pool.symbol[chosen]] = promoted
+        count += chosen.size
+        rest = np.ones(pool.size, dtype=bool)
+        rest[chosen] = False
+        pool.keep(rest)
+    closed = not pool.size
+    if pool.size:
+        # Budget spent: the rest go to the nearest representative of the same label (of
+        # any label if none has it).
+        successors[pool.source, pool.symbol] = _nearest(
+            pool.hidden, pool.label, hidden[:count], labels[:count], np.inf
         )[0]
     return Exploration(
         hidden=hidden[:count].copy(),
@@ -208,7 +236,7 @@ def cluster_extract(
     max_states: int = 2000,
     max_depth: int | None = None,
     clusters_per_label: int = 8,
-    conflict_tolerance: float = 0.0,
+    conflict_tolerance: float = 0.05,
     exploration: Exploration | None = None,
 ) -> ClusterOutcome:
     """Extract a DFA (labels = sub-task names, no accepting states) by clustering.
@@ -219,7 +247,8 @@ def cluster_extract(
             are transition-consistent).
         merge_distance, max_states, max_depth: see :func:`explore`.
         clusters_per_label: k-means clusters per decoder-label group (over-clustering;
-            refinement and minimization merge what should be one state).
+            refinement and minimization merge what should be one state); ``1``: start
+            from the label groups.
         conflict_tolerance: a cluster is split on an event unless at least
             ``1 - conflict_tolerance`` of its members agree on the successor; ``0`` =
             split until unanimous.
@@ -264,6 +293,67 @@ def cluster_extract(
 
 
 # ------------------------------------------------------------------------ helpers
+class _Pool:
+    """The successors :func:`explore` has not placed yet, as parallel arrays."""
+
+    def __init__(self, hidden_size: int) -> None:
+        self.hidden = np.empty((0, hidden_size))
+        self.label = np.empty(0, dtype=np.int64)
+        self.source = np.empty(0, dtype=np.int64)
+        self.symbol = np.empty(0, dtype=np.int64)
+        self.near = np.empty(0, dtype=np.int64)
+        self.d2 = np.empty(0)
+        self.cost = np.empty(0, dtype=np.int64)
+
+    @property
+    def size(self) -> int:
+        return int(self.label.size)
+
+    def add(self, hidden, label, source, symbol, near, d2, cost) -> None:
+        self.hidden = np.concatenate([self.hidden, hidden])
+        self.label = np.concatenate([self.label, label])
+        self.source = np.concatenate([self.source, source])
+        self.symbol = np.concatenate([self.symbol, symbol])
+        self.near = np.concatenate([self.near, near])
+        self.d2 = np.concatenate([self.d2, d2])
+        self.cost = np.concatenate([self.cost, cost])
+
+    def keep(self, mask: np.ndarray) -> None:
+        for name in ("hidden", "label", "source", "symbol", "near", "d2", "cost"):
+            setattr(self, name, getattr(self, name)[mask])
+
+    def approach(self, hidden: np.ndarray, labels: np.ndarray, index: np.ndarray) -> None:
+        """New representatives ``index`` (their ``hidden`` states and ``labels``): update
+        each waiting successor's nearest representative of its label."""
+        if not self.size:
+            return
+        near, d2 = _nearest(self.hidden, self.label, hidden, labels, np.inf)
+        closer = d2 < self.d2
+        self.near[closer] = index[near[closer]]
+        self.d2[closer] = d2[closer]
+
+
+def _cheapest(
+    pool: _Pool, promotable: np.ndarray, depth: np.ndarray, room: int, threshold: float
+) -> np.ndarray:
+    """The waiting successors to promote: those of the smallest (drift, length), oldest
+    first, at most ``room``; one within ``merge_distance`` of an earlier one of its label
+    waits (the next round places it there)."""
+    length = depth[pool.source] + 1
+    key = np.where(promotable, pool.cost * (int(length.max()) + 1) + length, np.iinfo(np.int64).max)
+    group = np.flatnonzero(key == key.min())
+    chosen: list[int] = []
+    pending = group
+    while pending.size and len(chosen) < room:
+        i = pending[0]
+        chosen.append(int(i))
+        same = pool.label[pending] == pool.label[i]
+        close = same & (((pool.hidden[pending] - pool.hidden[i]) ** 2).sum(1) <= threshold)
+        close[0] = True
+        pending = pending[~close]
+    return np.asarray(chosen, dtype=np.int64)
+
+
 def _nearest(
     points: np.ndarray,
     point_labels: np.ndarray,

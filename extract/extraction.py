@@ -66,17 +66,21 @@ class ExtractionConfig:
     """Seed of k-means (the extracted DFA should not depend on it)."""
     merge_distance: float = 1e-3
     """Hidden states this close (Euclidean) with the same decoded label are one state
-    (exploration dedup and the abstraction oracle's part radius). Raise it (e.g. 0.5-2 for
-    a trained 128-unit GRU) when hidden states drift and exploration does not close."""
+    (exploration dedup and the abstraction oracle's part radius). A trained GRU's states
+    drift, so its exploration does not close; the cluster method's budget then goes to
+    the least-drifted words first (see :func:`~.cluster.explore`)."""
     max_states: int = 2000
     """Budget of distinct hidden states explored (then nearest-state closure)."""
     max_depth: int | None = None
-    """Cluster exploration: at most this many BFS layers (``None``: until closed)."""
+    """Cluster exploration: access words of at most this length (``None``: no limit)."""
     clusters_per_label: int = 8
-    """Cluster method: k-means clusters per decoder-label group (over-clustering)."""
-    conflict_tolerance: float = 0.0
+    """Cluster method: k-means clusters per decoder-label group (over-clustering); 1: the
+    label groups themselves, refined by the explored transitions (no seed dependence)."""
+    conflict_tolerance: float = 0.05
     """Cluster method: split a cluster on an event unless ``>= 1 - tolerance`` of its
-    members agree on the successor (0 = until unanimous); the rest are reported conflicts."""
+    members agree on the successor (0 = until unanimous); the rest are reported conflicts
+    (majority votes). The default absorbs a trained GRU's rare flips on far-drifted
+    states; a cluster of fewer than 20 members still splits on any disagreement."""
     confirm: bool = True
     """L*: after the spec finds no counterexample, confirm with the abstraction oracle."""
     max_rounds: int = 50

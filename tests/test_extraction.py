@@ -16,7 +16,7 @@ from teamdfa.automata.random import random_dfa
 from teamdfa.automata.search import find_counterexample
 from teamdfa.extract.checkpoint import save_model
 from teamdfa.extract.cli_extract import add_extract_parser, cmd_extract
-from teamdfa.extract.cluster import cluster_extract, explore
+from teamdfa.extract.cluster import Exploration, cluster_extract, explore
 from teamdfa.extract.compile import compile_dfa
 from teamdfa.extract.extraction import (
     ExtractionConfig,
@@ -123,6 +123,65 @@ def test_conflicts_are_majority_votes_never_last_wins():
     # Refining to unanimity instead recovers the spec.
     exact = cluster_extract(system, exploration=ex, clusters_per_label=1)
     assert _label_difference(exact.dfa, _minimal(spec)) is None
+
+
+def _explored(system, labels, successors, parent, access_symbol):
+    """A hand-made :class:`Exploration` over ``system`` (labels by sub-task name)."""
+    n = len(labels)
+    return Exploration(
+        hidden=np.zeros((n, system.hidden_size)),
+        labels=np.array([system.subtasks.index(x) for x in labels]),
+        successors=np.array(successors),
+        parent=np.array(parent),
+        access_symbol=np.array(access_symbol),
+        closed=True,
+        n_steps=0,
+    )
+
+
+def test_rare_drift_is_a_reported_majority_but_a_real_disagreement_splits():
+    # 40 states labelled X in a chain on "b" (the last loops); on "a" they go to Y,
+    # except the deviant ones, which go to Z.
+    system = GRUSystem(
+        compile_dfa(DFA.from_table([[1, 0], [1, 1], [2, 2]], ["a", "b"], labels="XYZ")),
+        None, alphabet=["a", "b"],
+    )  # fmt: skip
+    n = 40
+
+    def chain(deviant):
+        successors = [[n + deviant(i), min(i + 1, n - 1)] for i in range(n)]
+        return _explored(system, ["X"] * n + ["Y", "Z"], [*successors, [n, n], [n + 1, n + 1]],
+                         [-1, *range(n - 1), 0, n - 1], [-1] + [1] * (n - 1) + [0, 0])  # fmt: skip
+
+    # One in 40 is drift (default tolerance 5%): one state X, the vote reported.
+    rare = chain(lambda i: i == n - 1)
+    outcome = cluster_extract(system, exploration=rare)
+    assert outcome.dfa.n_states == 2 and outcome.dfa.run_labels(["b"] * 50 + ["a"])[-1] == "Y"
+    (conflict,) = outcome.conflicts
+    assert conflict.event == "a" and [k for _, k in conflict.votes] == [n - 1, 1]
+    assert cluster_extract(system, exploration=rare, conflict_tolerance=0.0).dfa.n_states == n + 2
+    # Every other one is a real difference: X splits into two states alternating on "b";
+    # only the chain's loop at its end (1 of 20 members) is left to a vote.
+    halves = cluster_extract(system, exploration=chain(lambda i: i % 2))
+    assert halves.dfa.n_states == 4
+    assert [halves.dfa.run_labels(["b"] * k + ["a"])[-1] for k in range(4)] == list("YZYZ")
+    (conflict,) = halves.conflicts
+    assert conflict.event == "b" and [k for _, k in conflict.votes] == [n // 2 - 1, 1]
+
+
+def test_exploration_reaches_a_deep_state_past_drifting_copies():
+    # A chain p0 -a-> p1 -a-> ... -a-> p4 where eight symbols self-loop. The compiled GRU
+    # remembers the last event, so each state has nine hidden copies: breadth-first, a
+    # budget of 20 ends at depth 3 among copies; words that show a new label at every
+    # step reach p4 first, and the copies that are left go to their label's state.
+    drift = [f"d{i}" for i in range(8)]
+    spec = DFA.from_table([[min(q + 1, 4)] + [q] * len(drift) for q in range(5)],
+                          ["a", *drift], labels=[f"p{q}" for q in range(5)])  # fmt: skip
+    result = extract_dfa(compile_dfa(spec), alphabet=spec.events, spec=spec, max_states=20)
+    assert result.closed is False and result.n_hidden_states_explored == 20
+    assert result.exact, result.spec_counterexample
+    word = ["d3", "a", "d0", "a", "a", "d7", "d7", "a", "d1"]
+    assert result.dfa.run_labels(word) == spec.run_labels(word)
 
 
 def test_multi_hot_symbols_are_extracted_as_events():
