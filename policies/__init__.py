@@ -26,6 +26,7 @@ _LAZY = {
     "EpisodeStats": "rollout",
     "or_aggregate": "rollout",
     "RelayAggregator": "rollout",
+    "EventRelay": "rollout",
     "evaluate_tasks": "evaluate",
     "EvalRow": "evaluate",
     "write_report": "evaluate",

@@ -54,6 +54,7 @@ from teamdfa.automata.library import Task
 __all__ = [
     "AGGREGATORS",
     "EpisodeStats",
+    "EventRelay",
     "RelayAggregator",
     "RolloutError",
     "SubtaskMap",
@@ -167,6 +168,61 @@ class RelayAggregator:
         self.times = np.where(heard, merged, -1)
         self.known = merged
         return heard
+
+
+class EventRelay:
+    """One robot's side of the ``"relay"`` protocol, for a robot's own loop (e.g. with
+    :class:`teamdfa.policies.onboard.OnboardRobot`); :class:`RelayAggregator` is the same
+    protocol for a simulated team at once.
+
+    Each loop: :meth:`fire` with the robot's own event bits and the loop's step number
+    (a clock the team shares) gives the record to broadcast; :meth:`merge` with the
+    records received from the neighbours this loop gives the events to step the GRU on,
+    in firing order (one GRU step each; no event: step on ``"No event"``).
+
+    Examples:
+        >>> a, b = EventRelay(2), EventRelay(2)
+        >>> sent_a, sent_b = a.fire(1, [True, False]), b.fire(1, [False, False])
+        >>> a.merge([]), b.merge([])  # out of range of each other
+        ([0], [])
+        >>> sent_a, sent_b = a.fire(2, [False, True]), b.fire(2, [False, False])
+        >>> b.merge([sent_a])  # they meet: b learns both, the older first
+        [0, 1]
+    """
+
+    def __init__(self, n_events: int) -> None:
+        self.known = np.full(int(n_events), -1, dtype=np.int64)
+        """The latest step this robot knows each event fired (-1: never)."""
+        self._pending = self.known.copy()
+
+    def reset(self) -> None:
+        """Forget everything (a new episode)."""
+        self.known[:] = -1
+        self._pending[:] = -1
+
+    def fire(self, step: int, own_events) -> np.ndarray:
+        """Record this robot's own events of loop ``step``; returns the record to send."""
+        own = np.asarray(own_events, dtype=bool)
+        if own.shape != self.known.shape:
+            raise RolloutError(f"{own.size} event bits, expected {self.known.size}")
+        self._pending = np.where(own, int(step), self.known)
+        return self._pending.copy()
+
+    def merge(self, records: Sequence[np.ndarray]) -> list[int]:
+        """Take the newest of the neighbours' ``records`` (what their :meth:`fire`
+        returned this loop); returns the event indices newly known, in firing order
+        (ties in index order)."""
+        merged = self._pending.copy()
+        for record in records:
+            record = np.asarray(record, dtype=np.int64)
+            if record.shape != merged.shape:
+                raise RolloutError(f"record of {record.size} events, expected {merged.size}")
+            np.maximum(merged, record, out=merged)
+        new = np.flatnonzero(merged > self.known)
+        order = new[np.argsort(merged[new], kind="stable")]
+        self.known = merged
+        self._pending = merged.copy()
+        return [int(e) for e in order]
 
 
 class TeamReasoner:

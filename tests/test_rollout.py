@@ -10,6 +10,7 @@ from teamdfa.envs import make_batched
 from teamdfa.extract.compile import compile_dfa
 from teamdfa.policies.gnn import GNNConfig, TeamPolicy
 from teamdfa.policies.rollout import (
+    EventRelay,
     RelayAggregator,
     RolloutError,
     SubtaskMap,
@@ -86,6 +87,26 @@ def test_relay_floods_a_chain_hops_per_step(n, hops, seed):
     assert first.tolist() == [0] + [-(-r // hops) - 1 for r in range(1, n)]
     with pytest.raises(RolloutError, match="hops"):
         RelayAggregator(hops=0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(1, 5), e=st.integers(1, 4), seed=st.integers(0, 999))
+def test_per_robot_relays_deliver_what_the_team_relay_does(n, e, seed):
+    """N EventRelays exchanging records over the same graphs learn exactly the events
+    RelayAggregator delivers, step by step, each in firing order."""
+    rng = np.random.default_rng(seed)
+    events, adjacency = _random_episode(rng, 1, n, e, steps=10)
+    team, robots = RelayAggregator(), [EventRelay(e) for _ in range(n)]
+    for k in range(len(events)):
+        heard = team(events[k], adjacency[k])[0]
+        sent = [robot.fire(k + 1, events[k, 0, r]) for r, robot in enumerate(robots)]
+        for r, robot in enumerate(robots):
+            learned = robot.merge([sent[j] for j in np.flatnonzero(adjacency[k, 0, r])])
+            assert sorted(learned) == np.flatnonzero(heard[r]).tolist()
+            times = [team.times[0, r, i] for i in learned]
+            assert times == sorted(times)
+    with pytest.raises(RolloutError, match="event bits"):
+        robots[0].fire(11, np.zeros(e + 1, dtype=bool))
 
 
 def test_relay_forgets_on_reset_of_a_copy():
