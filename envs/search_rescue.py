@@ -107,6 +107,8 @@ class SearchRescueConfig(ArenaConfig):
                 f"n_robots {self.n_robots} with {scouts} scouts leaves fewer carriers than "
                 f"carriers_to_lift={self.carriers_to_lift}"
             )
+        if self.hold_radius is not None:
+            _check_positive(self, "hold_radius")
         if self.hold_radius is not None and not self.hold_radius >= self.attach_radius:
             raise EnvConfigError(
                 f"hold_radius {self.hold_radius} must be at least attach_radius "

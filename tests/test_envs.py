@@ -397,8 +397,9 @@ def test_search_rescue_grasp_holds_within_hold_radius(hold):
     core.physics.set_state(np.array([0]), pos)
     core.step(np.zeros((1, core.n_agents, 2)), autoreset=False)
     assert core.lifted[0, 0] == (hold is not None)
-    with pytest.raises(EnvConfigError, match="hold_radius"):
-        make_scenario("search_rescue", hold_radius=0.2)
+    for bad in (0.2, "wide", float("nan")):
+        with pytest.raises(EnvConfigError, match="hold_radius"):
+            make_scenario("search_rescue", hold_radius=bad)
 
 
 def test_search_rescue_reports_are_observed_and_a_scout_there_finds_the_target():
