@@ -130,7 +130,10 @@ def _compile() -> tuple[Callable, Callable, Callable] | bool:
     u8, u64 = types.uint8[::1], types.uint64[::1]
     n = types.int64
     reach_signature = types.int64(tables, tables, n, n, n, n, n, u8, u64, u8, i32)
-    number_signature = types.int64(tables, tables, n, n, n, u8, i32, i32, i32, i32)
+    masks = types.Array(types.uint8, 1, "C", readonly=True)
+    number_signature = types.int64(
+        tables, tables, n, n, n, u8, i32, masks, masks, masks, i32, i32, i32, u8
+    )
     functions = (
         (signature, _breadth_first),
         (reach_signature, _reach_pairs),
@@ -284,9 +287,7 @@ def _reach_pairs(
     words = (n_second + 63) // 64
     per_row = np.uint64(words)
     one, six, low_bits = np.uint64(1), np.uint64(6), np.uint64(63)
-    rows = np.empty(n_second, np.uint64)  # the pending states of the row being expanded
-    target_row = np.empty(n_events, np.uint64)  # first[p, e], for each event e
-    target_code = np.empty(n_events, np.uint64)  # first[p, e] * n_second
+    rows = np.empty(n_second, np.uint64)  # offsets in ``second`` of the row's pending states
     p0, q0 = np.uint64(initial_first), np.uint64(initial_second)
     visited[p0 * radix + q0] = 1
     pending[p0 * per_row + (q0 >> six)] |= one << (q0 & low_bits)
@@ -306,29 +307,34 @@ def _reach_pairs(
                 pending[base + np.uint64(w)] = 0
                 offset = np.uint64(w) << six
                 while word:
-                    rows[taken] = offset + np.uint64(_trailing_zeros(word))
+                    rows[taken] = (offset + np.uint64(_trailing_zeros(word))) * width
                     taken += 1
                     word &= word - one
+        # One event at a time, all the taken states: the successors fall in the
+        # single row x = first[p, e], whose visited and pending entries stay in
+        # the first-level cache. The update is branch-free: about one successor
+        # in eight is new, at random, so a branch on it is mispredicted often
+        # (this loop took about 40% longer with one).
         start = p * width
         for e in range(n_events):
-            x = np.uint64(first[start + np.uint64(e)])
-            target_row[e] = x
-            target_code[e] = x * radix
-        for i in range(taken):
-            b = rows[i] * width
-            for e in range(n_events):
-                y = np.uint64(second[b + np.uint64(e)])
-                code = target_code[e] + y
-                if not visited[code]:
-                    visited[code] = 1
-                    count += 1
-                    x = target_row[e]
-                    pending[x * per_row + (y >> six)] |= one << (y & low_bits)
-                    if not queued[x]:
-                        queued[x] = 1
-                        tail = head + size
-                        queue[tail if tail < n_first else tail - n_first] = np.int32(x)
-                        size += 1
+            event = np.uint64(e)
+            x = np.uint64(first[start + event])
+            code = x * radix
+            bits = x * per_row
+            found = np.uint64(0)
+            for i in range(taken):
+                y = np.uint64(second[rows[i] + event])
+                new = one - np.uint64(visited[code + y])
+                visited[code + y] = 1
+                pending[bits + (y >> six)] |= new << (y & low_bits)
+                found += new
+            if found:
+                count += np.int64(found)
+                if not queued[x]:
+                    queued[x] = 1
+                    tail = head + size
+                    queue[tail if tail < n_first else tail - n_first] = np.int32(x)
+                    size += 1
     return count
 
 
@@ -340,30 +346,43 @@ def _number_pairs(
     n_second: int,
     visited: np.ndarray,
     ids: np.ndarray,
+    accepting_first: np.ndarray,
+    accepting_second: np.ndarray,
+    truth: np.ndarray,
     first_states: np.ndarray,
     second_states: np.ndarray,
     table: np.ndarray,
+    accepting: np.ndarray,
 ) -> int:
-    """Number the ``visited`` pairs in code order and fill their table; returns their number.
+    """Number the ``visited`` pairs in code order, fill their table and acceptance.
 
     Args:
         first, second, n_events, n_first, n_second: as for :func:`_reach_pairs`.
         visited: its result.
         ids: ``(n_first * n_second,)`` ``int32`` scratch; on return, the number of
             every visited code (other entries undefined).
+        accepting_first, accepting_second: ``(n_i,)`` ``uint8`` 0/1 acceptance of
+            the components' states.
+        truth: ``(4,)`` ``uint8``: whether a pair accepts, at ``2 * a_first + a_second``.
         first_states, second_states: ``(count,)`` ``int32``: the pairs, in code order.
         table: flattened ``(count * n_events,)`` ``int32`` product table.
+        accepting: ``(count,)`` ``uint8``: whether each pair accepts.
+
+    Returns:
+        The number of pairs.
     """
     width = np.uint64(n_events)
     radix = np.uint64(n_second)
     count = 0
     code = 0
     for p in range(n_first):
+        row_truth = 2 * accepting_first[p]
         for q in range(n_second):
             if visited[code]:
                 ids[code] = count
                 first_states[count] = p
                 second_states[count] = q
+                accepting[count] = truth[row_truth + accepting_second[q]]
                 count += 1
             code += 1
     # The states of one row p are consecutive: their successors on event e all

@@ -143,12 +143,16 @@ def product(
     initials = [d.initial for d in dfas]
     sizes = [d.n_states for d in dfas]
     if len(dfas) == 2:
-        table, components, initial = _pairs_in_code_order(tables, initials)
+        # The acceptance of a pair, at 2 * a_first + a_second: found with the pairs.
+        truth = accept_fn([np.array([False, False, True, True]), np.array([False, True] * 2)])
+        table, components, initial, accepting_mask = _pairs_in_code_order(
+            tables, initials, [d.accepting_mask() for d in dfas], np.asarray(truth, dtype=bool)
+        )
     else:
         result = explore(tables, initials, parents=False)
         table, components, initial = result.table, result.components(sizes), 0
-    masks = [np.take(d.accepting_mask(), c) for d, c in zip(dfas, components, strict=True)]
-    accepting_mask = np.array(accept_fn(masks), dtype=bool)
+        masks = [np.take(d.accepting_mask(), c) for d, c in zip(dfas, components, strict=True)]
+        accepting_mask = np.array(accept_fn(masks), dtype=bool)
     accepting_mask.setflags(write=False)
     # Names, labels and the accepting frozenset are built on first use: a million
     # tuples cost more than the exploration. Product states are distinct tuples
@@ -225,8 +229,11 @@ def align(
 
 
 def _pairs_in_code_order(
-    tables: Sequence[np.ndarray], initials: Sequence[int]
-) -> tuple[np.ndarray, list[np.ndarray], int]:
+    tables: Sequence[np.ndarray],
+    initials: Sequence[int],
+    masks: Sequence[np.ndarray],
+    truth: np.ndarray,
+) -> tuple[np.ndarray, list[np.ndarray], int, np.ndarray]:
     """The reachable part of a product of two DFAs, its states in code order.
 
     State ``i`` is the ``i``-th reachable pair ``(p, q)`` in lexicographic order
@@ -237,17 +244,25 @@ def _pairs_in_code_order(
     level by level (:func:`_reachable_codes`) and numbers them the same way. A
     hashed code space takes the breadth-first :func:`explore` and sorts.
 
+    Args:
+        tables: the two aligned ``(n_i, n_events)`` tables.
+        initials: the two initial states.
+        masks: the two boolean acceptance masks.
+        truth: ``(4,)`` bool: whether a pair accepts, at ``2 * a_first + a_second``.
+
     Returns:
-        ``(table, [first_states, second_states], initial)``: the ``(n, n_events)``
-        ``int32`` product table, the read-only ``int32`` component states of every
-        product state, and the number of the initial pair.
+        ``(table, [first_states, second_states], initial, accepting)``: the
+        ``(n, n_events)`` ``int32`` product table, the read-only ``int32``
+        component states of every product state, the number of the initial pair,
+        and the ``(n,)`` boolean acceptance of every product state.
     """
     global _numpy_work
     n_first, n_second = (int(t.shape[0]) for t in tables)
     n_events = int(tables[0].shape[1])
     universe = n_first * n_second
     if universe > _DENSE_LIMIT:
-        return _sorted_exploration(explore(tables, initials, parents=False))
+        table, states, initial = _sorted_exploration(explore(tables, initials, parents=False))
+        return table, states, initial, _pair_acceptance(masks, truth, states)
     initial_code = int(initials[0]) * n_second + int(initials[1])
     ids = np.empty(universe, dtype=np.int32)  # the number of every reachable code
     kernels = _pair_kernels()
@@ -270,7 +285,20 @@ def _pairs_in_code_order(
         )
         states = [np.empty(count, dtype=np.int32) for _ in range(2)]
         table = np.empty((count, n_events), dtype=np.int32)
-        number(first, second, n_events, n_first, n_second, visited, ids, *states, table.reshape(-1))
+        accepting = np.empty(count, dtype=bool)
+        number(
+            first,
+            second,
+            n_events,
+            n_first,
+            n_second,
+            visited,
+            ids,
+            *(_read_only_flat(m, np.uint8) for m in (*masks, truth)),
+            *states,
+            table.reshape(-1),
+            accepting.view(np.uint8),
+        )
     else:
         first = np.asarray(tables[0], dtype=np.int64) * n_second
         second = np.asarray(tables[1], dtype=np.int64)
@@ -290,11 +318,21 @@ def _pairs_in_code_order(
             successors = buffers.successors(first, second, rows[lo:hi], columns[lo:hi])
             np.take(ids, successors, out=table[lo:hi], mode="clip")
         states = [rows.astype(np.int32), columns.astype(np.int32)]
+        accepting = _pair_acceptance(masks, truth, states)
         if not _kernels.disabled():
             _numpy_work += count  # unlocked: a lost update only delays loading numba
     for array in states:
         array.setflags(write=False)
-    return table, states, int(ids[initial_code])
+    return table, states, int(ids[initial_code]), accepting
+
+
+def _pair_acceptance(
+    masks: Sequence[np.ndarray], truth: np.ndarray, states: Sequence[np.ndarray]
+) -> np.ndarray:
+    """Whether each pair accepts: ``truth[2 * a_first + a_second]``."""
+    index = np.take(masks[0], states[0]).astype(np.intp) << 1
+    index |= np.take(masks[1], states[1])
+    return np.take(truth, index)
 
 
 def _reachable_codes(
@@ -414,8 +452,8 @@ def _pair_kernels():
     return _kernels.load_pairs()
 
 
-def _read_only_flat(table: np.ndarray) -> np.ndarray:
-    flat = np.ascontiguousarray(table, dtype=np.int32).reshape(-1)  # a view when possible
+def _read_only_flat(array: np.ndarray, dtype: type = np.int32) -> np.ndarray:
+    flat = np.ascontiguousarray(array, dtype=dtype).reshape(-1)  # a view when possible
     flat.setflags(write=False)  # the kernels' signature: read-only tables
     return flat
 

@@ -92,7 +92,7 @@ def both_paths(fn, **kwargs):
 @SETTINGS
 @given(
     pair=dfa_pairs(max_states=6, same_alphabet=False, names="str", labels=True),
-    accept=st.sampled_from(["and", "or", "xor", "diff"]),
+    accept=st.sampled_from(["and", "or", "xor", "diff", lambda bits: not bits[0] or bits[1]]),
 )
 def test_products_match_the_numpy_path(pair, accept):
     fast, slow = both_paths(lambda: product(*pair, accept=accept))
