@@ -342,15 +342,25 @@ def _cheapest(
     length = depth[pool.source] + 1
     key = np.where(promotable, pool.cost * (int(length.max()) + 1) + length, np.iinfo(np.int64).max)
     group = np.flatnonzero(key == key.min())
+    # Greedy, in order: a candidate is promoted unless it is close to one promoted
+    # before it. Candidates are rarely close, so each is checked against the few
+    # promoted so far (of its label), not the many still waiting.
+    hidden, labels = pool.hidden[group], pool.label[group]
     chosen: list[int] = []
-    pending = group
-    while pending.size and len(chosen) < room:
-        i = pending[0]
-        chosen.append(int(i))
-        same = pool.label[pending] == pool.label[i]
-        close = same & (((pool.hidden[pending] - pool.hidden[i]) ** 2).sum(1) <= threshold)
-        close[0] = True
-        pending = pending[~close]
+    kept = {
+        label: np.empty((min(room, group.size), hidden.shape[1]))
+        for label in np.unique(labels).tolist()
+    }
+    n_kept = dict.fromkeys(kept, 0)
+    for i, label in enumerate(labels.tolist()):
+        if len(chosen) >= room:
+            break
+        k = n_kept[label]
+        if k and (((kept[label][:k] - hidden[i]) ** 2).sum(1) <= threshold).any():
+            continue
+        kept[label][k] = hidden[i]
+        n_kept[label] = k + 1
+        chosen.append(int(group[i]))
     return np.asarray(chosen, dtype=np.int64)
 
 
@@ -363,25 +373,51 @@ def _nearest(
     chunk: int = 4096,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Index of the nearest known state with the same label within ``threshold`` (squared
-    distance), else -1 (with ``threshold=inf``: of any label when none shares it)."""
+    distance), else -1 (with ``threshold=inf``: of any label when none shares it).
+
+    Returns:
+        ``(index, d2)``: the index (or -1) and the squared distance to the nearest known
+        state of the same label (``inf`` when there is none).
+    """
     out = np.full(points.shape[0], -1, dtype=np.int64)
     best = np.full(points.shape[0], np.inf)
-    known_sq = (known**2).sum(1)
+    if not points.shape[0] or not known.shape[0]:
+        return out, best
+    point_sq = np.einsum("ij,ij->i", points, points)
+    known_sq = np.einsum("ij,ij->i", known, known)
+    # One label at a time: only same-label pairs are measured.
+    for label in np.unique(point_labels).tolist():
+        rows = np.flatnonzero(point_labels == label)
+        columns = np.flatnonzero(known_labels == label)
+        if not columns.size:
+            if np.isinf(threshold):  # the nearest of any label; its distance stays inf
+                out[rows] = _closest(points[rows], point_sq[rows], known, known_sq, chunk)[0]
+            continue
+        index, dist = _closest(
+            points[rows], point_sq[rows], known[columns], known_sq[columns], chunk
+        )
+        out[rows] = np.where(dist <= threshold, columns[index], -1)
+        best[rows] = dist
+    return out, best
+
+
+def _closest(
+    points: np.ndarray, point_sq: np.ndarray, known: np.ndarray, known_sq: np.ndarray, chunk: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the nearest of ``known`` for every point, and the squared distance."""
+    index = np.empty(points.shape[0], dtype=np.int64)
+    dist = np.empty(points.shape[0])
     for lo in range(0, points.shape[0], chunk):
         block = points[lo : lo + chunk]
-        d2 = (block**2).sum(1)[:, None] - 2 * block @ known.T + known_sq[None, :]
-        np.maximum(d2, 0.0, out=d2)
-        any_label = d2.argmin(1)
-        d2[point_labels[lo : lo + chunk, None] != known_labels[None, :]] = np.inf
-        index = d2.argmin(1)
-        dist = d2[np.arange(block.shape[0]), index]
-        ok = dist <= threshold
-        if np.isinf(threshold):
-            index = np.where(np.isinf(dist), any_label, index)
-            ok[:] = True
-        out[lo : lo + chunk] = np.where(ok, index, -1)
-        best[lo : lo + chunk] = dist
-    return out, best
+        # |p - k|^2 = |p|^2 - 2 p.k + |k|^2; |p|^2 does not change the argmin over k.
+        d2 = block @ known.T
+        d2 *= -2.0
+        d2 += known_sq
+        near = d2.argmin(1)
+        index[lo : lo + chunk] = near
+        dist[lo : lo + chunk] = d2[np.arange(block.shape[0]), near] + point_sq[lo : lo + chunk]
+    np.maximum(dist, 0.0, out=dist)
+    return index, dist
 
 
 def _initial_clusters(
@@ -460,12 +496,13 @@ def _majority(
         pair = clusters * n + clusters[successors[:, symbol]]
         pairs, counts = np.unique(pair, return_counts=True)
         source, target = pairs // n, pairs % n
+        # Per source cluster: most votes first, ties to the smaller target.
+        order = np.lexsort((target, -counts, source))
+        source, target, counts = source[order], target[order], counts[order]
+        starts = np.searchsorted(source, np.arange(n + 1))
+        table[:, symbol] = target[starts[:-1]]
         for c in range(n):
-            mask = source == c
-            t, k = target[mask], counts[mask]
-            order = np.lexsort((t, -k))
-            table[c, symbol] = t[order[0]]
-            votes[c].append((t[order], k[order]))
+            votes[c].append((target[starts[c] : starts[c + 1]], counts[starts[c] : starts[c + 1]]))
     return table, votes
 
 

@@ -334,3 +334,94 @@ def test_leader_clustering_equals_the_one_by_one_loop(n, dim, n_centers, seed, s
         _leaders(points, labels, candidates, threshold),
         _reference_leaders(points, labels, candidates, threshold),
     )
+
+
+# ----------------------------------------------------------- the exploration's helpers
+def _naive_nearest(points, point_labels, known, known_labels, threshold):
+    """Brute force: the nearest same-label known state (any label when none shares it)."""
+    index, best = [], []
+    for p, label in zip(points, point_labels, strict=True):
+        d2 = ((known - p) ** 2).sum(1)
+        same = np.flatnonzero(known_labels == label)
+        if not same.size:
+            index.append(int(d2.argmin()) if np.isinf(threshold) else -1)
+            best.append(np.inf)
+            continue
+        j = same[d2[same].argmin()]
+        index.append(int(j) if d2[j] <= threshold else -1)
+        best.append(d2[j])
+    return np.array(index), np.array(best)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n_points=st.integers(0, 30),
+    n_known=st.integers(0, 12),
+    n_labels=st.integers(1, 4),
+    threshold=st.sampled_from([0.0, 0.05, 0.5, np.inf]),
+    chunk=st.sampled_from([1, 7, 4096]),
+)
+def test_nearest_is_the_brute_force_nearest(seed, n_points, n_known, n_labels, threshold, chunk):
+    from teamdfa.extract.cluster import _nearest
+
+    rng = np.random.default_rng(seed)
+    known = rng.normal(size=(n_known, 5))
+    # Points near known states too, so that finite thresholds both hit and miss.
+    points = rng.normal(size=(n_points, 5))
+    if n_known:
+        points[::2] = known[rng.integers(0, n_known, size=points[::2].shape[0])] + 0.1 * points[::2]
+    point_labels = rng.integers(0, n_labels, size=n_points)
+    known_labels = rng.integers(0, n_labels, size=n_known)
+    index, best = _nearest(points, point_labels, known, known_labels, threshold, chunk=chunk)
+    expected_index, expected_best = _naive_nearest(
+        points, point_labels, known, known_labels, threshold
+    )
+    np.testing.assert_allclose(best, expected_best, atol=1e-9)
+    # Equal distances may pick either index: compare the distances the indices give.
+    for i, (got, want) in enumerate(zip(index, expected_index, strict=True)):
+        assert (got < 0) == (want < 0)
+        if got >= 0:
+            d = ((known[[got, want]] - points[i]) ** 2).sum(1)
+            assert d[0] == pytest.approx(d[1], abs=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    size=st.integers(1, 40),
+    room=st.integers(1, 40),
+    threshold=st.sampled_from([0.0, 0.3, 2.0]),
+)
+def test_cheapest_promotes_greedily_in_order(seed, size, room, threshold):
+    """The oldest of the cheapest successors, skipping one close to an earlier promoted
+    one of its label, at most ``room``."""
+    from teamdfa.extract.cluster import _cheapest, _Pool
+
+    rng = np.random.default_rng(seed)
+    pool = _Pool(3)
+    cost = rng.integers(0, 2, size=size)
+    pool.add(
+        rng.integers(0, 3, size=(size, 3)).astype(float),  # duplicates are likely
+        rng.integers(0, 2, size=size),
+        np.zeros(size, dtype=np.int64),
+        np.arange(size),
+        np.zeros(size, dtype=np.int64),
+        np.full(size, np.inf),
+        cost,
+    )
+    depth = np.zeros(1, dtype=np.int64)
+    chosen = _cheapest(pool, np.ones(size, dtype=bool), depth, room, threshold).tolist()
+    expected: list[int] = []
+    for i in np.flatnonzero(cost == cost.min()).tolist():
+        if len(expected) == room:
+            break
+        close = [
+            j
+            for j in expected
+            if pool.label[j] == pool.label[i]
+            and ((pool.hidden[j] - pool.hidden[i]) ** 2).sum() <= threshold
+        ]
+        if not close:
+            expected.append(i)
+    assert chosen == expected
