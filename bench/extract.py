@@ -5,7 +5,11 @@ Suites (each GRU is a DFA compiled exactly into distiller weights with
 
 * ``library``: the built-in tasks (19 events, "No event" included);
 * ``random``: random DFAs (2-11 states, 2-4 events, 3 shared labels, so labels alone do
-  not give the states).
+  not give the states);
+* ``procedural`` (``--procedural N``): the first N tasks of the procedural library
+  (:func:`teamdfa.automata.procedural.generate_tasks`, seed 0, as ``teamdfa distill
+  --procedural`` builds it): ours only, reporting the fraction extracted exactly and the
+  seconds per task.
 
 Variants, all on the same GRU in float64:
 
@@ -86,6 +90,13 @@ def random_specs(n: int, seed: int = 0) -> list[tuple[str, DFA]]:
     return specs
 
 
+def procedural_specs(n: int, seed: int = 0) -> list[tuple[str, DFA]]:
+    """The first ``n`` procedural tasks' DFAs (labels = sub-task names)."""
+    from teamdfa.automata.procedural import generate_tasks
+
+    return [(task.id, task.dfa) for task in generate_tasks(n, seed=seed)]
+
+
 def is_exact(got: DFA, spec: DFA) -> bool:
     """Equal label traces on every word and as many states as the minimal spec."""
     a = got.replace(labels=tuple(str(x) for x in got.labels), accepting=frozenset())
@@ -152,10 +163,12 @@ def run(
     peers: Sequence[str] = ("lstar", "kv"),
     seed: int = 0,
     repeats: int = 1,
+    n_procedural: int = 0,
 ) -> list[BenchRow]:
     """All suites and variants; AALpy runs on the first ``aalpy_random`` random DFAs (and
-    the library), ours on those too (for the ratio) and on all ``n_random``. With
-    ``repeats > 1`` every variant runs that many times and reports its median seconds."""
+    the library), ours on those too (for the ratio) and on all ``n_random`` and the
+    ``n_procedural`` procedural tasks. With ``repeats > 1`` every variant runs that many
+    times and reports its median seconds."""
 
     def timed(measure, *args) -> BenchRow:
         rows = [measure(*args) for _ in range(max(1, repeats))]
@@ -171,6 +184,8 @@ def run(
         suites.append((f"random[{min(aalpy_random, n_random)}]", specs[:aalpy_random], None))
         if n_random > aalpy_random:
             suites.append((f"random[{n_random}]", specs, "ours-only"))
+    if n_procedural:
+        suites.append((f"procedural[{n_procedural}]", procedural_specs(n_procedural), "ours-only"))
     for name, specs, mode in suites:
         if not specs:
             continue
@@ -247,14 +262,16 @@ def _from_aalpy(model, alphabet: list[str]) -> DFA:
 
 def format_table(rows: Sequence[BenchRow]) -> str:
     lines = [
-        f"{'suite':<14} {'variant':<14} {'tasks':>6} {'exact':>6} {'queries':>10} "
-        f"{'GRU steps':>11} {'seconds':>8} {'ours faster':>11}"
+        f"{'suite':<17} {'variant':<18} {'tasks':>6} {'exact':>6} {'queries':>10} "
+        f"{'GRU steps':>11} {'seconds':>8} {'ms/task':>8} {'ours faster':>11}"
     ]
     for r in rows:
         ratio = f"{r.speedup:.1f}x" if r.speedup is not None else ""
+        per_task = 1e3 * r.seconds / max(1, r.n_tasks)
         lines.append(
-            f"{r.suite:<14} {r.variant:<14} {r.n_tasks:>6} {r.exact:>6} "
-            f"{r.membership_queries:>10} {r.gru_steps:>11} {r.seconds:>8.2f} {ratio:>11}"
+            f"{r.suite:<17} {r.variant:<18} {r.n_tasks:>6} {r.exact:>6} "
+            f"{r.membership_queries:>10} {r.gru_steps:>11} {r.seconds:>8.2f} {per_task:>8.1f} "
+            f"{ratio:>11}"
         )
     return "\n".join(lines)
 
@@ -265,6 +282,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--random", type=int, default=1000, help="random DFAs (ours)")
     parser.add_argument("--aalpy-random", type=int, default=100, help="random DFAs (AALpy)")
     parser.add_argument("--no-library", action="store_true")
+    parser.add_argument("--procedural", type=int, default=0, help="procedural tasks (ours)")
     parser.add_argument("--model", default=None, help="a trained distiller folder")
     parser.add_argument("--dataset", default=None, help="its dataset folder")
     parser.add_argument("--threads", type=int, default=1)
@@ -280,10 +298,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"seed-stable {sum(r[method]['seed_stable'] for r in rows)}/{len(rows)}")  # fmt: skip
         return 0
     if args.quick:
-        rows = run(n_random=4, aalpy_random=4, library=False)
+        rows = run(n_random=4, aalpy_random=4, library=False, n_procedural=2)
     else:
         rows = run(n_random=args.random, aalpy_random=args.aalpy_random,
-                   library=not args.no_library, repeats=args.repeats)  # fmt: skip
+                   library=not args.no_library, repeats=args.repeats,
+                   n_procedural=args.procedural)  # fmt: skip
     print(format_table(rows))
     return 0
 

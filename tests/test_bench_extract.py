@@ -15,7 +15,7 @@ def test_quick_mode_runs(capsys):
     bench = load_bench("extract")
     assert bench.main(["--quick"]) == 0
     out = capsys.readouterr().out
-    assert "ours-lstar" in out
+    assert "ours-lstar" in out and "procedural[2]" in out
     if HAVE_AALPY:
         assert "aalpy-lstar" in out and "aalpy-kv" in out
     else:
