@@ -16,9 +16,10 @@ Events: ``"Target i found"`` (a scout entering sensing range of target i),
 ``"Target i lifted"`` (a carrier that becomes part of a lift of target i),
 ``"Target i rescued"`` (every robot within sensing range of target i when it is
 rescued), ``"No event"``. Sub-tasks: ``"find target i"``, ``"lift target i"``,
-``"carry target i to bay"``. Shaped rewards: finding is rewarded for nearing the
-report (what the scouts observe), lifting and carrying for nearing the true target
-and its bay (observed once found).
+``"carry target i to bay"``, ``"avoid target i"``. Shaped rewards: finding is rewarded
+for nearing the report (what the scouts observe), lifting and carrying for nearing the
+true target and its bay (observed once found); avoiding costs for nearing the target
+within ``AVOID_MARGIN`` of its sensing disc (a scout that must not find it yet).
 
 Examples:
     >>> import numpy as np
@@ -51,6 +52,8 @@ __all__ = [
 
 TARGET_HIDDEN, TARGET_FOUND, TARGET_LIFTED, TARGET_RESCUED = 0, 1, 2, 3
 
+#: The band (metres) beyond ``sensing_radius`` in which ``"avoid target i"`` costs.
+AVOID_MARGIN = 0.3
 _TARGET_COLOURS = ("Orange", "Magenta", "Cyan", "Brown")
 
 
@@ -86,11 +89,18 @@ class SearchRescueConfig(ArenaConfig):
     Below ``sensing_radius``, a scout at the report always finds the target."""
     max_steps: int = 800
     """Steps after which an episode is truncated."""
+    scout_clearance: float | None = None
+    """Scouts start farther than this from every target (metres), where the free start
+    cells allow; None: ``sensing_radius``, so that no target is found before anyone
+    moves (a scout starting on target 2 made a ``mutex`` episode fail at step 0 in about
+    one episode in ten); 0: anywhere."""
 
     def validate(self) -> None:
         """Raise :class:`EnvConfigError` naming the first invalid field."""
         super().validate()
         _check_int(self, "n_targets", minimum=1)
+        if self.scout_clearance is not None:
+            _check_positive(self, "scout_clearance", allow_zero=True)
         _check_int(self, "carriers_to_lift", minimum=1)
         for name in ("width", "height", "sensing_radius", "attach_radius", "bay_radius"):
             _check_positive(self, name)
@@ -154,6 +164,7 @@ class SearchRescue(Scenario):
             *(f"find target {i}" for i in T),
             *(f"lift target {i}" for i in T),
             *(f"carry target {i} to bay" for i in T),
+            *(f"avoid target {i}" for i in T),
         )
 
     def _observation_fields(self):
@@ -216,6 +227,11 @@ class SearchRescue(Scenario):
         angle = self.rng.uniform(0.0, 2 * np.pi, (len(ids), T))
         offset = radius[..., None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
         self.target_pos[ids] = np.clip(self.report_pos[ids] + offset, self._low, self._high)
+        clearance = self.config.scout_clearance
+        if clearance is None:
+            clearance = self.config.sensing_radius
+        if clearance > 0:
+            robots = self._clear_scouts(objects, self.target_pos[ids], clearance)
         for array in (
             self.found,
             self.lifted,
@@ -229,6 +245,20 @@ class SearchRescue(Scenario):
         self.points[ids, T : 2 * T] = self.bay_pos[ids]
         self.points[ids, 2 * T :] = self.report_pos[ids]
         return self.cells[robots]
+
+    def _clear_scouts(self, objects: np.ndarray, targets: np.ndarray, clearance: float):
+        """Robot cells ``(k, n_agents)``, scouts first on free cells farther than
+        ``clearance`` from every target (nearer ones only when no other is free)."""
+        k, n_cells = objects.shape[0], len(self.cells)
+        rows = np.arange(k)[:, None]
+        keys = self.rng.random((k, n_cells))
+        keys[rows, objects] = np.inf  # reports and bays
+        gap = np.linalg.norm(self.cells[None, :, None, :] - targets[:, None, :, :], axis=-1)
+        near = gap.min(axis=2) <= clearance
+        scouts = np.argsort(keys + 2.0 * near, axis=1, kind="stable")[:, : self.config.scouts]
+        keys[rows, scouts] = np.inf
+        others = np.argsort(keys, axis=1, kind="stable")[:, : self.n_agents - scouts.shape[1]]
+        return np.concatenate([scouts, others], axis=1)
 
     def _move_points(self, previous_pos):
         # Lifted targets follow their carriers (attachment as of the previous step).
@@ -425,11 +455,18 @@ class SearchRescue(Scenario):
         to_target = self.point_dist[..., :T]  # (E, N, T), true positions
         to_report = self.point_dist[..., 2 * T :]
         to_bay = self._to_bay[:, None, :]
-        return np.concatenate([to_report, to_target, to_target + to_bay], axis=-1)
+        # "avoid target i": the depth inside a band around the target's sensing disc, so
+        # that nearing it costs and leaving it pays, and the far field is flat.
+        depth = np.maximum(self.config.sensing_radius + AVOID_MARGIN - to_target, 0.0)
+        return np.concatenate([to_report, to_target, to_target + to_bay, depth], axis=-1)
 
     def _reached(self):
         T = self.config.n_targets
-        return np.concatenate([self._entered, self.events[..., T : 3 * T]], axis=-1)
+        # Entering the sensing disc ends an avoid sub-task with no bonus (the violation
+        # is the task automaton's to punish).
+        return np.concatenate(
+            [self._entered, self.events[..., T : 3 * T], np.zeros_like(self._entered)], axis=-1
+        )
 
     def _progress(self):
         # found + (lifted or rescued) + rescued; a rescued target is never lifted.

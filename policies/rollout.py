@@ -427,7 +427,9 @@ def env_subtask_weights(
     carrier's ``"Wait for a found target"`` is rewarded, given the ``team_label`` of the
     state, for nearing the reports of the targets the team is searching for: that is where
     the next target turns up, so the carriers hear its ``found`` event and are near it
-    (with no reward they idled anywhere, often out of range of every scout).
+    (with no reward they idled anywhere, often out of range of every scout). A scout's
+    sub-task that leaves out a target the ``team_label`` still searches for (the mutex:
+    finding it now breaks the task) adds ``"avoid target i"`` at :data:`AVOID_WEIGHT`.
     ``"Task complete"`` in the navigation scenarios keeps the ``"go to goal"`` reward: a
     robot that heard a teammate's ``Goal`` event must still reach its own goal.
     """
@@ -461,11 +463,17 @@ def env_subtask_weights(
         if text in ("Go to goal", "Task complete"):
             return add("go to goal")
     elif scenario == "search_rescue":
+        # A scout view that leaves out a target the team still searches for (the mutex's
+        # "Search for target 1" while the team label also says "Search for target 2",
+        # or "Hold position") means finding that target now breaks the task: the scout
+        # is also rewarded for staying clear of it.
+        searched = set(re.findall(r"Search for target (\d+)", str(team_label or "")))
         if text == "Search for targets 1 and 2":
             return add("find target 1", "find target 2")
         search = re.fullmatch(r"Search for target (\d+)", text)
         if search:
-            return add(f"find target {search.group(1)}")
+            add(f"find target {search.group(1)}")
+            return _avoid(weights, index, sorted(searched - {search.group(1)}))
         lift = re.fullmatch(r"Lift target (\d+)", text)
         if lift:
             return add(f"lift target {lift.group(1)}")
@@ -475,13 +483,28 @@ def env_subtask_weights(
         if text == "Wait for a found target":
             searched = re.findall(r"Search for target (\d+)", str(team_label or ""))
             return add(*(f"find target {i}" for i in searched)) if searched else weights
-        if text in ("Hold position", "Constraint violated"):
+        if text == "Hold position":
+            return _avoid(weights, index, sorted(searched))
+        if text == "Constraint violated":
             return weights
         if text == "Task complete":
             return weights
     else:
         raise RolloutError(f"no sub-task mapping for scenario {scenario!r}")
     raise RolloutError(f"{scenario}: no environment sub-task for library sub-task {label!r}")
+
+
+def _avoid(weights: np.ndarray, index: dict[str, int], targets: Sequence[str]) -> np.ndarray:
+    """Add the ``"avoid target i"`` rewards of ``targets`` (where the scenario has them)."""
+    for i in targets:
+        column = index.get(f"avoid target {i}")
+        if column is not None:
+            weights[column] += AVOID_WEIGHT
+    return weights
+
+
+#: Weight of a search-and-rescue scout's ``"avoid target i"`` reward next to its search.
+AVOID_WEIGHT = 1.0
 
 
 @dataclass

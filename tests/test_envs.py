@@ -23,7 +23,7 @@ from teamdfa.envs import (
 )
 from teamdfa.envs.render import ffmpeg_available
 from teamdfa.envs.retrieve_flag import FLAG_AT_HOME, FLAG_CARRIED, FLAG_DELIVERED
-from teamdfa.envs.search_rescue import TARGET_HIDDEN, TARGET_LIFTED
+from teamdfa.envs.search_rescue import AVOID_MARGIN, TARGET_HIDDEN, TARGET_LIFTED
 
 EVENT_NAMES = {
     "multi_room": ("Yellow switch", "Orange switch", "Violet switch", "Goal", "No event"),
@@ -400,6 +400,53 @@ def test_search_rescue_grasp_holds_within_hold_radius(hold):
     for bad in (0.2, "wide", float("nan")):
         with pytest.raises(EnvConfigError, match="hold_radius"):
             make_scenario("search_rescue", hold_radius=bad)
+
+
+@pytest.mark.parametrize("clearance", [None, 0.0, 1.2])
+def test_search_rescue_scouts_start_clear_of_the_targets(clearance):
+    """By default no scout starts within sensing range of a target (nothing is found
+    before anyone moves); ``scout_clearance=0`` allows any start."""
+    core = make_scenario("search_rescue", n_envs=256, seed=4, scout_clearance=clearance)
+    for _ in range(3):  # the first reset and two more of every copy
+        scouts = core.pos[:, : core.config.scouts]
+        gap = np.linalg.norm(scouts[:, :, None] - core.target_pos[:, None], axis=-1).min((1, 2))
+        occupied = np.concatenate([core.report_pos, core.bay_pos], axis=1)
+        starts = np.linalg.norm(core.pos[:, :, None] - occupied[:, None], axis=-1)
+        assert starts.min() > 1e-9  # robots never start on a report or a bay
+        if clearance is None:
+            assert gap.min() > core.config.sensing_radius and not core.found.any()
+        elif clearance:
+            assert gap.min() > clearance
+        else:
+            assert gap.min() <= core.config.sensing_radius  # some start in sensing range
+        core.reset(seed=int(gap.size))
+    with pytest.raises(EnvConfigError, match="scout_clearance"):
+        make_scenario("search_rescue", scout_clearance=-1.0)
+
+
+def test_search_rescue_avoid_reward_costs_only_near_the_target():
+    """``avoid target 2``: nearing the target inside the band around its sensing disc
+    costs, leaving it pays, the far field is flat, and entering the disc earns no bonus."""
+    core = make_scenario("search_rescue", n_envs=1, seed=5)
+    column = core.subtasks.index("avoid target 2")
+    target = core.target_pos[0, 1]
+    band = core.config.sensing_radius + AVOID_MARGIN
+    rewards = []
+    for start, direction in ((band + 1.0, -1.0), (band - 0.05, -1.0), (band - 0.1, 1.0)):
+        pos = core.pos.copy()
+        away = np.array([1.0, 0.0]) if target[0] < core.config.width / 2 else np.array([-1.0, 0.0])
+        pos[0, 0] = target + start * away
+        core.physics.set_state(np.array([0]), pos)
+        core.step(np.zeros((1, core.n_agents, 2)), autoreset=False)  # settle the potential
+        actions = np.zeros((1, core.n_agents, 2))
+        actions[0, 0] = direction * away * core.config.max_speed  # -1: toward the target
+        total = 0.0
+        for _ in range(2):  # a command moves the robot from the step after
+            core.step(actions, autoreset=False)
+            total += float(core.subtask_rewards()[0, 0, column])
+        rewards.append(total)
+    far, nearing, leaving = rewards
+    assert far == 0.0 and nearing < 0.0 < leaving
 
 
 def test_search_rescue_reports_are_observed_and_a_scout_there_finds_the_target():

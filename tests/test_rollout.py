@@ -1,5 +1,7 @@
 """Tests of the team rollout: GRU copies, aggregation, sub-task maps, safety filter."""
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -191,9 +193,18 @@ def test_every_library_subtask_maps_to_an_environment_reward(task_id):
             label = (
                 task.role_view(task.dfa.states[classes.index(name)])[roles[r]] if roles else name
             )
-            total = sub_map.weights[0, r, c].sum()
+            weights = dict(zip(env.subtasks, sub_map.weights[0, r, c], strict=True))
+            avoided = {s for s, w in weights.items() if s.startswith("avoid") and w > 0}
+            total = sum(w for s, w in weights.items() if not s.startswith("avoid"))
             idle = label in waiting or (label == "Wait for a found target" and "Search" not in name)
             assert total == pytest.approx(0.0 if (roles and idle) else 1.0), (name, r)
+            # A scout kept off a target the team still searches for (the mutex) avoids it.
+            team_searches = set(re.findall(r"Search for target (\d)", name))
+            scout_searches = set(re.findall(r"\d", label)) if label.startswith("Search") else set()
+            kept_off = team_searches - scout_searches
+            if not (label == "Hold position" or label.startswith("Search for target ")):
+                kept_off = set()
+            assert avoided == {f"avoid target {i}" for i in kept_off}, (name, label)
             if label == "Wait for a found target" and "Search for target 1" in name:
                 assert sub_map.weights[0, r, c, env.subtasks.index("find target 1")] > 0
     if task.scenario == "retrieve_flag":
