@@ -290,6 +290,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.model:
+        # The clustering method imports scikit-learn (and with it scipy.stats) on its
+        # first k-means: 1.5-2.5 s once per process, timed apart from the tasks.
+        start = time.process_time()
+        import sklearn.cluster  # noqa: F401
+
+        print(f"one-time scikit-learn import: {time.process_time() - start:.2f} s CPU "
+              "(not in the per-task times)")  # fmt: skip
         rows = run_trained(args.model, args.dataset)
         for method in ("cluster", "lstar"):
             seconds = [r[method]["seconds"] for r in rows]
