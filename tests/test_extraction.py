@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from teamdfa.automata.dfa import DFA
 from teamdfa.automata.io import from_json
@@ -343,8 +343,8 @@ def _naive_nearest(points, point_labels, known, known_labels, threshold):
     for p, label in zip(points, point_labels, strict=True):
         d2 = ((known - p) ** 2).sum(1)
         same = np.flatnonzero(known_labels == label)
-        if not same.size:
-            index.append(int(d2.argmin()) if np.isinf(threshold) else -1)
+        if not same.size:  # nothing known at all: -1 whatever the threshold
+            index.append(int(d2.argmin()) if np.isinf(threshold) and d2.size else -1)
             best.append(np.inf)
             continue
         j = same[d2[same].argmin()]
@@ -362,6 +362,8 @@ def _naive_nearest(points, point_labels, known, known_labels, threshold):
     threshold=st.sampled_from([0.0, 0.05, 0.5, np.inf]),
     chunk=st.sampled_from([1, 7, 4096]),
 )
+@example(seed=0, n_points=1, n_known=0, n_labels=1, threshold=np.inf, chunk=1)  # none known
+@example(seed=1, n_points=6, n_known=3, n_labels=3, threshold=0.05, chunk=1)
 def test_nearest_is_the_brute_force_nearest(seed, n_points, n_known, n_labels, threshold, chunk):
     from teamdfa.extract.cluster import _nearest
 
