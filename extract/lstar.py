@@ -53,7 +53,7 @@ import numpy as np
 from teamdfa.automata.dfa import DFA, Word
 from teamdfa.automata.search import find_counterexample
 
-from .cluster import _nearest
+from .cluster import _leaders, _nearest
 from .sul import EquivalenceOracle, ExtractionError, GRUSystem, SpecOracle
 
 __all__ = ["AbstractionOracle", "LStarOutcome", "lstar_extract"]
@@ -488,86 +488,6 @@ class _Trie:
         self.hidden[created[0] : end] = hidden
         self.label.extend(labels.tolist())
         return created
-
-
-def _leaders(
-    points: np.ndarray, labels: np.ndarray, candidates: np.ndarray, threshold: float
-) -> np.ndarray:
-    """Greedy leader clustering of ``points[candidates]`` (``candidates`` ascending): in
-    order, a candidate not yet taken leads, and takes every later candidate with its label
-    within squared distance ``threshold``. Returns each candidate's leader (an index into
-    ``points``).
-
-    The pairs within reach are found without comparing all pairs: a projection on a unit
-    direction never lengthens a distance, so every such pair lies in a window of the
-    candidates sorted by one projection and agrees within the radius on three more; the
-    pairs left are checked exactly.
-    """
-    leader = candidates.copy()
-    if candidates.size < 2:
-        return leader
-    directions = np.random.default_rng(0).standard_normal((points.shape[1], 4))
-    directions /= np.linalg.norm(directions, axis=0)
-    radius = float(np.sqrt(threshold)) if threshold > 0 else 0.0
-    group_labels = labels[candidates]
-    for value in np.unique(group_labels).tolist():
-        members = np.flatnonzero(group_labels == value)
-        if members.size < 2:
-            continue
-        cloud = points[candidates[members]]
-        neighbours: list[list[int]] = [[] for _ in range(members.size)]
-        for first, second in _close_pairs(cloud, directions, radius, threshold):
-            neighbours[first].append(second)
-        taken = [False] * members.size
-        owner = members.tolist()
-        for k in range(members.size):
-            if taken[k] or not neighbours[k]:
-                continue
-            for j in neighbours[k]:
-                if not taken[j]:
-                    taken[j] = True
-                    owner[j] = members[k]
-        positions = np.asarray(owner, dtype=np.int64)
-        leader[members] = candidates[positions]
-    return leader
-
-
-def _close_pairs(cloud: np.ndarray, directions: np.ndarray, radius: float, threshold: float):
-    """The pairs ``(i, j)``, ``i < j``, of rows of ``cloud`` within squared distance
-    ``threshold`` (``radius`` its square root), as ``(i, j)`` int tuples in ``i`` order."""
-    projected = cloud @ directions  # (m, 4)
-    # Margin for the rounding of the projections.
-    margin = radius * (1 + 1e-9) + 1e-9 * (1.0 + float(np.abs(projected).max()))
-    order = np.argsort(projected[:, 0], kind="stable")
-    ordered = projected[order, 0]
-    ends = np.searchsorted(ordered, ordered + margin, side="right")
-    counts = ends - np.arange(order.size) - 1
-    found_first, found_second = [], []
-    budget = 1 << 20
-    lo = 0
-    while lo < order.size:
-        # A chunk of window starts holding about ``budget`` pairs.
-        hi = int(np.searchsorted(np.cumsum(counts[lo:]), budget, side="right")) + lo + 1
-        hi = min(max(hi, lo + 1), order.size)
-        sizes = counts[lo:hi]
-        total = int(sizes.sum())
-        if total:
-            a = np.repeat(np.arange(lo, hi), sizes)
-            offsets = np.arange(total) - np.repeat(np.cumsum(sizes) - sizes, sizes)
-            i, j = order[a], order[a + 1 + offsets]
-            keep = (np.abs(projected[i, 1:] - projected[j, 1:]) <= margin).all(1)
-            i, j = i[keep], j[keep]
-            i, j = np.minimum(i, j), np.maximum(i, j)
-            # The leader clustering's own test, ``(later - leader) ** 2`` summed.
-            close = ((cloud[j] - cloud[i]) ** 2).sum(1) <= threshold
-            found_first.append(i[close])
-            found_second.append(j[close])
-        lo = hi
-    if not found_first:
-        return []
-    first, second = np.concatenate(found_first), np.concatenate(found_second)
-    by_first = np.lexsort((second, first))
-    return list(zip(first[by_first].tolist(), second[by_first].tolist(), strict=True))
 
 
 def _aligned_predictor(system: GRUSystem, spec: DFA) -> tuple[list[list[int]], list[int], int]:
