@@ -202,6 +202,7 @@ class SearchRescue(Scenario):
         self._in_sense = np.zeros((E, N, T), dtype=bool)
         self._lifting = np.zeros((E, N, T), dtype=bool)
         self._entered = np.zeros((E, N, T), dtype=bool)
+        self._no_bonus = np.zeros((E, N, T), dtype=bool)  # the avoid sub-tasks' reach bonus
         self.points = np.zeros((E, 3 * T, 2))
         self._low = np.full(2, cfg.robot_radius)
         # Per-copy status rows, [found, lifted, rescued] (adjacent observation fields).
@@ -464,9 +465,7 @@ class SearchRescue(Scenario):
         T = self.config.n_targets
         # Entering the sensing disc ends an avoid sub-task with no bonus (the violation
         # is the task automaton's to punish).
-        return np.concatenate(
-            [self._entered, self.events[..., T : 3 * T], np.zeros_like(self._entered)], axis=-1
-        )
+        return np.concatenate([self._entered, self.events[..., T : 3 * T], self._no_bonus], axis=-1)
 
     def _progress(self):
         # found + (lifted or rescued) + rescued; a rescued target is never lifted.

@@ -481,8 +481,7 @@ def env_subtask_weights(
         if carry:
             return add(f"carry target {carry.group(1)} to bay")
         if text == "Wait for a found target":
-            searched = re.findall(r"Search for target (\d+)", str(team_label or ""))
-            return add(*(f"find target {i}" for i in searched)) if searched else weights
+            return add(*(f"find target {i}" for i in sorted(searched))) if searched else weights
         if text == "Hold position":
             return _avoid(weights, index, sorted(searched))
         if text == "Constraint violated":
