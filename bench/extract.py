@@ -288,6 +288,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=1, help="median seconds of N runs")
     args = parser.parse_args(argv)
+    for name in ("random", "aalpy_random", "procedural"):
+        if getattr(args, name) < 0:
+            parser.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
     if args.model:
         # The clustering method imports scikit-learn (and with it scipy.stats) on its

@@ -29,3 +29,11 @@ def test_every_variant_is_exact_on_small_random_dfas():
     assert {r.variant for r in rows} >= {"ours-lstar", "ours-cluster", "aalpy-lstar", "aalpy-kv"}
     assert all(r.exact == r.n_tasks for r in rows)
     assert all(r.speedup is None or r.speedup > 0 for r in rows)
+
+
+def test_negative_suite_sizes_are_rejected(capsys):
+    bench = load_bench("extract")
+    with pytest.raises(SystemExit) as exit_info:
+        bench.main(["--procedural", "-1"])
+    assert exit_info.value.code == 2
+    assert "--procedural must be >= 0, got -1" in capsys.readouterr().err
