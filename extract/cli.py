@@ -73,6 +73,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     distill.add_argument(
         "--attractor-weight", type=float, default=None, help="per-state hidden spread penalty"
     )
+    distill.add_argument(
+        "--box-weight", type=float, default=None, help="certified-training (IBP) term weight"
+    )
+    distill.add_argument("--box-radius", type=float, default=None, help="its box half-width")
+    distill.add_argument("--box-rate", type=float, default=None, help="image/box width allowed")
+    distill.add_argument("--box-samples", type=int, default=None, help="its steps per batch")
     distill.add_argument("--mine-every", type=int, default=None, help="hard-example mining")
     distill.add_argument("--mine-walks", type=int, default=None, help="walks per mining round")
     distill.add_argument("--hard-batch-size", type=int, default=None, help="mined rows per batch")
@@ -202,6 +208,10 @@ def _distill(args: argparse.Namespace) -> int:
                 "contraction_target": args.contraction_target,
                 "contraction_norm": args.contraction_norm,
                 "attractor_weight": args.attractor_weight,
+                "box_weight": args.box_weight,
+                "box_radius": args.box_radius,
+                "box_rate": args.box_rate,
+                "box_samples": args.box_samples,
                 "mine_every": args.mine_every,
                 "mine_walks": args.mine_walks,
                 "hard_batch_size": args.hard_batch_size,

@@ -173,6 +173,23 @@ class TrainConfig:
     every command and history that led there. It collapses each automaton state to a
     point, so extraction closes at a fine merge distance and the boxes of a certificate
     stay small (0 disables)."""
+    box_weight: float = 0.0
+    """Weight of a certified-training term (interval bound propagation, as in IBP training
+    of robust networks): at ``box_samples`` random visited steps, the box of L_inf radius
+    ``box_radius`` around the state ``x_{k-1}`` is pushed through one GRU step with interval
+    arithmetic (the enclosure :mod:`teamdfa.verify.certify` uses), and the loss is the
+    cross-entropy of the decoder's worst-case logits over the image box plus the excess of
+    the image's half-widths over ``box_rate * box_radius``, summed over the units, relative
+    to ``box_radius`` (one widening unit is enough to break a certificate). It
+    trains exactly what a certificate needs: small boxes map into smaller boxes with the
+    right sub-task on all of them (0 disables)."""
+    box_radius: float = 0.05
+    """Half-width of the boxes of the certified-training term."""
+    box_rate: float = 0.5
+    """Image half-widths up to this multiple of ``box_radius`` are not penalised (< 1:
+    the step contracts the box)."""
+    box_samples: int = 256
+    """Visited steps per minibatch part at which the certified-training term is evaluated."""
     mine_every: int = 0
     """Hard-example mining: every this many steps, run the model (no gradient) on
     ``mine_walks`` fresh random walks of the current curriculum length, with a random
@@ -397,6 +414,7 @@ def train(
             ramp = min(1.0, step / max(1.0, cfg.saturation_warmup_fraction * cfg.steps))
             saturation, contraction = cfg.saturation_weight * ramp, cfg.contraction_weight * ramp
             attractor = cfg.attractor_weight * ramp
+            boxed = cfg.box_weight * ramp
             n_correct_seq = n_seq = 0
             for part in parts:
                 mb_command_vec = _augment_commands(
@@ -433,6 +451,10 @@ def train(
                         cfg.contraction_norm, cfg.contraction_samples, rng,
                     )  # fmt: skip
                     loss = loss + weight * (saturation * unsaturated + contraction * gain)
+                if boxed > 0:
+                    loss = loss + weight * boxed * _box_terms(
+                        model, inputs, mb_projected, hidden, start, targets, cfg, rng
+                    )
                 if attractor > 0:
                     groups = part.task[:, None] * data.walk.table.shape[1] + part.states
                     loss = loss + weight * attractor * _spread(hidden, groups)
@@ -666,6 +688,59 @@ def _attractor_terms(
     here = (1 - update) * candidate + update * previous
     gain = ((moved - here) / eps).pow(2).sum(-1)
     return unsaturated, torch.relu(gain - target**2).mean()
+
+
+def _box_terms(model: Distiller, inputs, projected, hidden, start, targets, cfg, rng):
+    """The certified-training term (see ``TrainConfig.box_weight``) at ``cfg.box_samples``
+    random steps of a batch: ``inputs (B, T, n_events)``, ``projected (B, command_dim)``,
+    ``hidden (B, T, hidden)``, ``start (B, hidden)`` or None (``x_init``), ``targets (B, T)``.
+
+    Interval arithmetic through the cell as :func:`teamdfa.verify._bounds.interval_step`
+    does it (without the rounding margins: this is a training signal, not a proof)."""
+    batch, steps, _ = inputs.shape
+    if start is None:
+        start = model.initial_state.expand(batch, -1)
+    previous = torch.cat([start.unsqueeze(1), hidden[:, :-1]], dim=1).reshape(batch * steps, -1)
+    step_inputs = torch.cat([inputs, projected.unsqueeze(1).expand(batch, steps, -1)], dim=-1)
+    pick = rng.integers(0, batch * steps, size=min(cfg.box_samples, batch * steps))
+    pick = torch.as_tensor(pick, device=previous.device)
+    x, target = previous[pick], targets.reshape(-1)[pick]
+    u = step_inputs.reshape(batch * steps, -1)[pick]
+    lo, hi = _box_image(model, x, u, cfg.box_radius)
+    center, radius = (hi + lo) / 2, (hi - lo) / 2
+    # Worst-case logit of every class against the target's over the image box.
+    w, b = model.decoder.weight, model.decoder.bias
+    diff = w.unsqueeze(0) - w[target].unsqueeze(1)  # (S, C, H): w_c - w_t
+    worst = (diff * center.unsqueeze(1)).sum(-1) + (diff.abs() * radius.unsqueeze(1)).sum(-1)
+    worst = worst + (b.unsqueeze(0) - b[target].unsqueeze(1))
+    margin_loss = nn.functional.cross_entropy(worst, target)
+    eps = cfg.box_radius
+    growth = torch.relu(radius - cfg.box_rate * eps).sum(-1).mean() / eps
+    return margin_loss + growth
+
+
+def _box_image(model: Distiller, x, u, eps: float):
+    """Interval image ``(lo, hi)``, each ``(S, hidden)``, of one GRU step over the boxes
+    ``[x - eps, x + eps]`` (``x (S, hidden)``) at exact step inputs ``u (S, n_events +
+    command_dim)``: :func:`teamdfa.verify._bounds.interval_step`'s enclosure, differentiable
+    and without rounding margins."""
+    gru, size = model.gru, model.config.hidden
+    gi = nn.functional.linear(u, gru.weight_ih_l0, gru.bias_ih_l0)
+    gh = nn.functional.linear(x, gru.weight_hh_l0, gru.bias_hh_l0)
+    spread = eps * gru.weight_hh_l0.abs().sum(-1)  # (3H,) half-width of W_hh over the box
+    gh_lo, gh_hi = gh - spread, gh + spread
+    gates_lo = torch.sigmoid(gi[:, : 2 * size] + gh_lo[:, : 2 * size])
+    gates_hi = torch.sigmoid(gi[:, : 2 * size] + gh_hi[:, : 2 * size])
+    r_lo, z_lo = gates_lo.chunk(2, dim=-1)
+    r_hi, z_hi = gates_hi.chunk(2, dim=-1)
+    corners = torch.stack([r_lo * gh_lo[:, 2 * size :], r_lo * gh_hi[:, 2 * size :],
+                           r_hi * gh_lo[:, 2 * size :], r_hi * gh_hi[:, 2 * size :]])  # fmt: skip
+    n_lo = torch.tanh(corners.amin(0) + gi[:, 2 * size :])
+    n_hi = torch.tanh(corners.amax(0) + gi[:, 2 * size :])
+    x_lo, x_hi = x - eps, x + eps
+    lo = torch.minimum((1 - z_lo) * n_lo + z_lo * x_lo, (1 - z_hi) * n_lo + z_hi * x_lo)
+    hi = torch.maximum((1 - z_lo) * n_hi + z_lo * x_hi, (1 - z_hi) * n_hi + z_hi * x_hi)
+    return lo, hi
 
 
 def _jacobian(model: Distiller, inputs, previous):

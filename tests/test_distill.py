@@ -6,6 +6,8 @@ import json
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from teamdfa.automata.dfa import DFA
 from teamdfa.extract.checkpoint import load_model
 from teamdfa.extract.dataset import DatasetConfig, TaskSpec, build_dataset, save_dataset
@@ -619,3 +621,60 @@ def test_predict_caps_the_logits_it_holds(data, trained, monkeypatch):
     np.testing.assert_array_equal(capped, whole)
     n_classes = len(trained.model.config.subtasks)
     assert max(calls) == max(1, 3 // n_classes) and sum(calls) == len(rows)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10**6), eps=st.floats(1e-3, 0.5))
+def test_box_image_encloses_the_step_as_the_verifier_does(seed, eps):
+    """The certified-training term's interval image contains the GRU step of every point
+    of the box and equals the verifier's enclosure (which only adds rounding margins)."""
+    from teamdfa.extract.distill import _box_image
+    from teamdfa.verify._bounds import CellWeights, interval_step
+
+    model = _token_model(seed % 97)
+    rng = np.random.default_rng(seed)
+    x = torch.as_tensor(rng.uniform(-1, 1, size=(3, 10)))
+    letters = np.eye(3)[rng.integers(0, 3, size=3)]
+    command = rng.normal(size=4)
+    u = torch.as_tensor(np.concatenate([letters, np.broadcast_to(command, (3, 4))], 1))
+    with torch.no_grad():
+        lo, hi = (t.numpy() for t in _box_image(model, x, u, eps))
+    points = x.numpy()[:, None] + rng.uniform(-eps, eps, size=(3, 200, 10))
+    points[:, 0] = x.numpy() - eps  # the corners too
+    points[:, 1] = x.numpy() + eps
+    cell = CellWeights.from_model(model)
+    gates = cell.input_gates(letters, command)
+    for row in range(3):
+        images = cell.step(points[row], np.broadcast_to(gates[row], (200, gates.shape[1])))
+        assert np.all(images >= lo[row] - 1e-12) and np.all(images <= hi[row] + 1e-12)
+        center, radius = cell.input_gate_bounds(letters[row : row + 1], command, None, 2.0**-53)
+        v_lo, v_hi = interval_step(cell, x.numpy()[row : row + 1] - eps,
+                                   x.numpy()[row : row + 1] + eps, center, radius, 2.0**-53)  # fmt: skip
+        np.testing.assert_allclose(lo[row], v_lo[0, 0], atol=1e-9)
+        np.testing.assert_allclose(hi[row], v_hi[0, 0], atol=1e-9)
+
+
+def test_box_term_trains_contracting_boxes_with_the_right_subtask(data, trained):
+    """With the certified-training term the interval images of small boxes around the
+    visited states shrink and keep the sub-task's decoder margin; accuracy is kept."""
+    from teamdfa.extract.distill import _box_terms
+
+    cfg = TrainConfig(**{**FAST.__dict__, "box_weight": 1.0, "box_radius": 0.05, "patience": 99})
+    boxed = train(cfg, data, model_config=model_config_for(data, **SHAPE))
+    rows = data.indices("test")
+
+    def term(model):
+        with torch.no_grad():
+            events = model.one_hot(torch.as_tensor(data.events[rows]))
+            projected = model.encode_command(
+                torch.as_tensor(data.command_embeddings[data.command[rows]])
+            )
+            _, hidden = model(events, None, projected=projected)
+            targets = torch.as_tensor(data.subtasks[rows].astype(np.int64))
+            probe = TrainConfig(box_radius=0.05, box_samples=10**6)
+            return float(_box_terms(model, events, projected, hidden, None, targets, probe,
+                                    np.random.default_rng(0)))  # fmt: skip
+
+    assert term(boxed.model) < 0.2 * term(trained.model)
+    report = evaluate(boxed.model, data, EvalConfig(long_factors=(3,), threads=1))
+    assert report.splits["test"]["seq_acc"] == 1.0
