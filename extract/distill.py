@@ -651,6 +651,18 @@ def _learning_rate(cfg: TrainConfig, step: int) -> float:
     return floor + (cfg.lr - floor) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
+def _step_pairs(model: Distiller, inputs, projected, hidden, start=None):
+    """``(step_inputs, previous)``, ``(B, T, n_events + command_dim)`` and ``(B, T,
+    hidden)``: the GRU's input ``[p_k ; c]`` and state ``x_{k-1}`` at every step of a run
+    with ``inputs (B, T, n_events)``, ``projected (B, command_dim)``, states ``hidden (B, T,
+    hidden)`` from ``start (B, hidden)`` (``None``: ``x_init``)."""
+    batch, steps, _ = inputs.shape
+    step_inputs = torch.cat([inputs, projected.unsqueeze(1).expand(batch, steps, -1)], dim=-1)
+    if start is None:
+        start = model.initial_state.expand(batch, -1)
+    return step_inputs, torch.cat([start.unsqueeze(1), hidden[:, :-1]], dim=1)
+
+
 def _attractor_terms(
     model: Distiller,
     inputs,
@@ -670,9 +682,7 @@ def _attractor_terms(
     visited steps drawn with ``rng``: every row that widens a box costs, not only the
     widest."""
     batch, steps, _ = inputs.shape
-    step_inputs = torch.cat([inputs, projected.unsqueeze(1).expand(batch, steps, -1)], dim=-1)
-    start = model.initial_state.expand(batch, 1, -1)
-    previous = torch.cat([start, hidden[:, :-1]], dim=1)
+    step_inputs, previous = _step_pairs(model, inputs, projected, hidden)
     _, update, candidate = model.gates(step_inputs, previous)
     unsaturated = (1 - hidden.pow(2)).mean() + (1 - candidate.pow(2)).mean()
     if norm == "linf":
@@ -698,13 +708,10 @@ def _box_terms(model: Distiller, inputs, projected, hidden, start, targets, cfg,
     Interval arithmetic through the cell as :func:`teamdfa.verify._bounds.interval_step`
     does it (without the rounding margins: this is a training signal, not a proof)."""
     batch, steps, _ = inputs.shape
-    if start is None:
-        start = model.initial_state.expand(batch, -1)
-    previous = torch.cat([start.unsqueeze(1), hidden[:, :-1]], dim=1).reshape(batch * steps, -1)
-    step_inputs = torch.cat([inputs, projected.unsqueeze(1).expand(batch, steps, -1)], dim=-1)
+    step_inputs, previous = _step_pairs(model, inputs, projected, hidden, start)
     pick = rng.integers(0, batch * steps, size=min(cfg.box_samples, batch * steps))
     pick = torch.as_tensor(pick, device=previous.device)
-    x, target = previous[pick], targets.reshape(-1)[pick]
+    x, target = previous.reshape(batch * steps, -1)[pick], targets.reshape(-1)[pick]
     u = step_inputs.reshape(batch * steps, -1)[pick]
     lo, hi = _box_image(model, x, u, cfg.box_radius)
     center, radius = (hi + lo) / 2, (hi - lo) / 2
