@@ -448,7 +448,7 @@ def train(
                 if saturation > 0 or contraction > 0:
                     unsaturated, gain = _attractor_terms(
                         model, inputs, mb_projected, hidden, cfg.contraction_target,
-                        cfg.contraction_norm, cfg.contraction_samples, rng,
+                        cfg.contraction_norm, cfg.contraction_samples, rng, start,
                     )  # fmt: skip
                     loss = loss + weight * (saturation * unsaturated + contraction * gain)
                 if boxed > 0:
@@ -672,9 +672,11 @@ def _attractor_terms(
     norm: str = "random",
     samples: int = 256,
     rng: np.random.Generator | None = None,
+    start=None,
 ):
     """``(unsaturated, gain)`` over a batch: ``inputs (B, T, n_events)``, ``projected (B,
-    command_dim)``, ``hidden (B, T, hidden)``. ``unsaturated`` is ``mean(1 - x_k^2) +
+    command_dim)``, ``hidden (B, T, hidden)`` from ``start (B, hidden)`` (``None``:
+    ``x_init``; a part after a no-gradient prefix starts where the prefix left it). ``unsaturated`` is ``mean(1 - x_k^2) +
     mean(1 - n_k^2)``; ``gain`` (see ``TrainConfig.contraction_norm``) is, for
     ``"random"``, ``mean(relu(|J_k v|^2 - target^2))`` with ``J_k v`` a finite difference
     along a random unit ``v`` per step, and for ``"linf"`` the row excess
@@ -682,7 +684,7 @@ def _attractor_terms(
     visited steps drawn with ``rng``: every row that widens a box costs, not only the
     widest."""
     batch, steps, _ = inputs.shape
-    step_inputs, previous = _step_pairs(model, inputs, projected, hidden)
+    step_inputs, previous = _step_pairs(model, inputs, projected, hidden, start)
     _, update, candidate = model.gates(step_inputs, previous)
     unsaturated = (1 - hidden.pow(2)).mean() + (1 - candidate.pow(2)).mean()
     if norm == "linf":

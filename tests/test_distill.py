@@ -332,6 +332,27 @@ def test_contraction_term_is_the_jacobian_gain():
     torch.testing.assert_close(gain, jv.pow(2).sum(-1).mean(), rtol=0.05, atol=1e-4)
 
 
+def test_penalties_after_a_prefix_start_where_the_prefix_left_the_state():
+    """A part that starts after a no-gradient prefix (burn-in, hard words): the saturation
+    term's candidates at step 0 are computed from that start, not from ``x_init``."""
+    from teamdfa.extract.distill import _attractor_terms
+
+    model = _token_model(2)
+    projected = torch.randn(1, 4, dtype=torch.float64)
+    _, prefix = model(model.one_hot(torch.tensor([[1, 1, 0]])), None, projected=projected)
+    start = prefix[:, -1]
+    events = model.one_hot(torch.tensor([[2, 0, 1]]))
+    _, hidden = model(events, None, start, projected=projected)
+    unsaturated, _ = _attractor_terms(model, events, projected, hidden, 0.0, start=start)
+    previous = torch.cat([start[:, None], hidden[:, :-1]], dim=1)
+    inputs = torch.cat([events, projected[:, None].expand(1, 3, 4)], dim=-1)
+    _, _, candidate = model.gates(inputs, previous)
+    expected = (1 - hidden.pow(2)).mean() + (1 - candidate.pow(2)).mean()
+    torch.testing.assert_close(unsaturated, expected)
+    stale, _ = _attractor_terms(model, events, projected, hidden, 0.0)
+    assert not torch.allclose(stale, expected)  # x_init in place of the start differs
+
+
 def test_box_gain_uses_the_exact_jacobian():
     """``_jacobian`` equals autograd's Jacobian of the cell; the linf penalty is its
     row sums of |J| above the target."""
