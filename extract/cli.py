@@ -119,7 +119,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     distill.add_argument("--hidden", type=int, default=None, help="GRU hidden size")
     distill.add_argument("--command-hidden", type=int, nargs="*", default=None)
     distill.add_argument("--command-dim", type=int, default=None)
-    distill.add_argument("--encoder", choices=["mlp", "tokens"], default=None)
+    distill.add_argument(
+        "--encoder", choices=["mlp", "tokens"], default=None,
+        help="command encoder (default: 'tokens' when the dataset has token embeddings)",
+    )  # fmt: skip
     distill.add_argument("--plot", default=None, help="write the rollout figure (PNG)")
     distill.add_argument("--no-progress", action="store_true")
     distill.set_defaults(handler=_distill)
@@ -249,6 +252,8 @@ def _distill(args: argparse.Namespace) -> int:
                 "token_dim": args.token_dim,
             }
             shape = {k: v for k, v in shape.items() if v is not None}
+            if args.encoder is None and data.command_tokens is not None:
+                shape["command_encoder"] = "tokens"  # word order matters (1-first/2-first)
             result = train(
                 cfg,
                 data,

@@ -100,25 +100,32 @@ ORIGIN_FILE = "ORIGIN.json"
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Settings of :func:`train` (saved in ``config.json`` beside the weights)."""
+    """Settings of :func:`train` (saved in ``config.json`` beside the weights).
+
+    The defaults are the from-scratch recipe measured on the built-in library (27 tasks,
+    hidden 96, ``"tokens"`` encoder, one thread, 2026-12-23): 3,000 steps, 6.5 CPU-minutes,
+    train 1.000, test 0.9996, held-out paraphrases 0.991, 10x length 1.000, 100x 0.972
+    sequence accuracy. The defaults before them (4,000 steps of 128 + 64 walks up to length
+    100 at lr 3e-3, no mining) reached test 0.961 and held-out 0.867 in the same CPU time.
+    """
 
     seed: int = 0
     """Seeds the model initialisation, the batches and the augmentation."""
-    steps: int = 4000
+    steps: int = 3000
     """Maximum number of optimizer steps (the schedule spans them)."""
-    batch_size: int = 128
+    batch_size: int = 64
     """Sequences per minibatch drawn from D's train split."""
-    fresh_batch_size: int = 64
+    fresh_batch_size: int = 32
     """Extra freshly generated walks per minibatch (curriculum lengths); 0 disables."""
-    max_length: int = 100
+    max_length: int = 60
     """Longest fresh walk at the end of the curriculum."""
-    curriculum_fraction: float = 0.5
+    curriculum_fraction: float = 0.01
     """Fraction of ``steps`` over which the fresh-walk length grows from K to max_length."""
-    lr: float = 3e-3
+    lr: float = 8e-3
     """Peak learning rate (AdamW)."""
     final_lr_fraction: float = 0.02
     """The cosine schedule ends at ``lr * final_lr_fraction``."""
-    warmup_fraction: float = 0.03
+    warmup_fraction: float = 0.02
     """Linear warmup, as a fraction of ``steps``."""
     weight_decay: float = 1e-4
     """AdamW decoupled weight decay."""
@@ -190,7 +197,7 @@ class TrainConfig:
     the step contracts the box)."""
     box_samples: int = 256
     """Visited steps per minibatch part at which the certified-training term is evaluated."""
-    mine_every: int = 0
+    mine_every: int = 25
     """Hard-example mining: every this many steps, run the model (no gradient) on
     ``mine_walks`` fresh random walks of the current curriculum length, with a random
     share of relevant events, and keep the sequences it gets wrong in a buffer that every
@@ -207,7 +214,7 @@ class TrainConfig:
     without gradient, so training sees the hidden states the model reaches after long
     histories (drift shows after hundreds of steps, far beyond what backpropagation
     through time can afford on a CPU); 0 disables."""
-    anywhere_relevant_fraction: float = 0.0
+    anywhere_relevant_fraction: float = 0.5
     """Share of the fresh and mined walks drawn as the verifier's statistical check draws
     its words: a guided step picks among the events that move the task from *some* state,
     not only from the current one, so events that matter elsewhere recur where they

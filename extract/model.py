@@ -48,9 +48,9 @@ class DistillerConfig:
     """Sub-task classes: decoder output ``c`` is ``subtasks[c]``."""
     embed_dim: int = 384
     """Dimension of the command (sentence) embedding E."""
-    hidden: int = 128
+    hidden: int = 96
     """GRU hidden size (the automaton's memory)."""
-    command_hidden: tuple[int, ...] = (128,)
+    command_hidden: tuple[int, ...] = (96,)
     """Hidden layer sizes of the command MLP (ReLU after each)."""
     command_dim: int = 32
     """Size of the projected command c fed to the GRU at every step."""

@@ -69,6 +69,11 @@ FAST = TrainConfig(
     progress=False,
     threads=1,
     lr=1e-2,
+    # The tiny library's settings predate the from-scratch defaults; kept as measured.
+    curriculum_fraction=0.5,
+    warmup_fraction=0.03,
+    mine_every=0,
+    anywhere_relevant_fraction=0.0,
 )
 
 

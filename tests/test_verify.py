@@ -357,6 +357,7 @@ def test_under_trained_model_on_a_mutated_spec_caught():
             steps=15,
             batch_size=16,
             fresh_batch_size=0,
+            mine_every=0,
             eval_every=1000,
             val_long_factor=0,
             progress=False,
