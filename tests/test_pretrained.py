@@ -20,10 +20,10 @@ torch.set_num_threads(1)
 
 LIBRARY = load_library()
 #: task id -> why it does not verify under ``CHECK`` (measured with L* extraction, the
-#: verifier's default): none, all 27 verify. All 27 also pass 300 sampled words and the
-#: 10x-length check; a 2,000-word statistical check with 10x and 100x words still finds a
-#: real mismatch on 0-2 tasks per seed (seeds 2, 4, 5): the model is not exact on every
-#: long or sampled word.
+#: verifier's default): none, all 27 verify. The heavier check (``teamdfa verify MODEL
+#: builtin --seed S``: 2,000 sampled words, depth 4, 10x and 100x words) still finds a real
+#: mismatch on 7-8 tasks per held-back seed (4, 5): the model is not exact on every
+#: sampled word.
 KNOWN_FAILING: dict[str, str] = {}
 #: Fast settings: L* extraction (its confirming abstraction merges hidden states closer
 #: than 0.05, coarser than the verifier's default 1e-3) and a bounded exhaustive check of
