@@ -22,7 +22,7 @@ LIBRARY = load_library()
 #: task id -> why it does not verify under ``CHECK`` (measured with L* extraction, the
 #: verifier's default): none, all 27 verify. The heavier check (``teamdfa verify MODEL
 #: builtin --seed S``: 2,000 sampled words, depth 4, 10x and 100x words) still finds a real
-#: mismatch on 7-8 tasks per held-back seed (4, 5): the model is not exact on every
+#: mismatch on 5-6 tasks per held-back seed (4, 5): the model is not exact on every
 #: sampled word.
 KNOWN_FAILING: dict[str, str] = {}
 #: Fast settings: L* extraction (its confirming abstraction merges hidden states closer
