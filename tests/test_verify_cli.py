@@ -85,6 +85,15 @@ def test_gate_fails_a_mutated_model_with_a_counterexample(models, tmp_path, caps
     assert "retrieve-flag/blue: mismatch" in markdown and "![retrieve-flag_blue]" in markdown
 
 
+def test_threads_apply_while_verifying_and_are_restored(models, capsys):
+    before = torch.get_num_threads()
+    assert main(["verify", str(models["good"]), *_builtin(*FAST, "--threads", "2")]) == 0
+    assert torch.get_num_threads() == before
+    assert main(["verify", str(models["good"]), *_builtin(*FAST, "--threads", "0")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "teamdfa: error: --threads must be >= 1, got 0"
+
+
 def test_spec_file_with_its_command(models, tmp_path):
     task = load_library()["retrieve-flag/blue"]
     spec = tmp_path / "blue.json"

@@ -91,6 +91,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--report", default=None, metavar="DIR", help="write report.md, report.json and PNGs here"
     )
+    parser.add_argument(
+        "--threads", type=int, default=1,
+        help="torch threads (default 1: two threads are ~10%% faster alone, and two "
+        "verifications side by side with two threads each run 4x slower)",
+    )  # fmt: skip
     parser.add_argument("--no-progress", action="store_true")
     from .cli_certify import add_certify_arguments
 
@@ -99,7 +104,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    """Handler of ``teamdfa verify``; returns the exit code."""
+    """Handler of ``teamdfa verify``; returns the exit code (torch's thread count is
+    ``--threads`` while it runs, and restored after)."""
+    import torch
+
+    threads = getattr(args, "threads", 1)
+    if threads < 1:
+        raise CommandError(f"--threads must be >= 1, got {threads}")
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _verify(args)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _verify(args: argparse.Namespace) -> int:
     import torch
     from teamdfa.extract.checkpoint import CheckpointError, load_model
 
