@@ -683,8 +683,8 @@ def _attractor_terms(
 ):
     """``(unsaturated, gain)`` over a batch: ``inputs (B, T, n_events)``, ``projected (B,
     command_dim)``, ``hidden (B, T, hidden)`` from ``start (B, hidden)`` (``None``:
-    ``x_init``; a part after a no-gradient prefix starts where the prefix left it). ``unsaturated`` is ``mean(1 - x_k^2) +
-    mean(1 - n_k^2)``; ``gain`` (see ``TrainConfig.contraction_norm``) is, for
+    ``x_init``; a part after a no-gradient prefix starts where the prefix left it).
+    ``unsaturated`` is ``mean(1 - x_k^2) + mean(1 - n_k^2)``; ``gain`` (see ``TrainConfig.contraction_norm``) is, for
     ``"random"``, ``mean(relu(|J_k v|^2 - target^2))`` with ``J_k v`` a finite difference
     along a random unit ``v`` per step, and for ``"linf"`` the row excess
     ``sum_i relu(sum_j |J_ij| - target)`` of the exact Jacobian, averaged over ``samples``

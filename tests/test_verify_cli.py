@@ -85,10 +85,14 @@ def test_gate_fails_a_mutated_model_with_a_counterexample(models, tmp_path, caps
     assert "retrieve-flag/blue: mismatch" in markdown and "![retrieve-flag_blue]" in markdown
 
 
-def test_threads_apply_while_verifying_and_are_restored(models, capsys):
+def test_threads_are_restored_after_verifying(models, capsys):
     before = torch.get_num_threads()
-    assert main(["verify", str(models["good"]), *_builtin(*FAST, "--threads", "2")]) == 0
-    assert torch.get_num_threads() == before
+    torch.set_num_threads(3)  # neither the default of --threads nor the value asked for
+    try:
+        assert main(["verify", str(models["good"]), *_builtin(*FAST, "--threads", "2")]) == 0
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
     assert main(["verify", str(models["good"]), *_builtin(*FAST, "--threads", "0")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "teamdfa: error: --threads must be >= 1, got 0"
