@@ -77,6 +77,7 @@ from .checkpoint import (
 )
 from .dataset import Dataset, DatasetError, random_walks
 from .model import Distiller, DistillerConfig
+from .runtime import torch_threads
 
 __all__ = [
     "HardWords",
@@ -309,9 +310,20 @@ def train(
         should_stop: called after every step with the step count; True saves a checkpoint
             and returns (an interrupt). SIGINT does the same.
     """
-    # --- seeding and threads
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads)
+    with torch_threads(cfg.threads):
+        return _train(
+            cfg,
+            data,
+            model_config=model_config,
+            output=output,
+            resume=resume,
+            init=init,
+            should_stop=should_stop,
+        )
+
+
+def _train(cfg, data, *, model_config, output, resume, init, should_stop) -> TrainResult:
+    # --- seeding
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     device = torch.device(cfg.device)
@@ -423,21 +435,11 @@ def train(
             attractor = cfg.attractor_weight * ramp
             boxed = cfg.box_weight * ramp
             n_correct_seq = n_seq = 0
-            for part in parts:
-                mb_command_vec = _augment_commands(
-                    cfg, data, rng, commands, part.command, part.task, train_commands
-                )
-                inputs = model.one_hot(torch.as_tensor(part.events, device=device))
-                inputs = inputs * torch.as_tensor(part.keep, device=device).unsqueeze(-1)
-                mb_tokens = None if tokens is None else tokens[part.command]
-                mb_token_mask = None if token_mask is None else token_mask[part.command]
-                if cfg.token_drop_prob > 0 and mb_tokens is not None:
-                    mb_tokens, mb_token_mask = _drop_tokens(
-                        rng, mb_tokens, mb_token_mask, cfg.token_drop_prob
-                    )
-                mb_projected = model.encode_command(mb_command_vec, mb_tokens, mb_token_mask)
-                start = _after_prefix(model, part, mb_projected.detach())
-                logits, hidden = model(inputs, None, start, projected=mb_projected)
+            projected = _encode_parts(cfg, data, rng, model, parts, tensors, train_commands)
+            outputs = _forward_parts(model, parts, projected)
+            for part, (mb_projected, inputs, start, logits, hidden) in zip(
+                parts, outputs, strict=True
+            ):
                 targets = torch.as_tensor(part.targets, device=device)
                 weight = targets.numel() / _total_steps(parts)
                 loss = loss + weight * nn.functional.cross_entropy(
@@ -514,7 +516,6 @@ def train(
     finally:
         bar.close()
         restore_sigint()
-        torch.set_num_threads(previous_threads)
     model.eval()
     if output is not None:
         _save(output, model, optimizer, rng, cfg, step, history, good_streak, task_probe, hard)
@@ -985,6 +986,79 @@ def _drop_tokens(rng, tokens: torch.Tensor, mask: torch.Tensor, prob: float):
     return moved, keep.gather(1, order)
 
 
+def _encode_parts(cfg, data, rng, model, parts, tensors, train_commands) -> torch.Tensor:
+    """The projected commands of every row of ``parts``, concatenated (one encoder call;
+    the token encoder runs once per distinct command unless tokens are dropped)."""
+    commands, tokens, token_mask = tensors
+    device = commands.device
+    vectors = torch.cat(
+        [
+            _augment_commands(cfg, data, rng, commands, p.command, p.task, train_commands)
+            for p in parts
+        ]
+    )
+    rows = torch.as_tensor(np.concatenate([p.command for p in parts]), device=device)
+    if tokens is None or cfg.token_drop_prob <= 0:
+        return model.encode_command(vectors, tokens, token_mask, rows=rows)
+    kept, kept_mask = _drop_tokens(rng, tokens[rows], token_mask[rows], cfg.token_drop_prob)
+    return model.encode_command(vectors, kept, kept_mask)
+
+
+def _forward_parts(model: Distiller, parts, projected: torch.Tensor, *, waste: float = 0.25):
+    """Run the parts in as few GRU calls as padding allows, and split the results again.
+
+    The GRU's time loop is sequential, so one call of ``B`` rows costs much less than one
+    call per part; parts whose lengths are within ``waste`` of each other share a call,
+    the shorter ones padded with all-zero inputs at the end (which cannot change their
+    earlier steps). The dataset's K-step rows and the longer curriculum walks go apart.
+
+    Returns, per part, ``(projected, inputs, start, logits, hidden)``: its rows of the
+    projected commands, its ``(B, T, n_events)`` inputs, its start state (``None``: the
+    model's ``x_init``; else the state after its prefix) and its outputs over its own
+    ``T`` steps.
+    """
+    device = projected.device
+    bounds = np.cumsum([0] + [len(p.task) for p in parts])
+    inputs, starts = [], []
+    for part, lo, hi in zip(parts, bounds[:-1], bounds[1:], strict=True):
+        x = model.one_hot(torch.as_tensor(part.events, device=device))
+        inputs.append(x * torch.as_tensor(part.keep, device=device).unsqueeze(-1))
+        starts.append(_after_prefix(model, part, projected[lo:hi].detach()))
+    groups: list[list[int]] = []
+    for i in sorted(range(len(parts)), key=lambda i: -inputs[i].shape[1]):
+        if groups and inputs[i].shape[1] >= (1 - waste) * inputs[groups[-1][0]].shape[1]:
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    results: list[tuple] = [()] * len(parts)
+    for group in groups:
+        longest = inputs[group[0]].shape[1]
+        rows = torch.cat([torch.arange(bounds[i], bounds[i + 1]) for i in group]).to(device)
+        initial = [
+            model.initial_state.expand(len(parts[i].task), -1) if starts[i] is None else starts[i]
+            for i in group
+        ]
+        padded = [
+            nn.functional.pad(inputs[i], (0, 0, 0, longest - inputs[i].shape[1])) for i in group
+        ]
+        logits, hidden = model(
+            torch.cat(padded), None, torch.cat(initial), projected=projected[rows]
+        )
+        offset = 0
+        for i in group:
+            n, length = len(parts[i].task), inputs[i].shape[1]
+            rows_i = slice(offset, offset + n)
+            offset += n
+            results[i] = (
+                projected[bounds[i] : bounds[i + 1]],
+                inputs[i],
+                starts[i],
+                logits[rows_i, :length],
+                hidden[rows_i, :length],
+            )
+    return results
+
+
 @torch.no_grad()
 def _after_prefix(model: Distiller, part: _Batch, projected: torch.Tensor):
     """The hidden state after ``part.prefix`` (``None``: no prefix, start at ``x_init``)."""
@@ -1012,11 +1086,7 @@ def _mine(cfg, model: Distiller, data: Dataset, rng, step, train_commands, tenso
     model.eval()
     device = commands.device
     command = torch.as_tensor(walks.command, device=device)
-    projected = model.encode_command(
-        commands[command],
-        None if tokens is None else tokens[command],
-        None if token_mask is None else token_mask[command],
-    )
+    projected = model.encode_command(commands[command], tokens, token_mask, rows=command)
     inputs = model.one_hot(torch.as_tensor(walks.events, device=device))
     inputs = inputs * torch.as_tensor(walks.keep, device=device).unsqueeze(-1)
     logits, _ = model(inputs, None, _after_prefix(model, walks, projected), projected=projected)
@@ -1150,9 +1220,8 @@ def _validate(model, batches, commands, tokens, token_mask) -> tuple[float, floa
         command = torch.as_tensor(command, dtype=torch.long, device=device)
         logits, _ = model(
             model.one_hot(torch.as_tensor(events, device=device)),
-            commands[command],
-            tokens=None if tokens is None else tokens[command],
-            token_mask=None if token_mask is None else token_mask[command],
+            None,
+            projected=model.encode_command(commands[command], tokens, token_mask, rows=command),
         )
         correct = logits.argmax(-1).cpu().numpy() == targets
         scores[name] = float(correct.all(1).mean())

@@ -35,6 +35,7 @@ import torch
 
 from .dataset import SPLITS, Dataset, random_walks
 from .model import Distiller
+from .runtime import torch_threads
 
 __all__ = ["EvalConfig", "EvalReport", "evaluate", "plot_rollouts", "predict", "rollout"]
 
@@ -176,12 +177,8 @@ def rollout(
 
 def evaluate(model: Distiller, data: Dataset, cfg: EvalConfig = EvalConfig()) -> EvalReport:
     """All the measurements of the module docstring."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads)
-    try:
+    with torch_threads(cfg.threads):
         return _evaluate(model, data, cfg)
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _evaluate(model: Distiller, data: Dataset, cfg: EvalConfig) -> EvalReport:

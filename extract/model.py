@@ -112,14 +112,26 @@ class Distiller(nn.Module):
         command: torch.Tensor,
         tokens: torch.Tensor | None = None,
         token_mask: torch.Tensor | None = None,
+        *,
+        rows: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Project commands: ``command (B, embed_dim)`` [+ ``tokens (B, T, embed_dim)``,
-        ``token_mask (B, T)`` bool for the ``"tokens"`` encoder] -> ``(B, command_dim)``."""
+        ``token_mask (B, T)`` bool for the ``"tokens"`` encoder] -> ``(B, command_dim)``.
+
+        With ``rows (B,)`` (long), ``tokens`` and ``token_mask`` are a table ``(N, T, ...)``
+        and batch row ``i`` reads table row ``rows[i]``: the token encoder runs once per
+        distinct row, not once per batch row (a training batch repeats few commands).
+        """
         features = command
         if self.config.command_encoder == "tokens":
             if tokens is None or token_mask is None:
                 raise ValueError("the 'tokens' command encoder needs tokens and token_mask")
-            features = torch.cat([command, self.pool_tokens(tokens, token_mask)], dim=-1)
+            if rows is None:
+                pooled = self.pool_tokens(tokens, token_mask)
+            else:
+                distinct, inverse = torch.unique(rows, return_inverse=True)
+                pooled = self.pool_tokens(tokens[distinct], token_mask[distinct])[inverse]
+            features = torch.cat([command, pooled], dim=-1)
         return self.command_mlp(features)
 
     def pool_tokens(self, tokens: torch.Tensor, token_mask: torch.Tensor) -> torch.Tensor:

@@ -63,6 +63,7 @@ import numpy as np
 import torch
 from teamdfa.automata.library import Task, load_library
 from teamdfa.automata.ops import live_mask
+from teamdfa.extract.runtime import torch_threads
 
 from .gnn import GNNConfig, TeamPolicy
 from .rollout import (
@@ -300,10 +301,13 @@ def train(cfg: MAPPOConfig, env_fn: EnvFn | None = None) -> TrainResult:
     Returns:
         A :class:`TrainResult`.
     """
+    with torch_threads(cfg.threads):
+        return _train(cfg, env_fn)
+
+
+def _train(cfg: MAPPOConfig, env_fn: EnvFn | None) -> TrainResult:
     start_time = time.perf_counter()
     # ---- seeding
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads)
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -510,7 +514,6 @@ def train(cfg: MAPPOConfig, env_fn: EnvFn | None = None) -> TrainResult:
                 break
     finally:
         progress.close()
-        torch.set_num_threads(previous_threads)
     return TrainResult(
         policy=policy.eval(),
         config=cfg,

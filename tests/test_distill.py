@@ -705,3 +705,83 @@ def test_box_term_trains_contracting_boxes_with_the_right_subtask(data, trained)
     assert term(boxed.model) < 0.2 * term(trained.model)
     report = evaluate(boxed.model, data, EvalConfig(long_factors=(3,), threads=1))
     assert report.splits["test"]["seq_acc"] >= 0.95
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    lengths=st.lists(st.integers(1, 12), min_size=1, max_size=4),
+    prefixes=st.lists(st.integers(0, 3), min_size=4, max_size=4),
+    seed=st.integers(0, 2**16),
+)
+def test_parts_run_together_as_they_run_alone(lengths, prefixes, seed):
+    """Training runs a minibatch's parts in few GRU calls, padded: each part's logits,
+    hidden states and start are what one call on that part alone gives (after its prefix)."""
+    from teamdfa.extract.distill import _Batch, _forward_parts
+
+    model = _token_model(3)
+    rng = np.random.default_rng(seed)
+    parts = []
+    for length, prefix in zip(lengths, prefixes, strict=False):
+        n = int(rng.integers(1, 4))
+        parts.append(
+            _Batch(
+                rng.integers(0, 3, (n, length)),
+                np.zeros((n, length), dtype=np.int64),
+                rng.random((n, length)) > 0.2,
+                np.zeros(n, dtype=np.int64),
+                np.zeros(n, dtype=np.int64),
+                np.zeros((n, length), dtype=np.int64),
+                rng.integers(0, 3, (n, prefix)),
+                np.ones((n, prefix), dtype=bool),
+            )
+        )
+    projected = torch.as_tensor(rng.standard_normal((sum(len(p.task) for p in parts), 4)))
+    together = _forward_parts(model, parts, projected)
+    offset = 0
+    for part, (proj, inputs, start, logits, hidden) in zip(parts, together, strict=True):
+        mine = projected[offset : offset + len(part.task)]
+        offset += len(part.task)
+        torch.testing.assert_close(proj, mine)
+        state = None
+        if part.prefix.shape[1]:
+            before = model.one_hot(torch.as_tensor(part.prefix))
+            state = model(before, None, projected=mine)[1][:, -1]
+            torch.testing.assert_close(start, state)
+        else:
+            assert start is None
+        alone = model.one_hot(torch.as_tensor(part.events))
+        alone = alone * torch.as_tensor(part.keep).unsqueeze(-1)
+        torch.testing.assert_close(inputs, alone)
+        want_logits, want_hidden = model(alone, None, state, projected=mine)
+        torch.testing.assert_close(logits, want_logits)
+        torch.testing.assert_close(hidden, want_hidden)
+
+
+def test_encoding_a_command_table_by_rows_equals_indexing_it():
+    """``encode_command(..., rows=r)`` reads table rows ``r`` (repeats included) and gives
+    what encoding the indexed batch does."""
+    model = _token_model(4)
+    rng = np.random.default_rng(4)
+    tokens = torch.as_tensor(rng.standard_normal((5, 7, 6)))
+    mask = torch.as_tensor(np.arange(7)[None, :] < np.array([[1], [7], [3], [4], [2]]))
+    rows = torch.tensor([3, 0, 3, 4, 1, 1, 2])
+    command = torch.as_tensor(rng.standard_normal((len(rows), 6)))
+    torch.testing.assert_close(
+        model.encode_command(command, tokens, mask, rows=rows),
+        model.encode_command(command, tokens[rows], mask[rows]),
+    )
+
+
+def test_training_restores_the_thread_count_even_when_it_fails_to_start(data):
+    """Torch's thread count is the run's only while it runs: a resume that cannot start
+    (no output folder) raises, and the caller's count is back."""
+    from teamdfa.extract.checkpoint import CheckpointError
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)  # neither the test default nor the run's count
+    try:
+        with pytest.raises(CheckpointError, match="resume needs an output folder"):
+            train(TrainConfig(**{**FAST.__dict__, "threads": 2}), data, resume=True)
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)

@@ -106,17 +106,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def cmd_verify(args: argparse.Namespace) -> int:
     """Handler of ``teamdfa verify``; returns the exit code (torch's thread count is
     ``--threads`` while it runs, and restored after)."""
-    import torch
+    from teamdfa.extract.runtime import torch_threads
 
     threads = getattr(args, "threads", 1)
     if threads < 1:
         raise CommandError(f"--threads must be >= 1, got {threads}")
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         return _verify(args)
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _verify(args: argparse.Namespace) -> int:
