@@ -322,24 +322,37 @@ class SearchRescue(Scenario):
     def _attachment(self, distance):
         """``(attached (E, N, T), lifted (E, T))`` from the robot-target distances: a
         carrier is attached to its nearest found, unrescued target within reach
-        (``attach_radius``, or ``hold_radius`` for one attached already)."""
+        (``attach_radius``, or ``hold_radius`` for one attached already), except that a
+        carrier in a lift keeps its target while within ``hold_radius`` even where another
+        is nearer (a grasp mid-carry is not taken over; ``hold_radius`` None: every
+        attachment is the ``attach_radius`` proximity test, every step)."""
         cfg = self.config
         T = cfg.n_targets
-        attached = np.less(distance, cfg.attach_radius)
-        if cfg.hold_radius is not None and cfg.hold_radius > cfg.attach_radius:
-            attached |= self.attached & np.less(distance, cfg.hold_radius)
-        attached &= self._is_carrier
         # Per copy, repeated per robot: one row copy, not a broadcast over a short axis.
         eligible = self.found & ~self.rescued
-        attached &= np.repeat(eligible, self.n_agents, axis=0).reshape(attached.shape)
+        eligible = np.repeat(eligible, self.n_agents, axis=0).reshape(distance.shape)
+        eligible &= self._is_carrier
+        # Nearest among the eligible targets only: a rescued target on its bay, or a
+        # hidden one, beside the found target must not block the grasp.
+        reach = np.where(eligible, distance, np.inf)
+        attached = np.less(reach, cfg.attach_radius)
+        hold = cfg.hold_radius is not None and cfg.hold_radius > cfg.attach_radius
+        if hold:
+            attached |= self.attached & np.less(reach, cfg.hold_radius)
         if T > 1:
-            nearest = distance[..., 0].copy()
+            nearest = reach[..., 0].copy()
             for t in range(1, T):  # over targets, not robots
-                np.minimum(nearest, distance[..., t], out=nearest)
+                np.minimum(nearest, reach[..., t], out=nearest)
             is_nearest = np.empty_like(attached)
             for t in range(T):
-                np.less_equal(distance[..., t], nearest, out=is_nearest[..., t])
+                np.less_equal(reach[..., t], nearest, out=is_nearest[..., t])
             attached &= is_nearest
+            if hold:  # a carrier in a lift keeps that target, nearest or not
+                carrying = self.attached & self.lifted[:, None, :] & np.less(reach, cfg.hold_radius)
+                in_lift = carrying[..., 0].copy()
+                for t in range(1, T):
+                    in_lift |= carrying[..., t]
+                attached = np.where(in_lift[..., None], carrying, attached)
         carriers = np.einsum("ent->et", attached.view(np.int8), dtype=np.int64)
         return attached, carriers >= cfg.carriers_to_lift
 

@@ -10,7 +10,9 @@ and returns one :class:`EvalRow` per task; the family reports build on it:
   amortized per-robot inference time), contacts per 1,000 robot-steps with and without
   the filter;
 * ``search_rescue`` (:func:`search_rescue_report`): paper Table I (success at 800 and
-  250 steps per DFA family) and Table II (held-out paraphrases, 20% event drop);
+  250 steps per DFA family) and Table II (held-out paraphrases, 20% event drop), plus the
+  budget's ceiling: :class:`OracleRescue`, a scripted team on the true state
+  (:func:`oracle_rows`);
 * ``multi_room`` (:func:`multi_room_report`): success in each of the six initial
   configurations.
 
@@ -42,10 +44,13 @@ from teamdfa.automata.library import load_library
 from .rollout import run_team, safety_config_for, task_env_overrides, team_spec
 
 __all__ = [
+    "ORACLE_PLANS",
     "EvalRow",
+    "OracleRescue",
     "evaluate_tasks",
     "markdown_table",
     "multi_room_report",
+    "oracle_rows",
     "plot_comparison",
     "plot_learning_curves",
     "retrieve_flag_report",
@@ -114,8 +119,6 @@ def evaluate_tasks(
     command of the room it starts in); the canonical command for a compiled GRU, which is
     exact on the canonical embeddings only.
     """
-    from teamdfa.envs import make_batched
-
     cfg = loaded.config
     library = load_library()
     embedder = loaded.embedder()
@@ -123,14 +126,7 @@ def evaluate_tasks(
     rows = []
     for task_id in task_ids:
         task = library[task_id]
-        overrides = dict(cfg.env_overrides)
-        overrides.update(task_env_overrides(task))
-        overrides.update(env_overrides or {})
-        if n_robots is not None:
-            overrides["n_robots"] = n_robots
-        overrides["max_steps"] = max_steps
-        env = make_batched(cfg.scenario, n_envs=episodes, seed=seed, **overrides)
-        env.reset(seed=seed)
+        env = _task_env(cfg, task, episodes, max_steps, n_robots, env_overrides, seed)
         texts = _commands(loaded, task, split)
         per_robot = _robot_tasks(env, task_id, library)
         vectors = {}
@@ -185,6 +181,154 @@ def evaluate_tasks(
                 setting=setting,
                 violated=None if stats.violated is None else float(stats.violated.mean()),
                 aggregate=cfg.aggregate,
+            )
+        )
+    return rows
+
+
+def _task_env(cfg, task, episodes, max_steps, n_robots=None, env_overrides=None, seed=0):
+    """The batched scenario a task is evaluated in (``episodes`` copies, reset at ``seed``):
+    the checkpoint's settings, then the task's, then ``env_overrides``."""
+    from teamdfa.envs import make_batched
+
+    overrides = dict(cfg.env_overrides)
+    overrides.update(task_env_overrides(task))
+    overrides.update(env_overrides or {})
+    if n_robots is not None:
+        overrides["n_robots"] = n_robots
+    overrides["max_steps"] = max_steps
+    env = make_batched(cfg.scenario, n_envs=episodes, seed=seed, **overrides)
+    env.reset(seed=seed)
+    return env
+
+
+#: The scripted oracle's plan per search-and-rescue family: rescue order, and whether the
+#: scouts search for the targets in parallel (``mutex`` forbids searching for target 2
+#: before target 1 is rescued, so its scouts search together).
+ORACLE_PLANS: dict[str, tuple[tuple[int, ...], bool]] = {
+    "sar/either": ((0, 1), True),
+    "sar/1-first": ((0, 1), True),
+    "sar/2-first": ((1, 0), True),
+    "sar/mutex": ((0, 1), False),
+}
+
+
+class OracleRescue:
+    """A scripted search-and-rescue team that reads the true state, hidden targets
+    included: the scenario's reference ceiling for a step budget, not a method.
+
+    Scouts head straight for the true position of a pending target (each its own with
+    ``parallel_scouts``) until it is found, then hold; without ``parallel_scouts`` they
+    all search for the current one, from its far side and steering clear of the next
+    one's sensing disc (``mutex``: finding target 2 first breaks the task). The
+    carriers flank the current target (``order``) on the side away from the next one (a
+    carrier grasps its *nearest* found target: flanking two adjacent targets from between
+    them splits the carriers between them), lift it together and drive it to its bay.
+    Actions are proportional steering (``gain``), clipped to the unit box.
+
+    Args:
+        env: the batched search-and-rescue scenario it drives (read every step).
+        order: rescue order of the target indices.
+        parallel_scouts: scouts search for different pending targets at once.
+    """
+
+    def __init__(self, env, order=(0, 1), *, parallel_scouts: bool = True, gain: float = 4.0):
+        self.env, self.order, self.parallel_scouts, self.gain = (
+            env,
+            tuple(order),
+            parallel_scouts,
+            gain,
+        )
+
+    def act(self, obs, cond, adjacency, deterministic: bool = True):
+        """``(n_envs, n_agents, 2)`` actions, as a policy's (the inputs are ignored)."""
+        import torch
+
+        env = self.env
+        sensing = env.config.sensing_radius
+        actions = np.zeros((env.n_envs, env.n_agents, 2))
+        scouts = np.flatnonzero(env.is_scout)
+        carriers = np.flatnonzero(~np.asarray(env.is_scout))
+        for b in range(env.n_envs):
+            pending = [t for t in self.order if not env.rescued[b, t]]
+            if not pending:
+                continue
+            current = pending[0]
+            target = env.target_pos[b, current]
+            away = np.array([0.0, 1.0])
+            if len(pending) > 1:  # approach and grasp from the side away from the next target
+                gap = target - env.target_pos[b, pending[1]]
+                if np.linalg.norm(gap) > 1e-6:
+                    away = gap / np.linalg.norm(gap)
+            for k, i in enumerate(scouts):
+                t = pending[k % len(pending)] if self.parallel_scouts else current
+                if env.found[b, t]:
+                    continue  # hold
+                if self.parallel_scouts or len(pending) == 1:
+                    actions[b, i] = env.target_pos[b, t] - env.pos[b, i]
+                    continue
+                # Searching for one target only (mutex): stay out of the next one's sensing
+                # disc, and come at the current one from its far side.
+                toward = target + 0.5 * sensing * away - env.pos[b, i]
+                actions[b, i] = toward / max(np.linalg.norm(toward), 0.25)
+                other = env.pos[b, i] - env.target_pos[b, pending[1]]
+                gap = np.linalg.norm(other)
+                if gap < sensing + 0.3:  # pushed out harder than pulled in
+                    actions[b, i] += 3.0 * other / max(gap, 1e-6)
+            across = np.array([-away[1], away[0]])
+            for k, i in enumerate(carriers):
+                if env.lifted[b, current]:
+                    actions[b, i] = env.bay_pos[b, current] - target
+                else:
+                    side = 0.12 * (1.0 if k % 2 == 0 else -1.0)
+                    actions[b, i] = target + 0.1 * away + side * across - env.pos[b, i]
+        return torch.as_tensor(np.clip(self.gain * actions, -1.0, 1.0), dtype=torch.float32)
+
+
+def oracle_rows(
+    loaded, task_ids: Sequence[str], *, episodes: int = 20, max_steps: int = 800, seed: int = 0
+) -> list[EvalRow]:
+    """:class:`OracleRescue` in the episodes :func:`evaluate_tasks` runs (same scenario
+    settings and seeds, safety filter on): one row per search-and-rescue family, setting
+    ``"oracle"``. Success of a team that knows where the hidden targets are bounds what a
+    budget allows in this scenario's geometry."""
+    cfg = loaded.config
+    library = load_library()
+    rows = []
+    for task_id in task_ids:
+        task = library[task_id]
+        order, parallel = ORACLE_PLANS[task_id]
+        env = _task_env(cfg, task, episodes, max_steps, seed=seed)
+        stats = run_team(
+            OracleRescue(env, order, parallel_scouts=parallel),
+            None,
+            env,
+            np.zeros((episodes, env.n_agents, 1), dtype=np.float32),
+            max_steps=max_steps,
+            seed=seed,
+            conditioning="none",
+            safety=safety_config_for(env),
+            spec=team_spec(task, cfg.scenario),
+        )
+        rows.append(
+            EvalRow(
+                task=task_id,
+                split="-",
+                n_robots=env.n_agents,
+                max_steps=max_steps,
+                episodes=episodes,
+                success=stats.success_rate,
+                mean_steps=float(stats.steps[stats.success].mean())
+                if stats.success.any()
+                else float("nan"),
+                contacts_per_1000=stats.contacts_per_1000,
+                recovery=None,
+                inference_ms_per_robot=0.0,
+                safety=True,
+                event_drop=0.0,
+                setting="oracle",
+                violated=None if stats.violated is None else float(stats.violated.mean()),
+                aggregate="true state",
             )
         )
     return rows
@@ -254,6 +398,12 @@ def search_rescue_report(loaded, *, episodes: int = 20, seed: int = 0) -> dict[s
         "table2_event_drop": evaluate_tasks(
             loaded, families, episodes=episodes, max_steps=250, event_drop=0.2, seed=seed
         ),
+        # The ceiling of each budget in this geometry: a scripted team on the true state.
+        "oracle": [
+            row
+            for budget in (800, 250)
+            for row in oracle_rows(loaded, families, episodes=episodes, max_steps=budget, seed=seed)
+        ],
     }
 
 

@@ -23,7 +23,13 @@ from teamdfa.envs import (
 )
 from teamdfa.envs.render import ffmpeg_available
 from teamdfa.envs.retrieve_flag import FLAG_AT_HOME, FLAG_CARRIED, FLAG_DELIVERED
-from teamdfa.envs.search_rescue import AVOID_MARGIN, TARGET_HIDDEN, TARGET_LIFTED
+from teamdfa.envs.search_rescue import (
+    AVOID_MARGIN,
+    TARGET_FOUND,
+    TARGET_HIDDEN,
+    TARGET_LIFTED,
+    TARGET_RESCUED,
+)
 
 EVENT_NAMES = {
     "multi_room": ("Yellow switch", "Orange switch", "Violet switch", "Goal", "No event"),
@@ -380,6 +386,46 @@ def test_search_rescue_hidden_targets_lift_and_rescue():
         assert not (core.lifted[0] & ~core.found[0]).any()
     assert core.rescued[0].all() and result.success[0]
     assert set(EVENT_NAMES["search_rescue"][:-1]) <= seen
+
+
+def test_search_rescue_carriers_grasp_a_found_target_beside_a_rescued_one():
+    """A rescued target sitting on its bay nearer to the carriers than the found one
+    they reach for does not block the grasp: a carrier attaches to its nearest found,
+    *unrescued* target (nearest over every target left such episodes unfinishable)."""
+    core = make_scenario("search_rescue", n_envs=1, seed=2)
+    core.stage_targets([0], [[TARGET_RESCUED, TARGET_FOUND]])
+    bay = core.bay_pos[0, 0].copy()
+    core.target_pos[0, 1] = bay + (0.3, 0.0)
+    core.points[0, 1] = core.target_pos[0, 1]
+    carriers = np.flatnonzero(~core.is_scout)
+    pos = core.pos.copy()
+    pos[0, carriers] = bay + np.array([[0.08, 0.12], [0.08, -0.12]])
+    core.physics.set_state(np.array([0]), pos)
+    gaps = np.linalg.norm(core.pos[0, carriers, None] - core.target_pos[0, None], axis=-1)
+    assert (gaps[:, 0] < gaps[:, 1]).all() and (gaps[:, 1] < core.config.attach_radius).all()
+    core.step(np.zeros((1, core.n_agents, 2)), autoreset=False)
+    assert core.attached[0, carriers, 1].all() and not core.attached[0, :, 0].any()
+    assert core.lifted[0, 1]
+
+
+def test_search_rescue_a_held_grasp_is_not_stolen_by_a_nearer_target():
+    """Mid-carry, a carrier that passes closer to the other found target keeps holding
+    the one it lifts (a grasp, within hold_radius): before, the nearest-target rule moved
+    its grasp, dropped the lift and fired the other target's "lifted" event."""
+    core = make_scenario("search_rescue", n_envs=1, seed=2)
+    core.stage_targets([0], [[TARGET_LIFTED, TARGET_FOUND]])
+    carriers = np.flatnonzero(core.attached[0, :, 0])
+    assert len(carriers) == 2 and core.lifted[0, 0]
+    target = core.target_pos[0, 0]
+    offset = core.pos[0, carriers[0]] - target
+    core.target_pos[0, 1] = core.pos[0, carriers[0]] + 0.1 * offset / np.linalg.norm(offset)
+    core.points[0, 1] = core.target_pos[0, 1]
+    result = core.step(np.zeros((1, core.n_agents, 2)), autoreset=False)
+    gaps = np.linalg.norm(core.pos[0, carriers[0]] - core.target_pos[0], axis=-1)
+    assert gaps[1] < gaps[0] < core.config.hold_radius
+    assert core.attached[0, carriers, 0].all() and not core.attached[0, :, 1].any()
+    assert core.lifted[0, 0] and not core.lifted[0, 1]
+    assert not result.events[0, :, core.event_index("Target 2 lifted")].any()
 
 
 @pytest.mark.parametrize("hold", [None, 0.45])

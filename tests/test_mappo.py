@@ -263,3 +263,21 @@ def test_the_shipped_multi_room_policy_loads_and_solves_room_four():
         loaded, ["multi-room"], episodes=4, max_steps=80, env_overrides={"start": "room4"}
     )
     assert row.success == 1.0 and row.contacts_per_1000 == 0.0
+
+
+def test_the_oracle_rows_bound_what_a_budget_allows_in_search_and_rescue():
+    """The scripted true-state team in the evaluation's own episodes: it rescues both
+    targets in every family's order within 800 steps, and nothing within 60 (the arena
+    is 6 m across at 0.05 m per step): the report's ceiling is measured, not assumed."""
+    from importlib.resources import files
+
+    from teamdfa.policies.evaluate import oracle_rows
+
+    loaded = load_policy(str(files("teamdfa.policies") / "pretrained" / "search-rescue"))
+    families = ["sar/1-first", "sar/2-first"]
+    rows = oracle_rows(loaded, families, episodes=4, max_steps=800, seed=1)
+    assert [r.task for r in rows] == families and {r.setting for r in rows} == {"oracle"}
+    assert all(r.success == 1.0 and r.violated == 0.0 for r in rows)
+    assert all(60 < r.mean_steps < 800 for r in rows)
+    short = oracle_rows(loaded, families[:1], episodes=4, max_steps=60, seed=1)
+    assert short[0].success == 0.0

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from teamdfa.automata.library import load_library
 from teamdfa.envs import make_batched
 from teamdfa.extract.compile import compile_dfa
+from teamdfa.policies.evaluate import OracleRescue
 from teamdfa.policies.gnn import GNNConfig, TeamPolicy
 from teamdfa.policies.rollout import (
     EventRelay,
@@ -290,31 +291,6 @@ def test_robot_controller_matches_the_team_policy():
     assert obs.shape == (1, 5, env.obs_dim)
 
 
-class _ScriptedRescue:
-    """Rescues the targets in ``order`` from the true state (a stand-in policy)."""
-
-    def __init__(self, env, order):
-        self.env, self.order = env, order
-
-    def act(self, obs, cond, adjacency, deterministic=True):
-        env = self.env
-        actions = np.zeros((env.n_envs, env.n_agents, 2))
-        for b in range(env.n_envs):
-            pending = [t for t in self.order if not env.rescued[b, t]]
-            if not pending:
-                continue
-            t = pending[0]
-            for i in range(env.n_agents):
-                if env.is_scout[i]:
-                    goal = env.target_pos[b, t] if not env.found[b, t] else env.pos[b, i]
-                elif not env.lifted[b, t]:
-                    goal = env.target_pos[b, t] + (0.12 if i == 2 else -0.12, 0.0)
-                else:
-                    goal = env.pos[b, i] + env.bay_pos[b, t] - env.target_pos[b, t]
-                actions[b, i] = np.clip(4.0 * (goal - env.pos[b, i]), -1, 1)
-        return torch.as_tensor(actions, dtype=torch.float32)
-
-
 @pytest.mark.parametrize("order", [(0, 1), (1, 0)])
 def test_success_needs_the_task_automaton_to_accept_the_teams_events(order):
     """Rescuing target 2 first completes the scenario but breaks sar/1-first."""
@@ -322,7 +298,7 @@ def test_success_needs_the_task_automaton_to_accept_the_teams_events(order):
     outcome = {}
     for family in ("either", "1-first"):
         stats = run_team(
-            _ScriptedRescue(env, order), None, env, np.zeros((2, 4, 1)), max_steps=800,
+            OracleRescue(env, order, parallel_scouts=False), None, env, np.zeros((2, 4, 1)), max_steps=800,
             seed=4, conditioning="none", spec=LIBRARY[f"sar/{family}"].dfa,
         )  # fmt: skip
         outcome[family] = (stats.success.all(), stats.violated.any())
