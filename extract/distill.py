@@ -104,9 +104,9 @@ class TrainConfig:
     """Settings of :func:`train` (saved in ``config.json`` beside the weights).
 
     The defaults are the from-scratch recipe measured on the built-in library (27 tasks,
-    hidden 96, ``"tokens"`` encoder, one thread, 2026-12-23): 3,000 steps, 6.5 CPU-minutes,
-    train 1.000, test 0.9996, held-out paraphrases 0.991, 10x length 1.000, 100x 0.972
-    sequence accuracy. The defaults before them (4,000 steps of 128 + 64 walks up to length
+    hidden 96, ``"tokens"`` encoder, one thread, 2026-12-23): 3,000 steps, 6.1 CPU-minutes,
+    train 1.000, test 0.9996 / 1.000, held-out paraphrases 0.986 / 0.993, 10x length 1.000 /
+    0.996, 100x 0.996 sequence accuracy (seeds 0 / 1). The defaults before them (4,000 steps of 128 + 64 walks up to length
     100 at lr 3e-3, no mining) reached test 0.961 and held-out 0.867 in the same CPU time.
     """
 
