@@ -33,6 +33,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -202,11 +203,12 @@ def _task_env(cfg, task, episodes, max_steps, n_robots=None, env_overrides=None,
     return env
 
 
-#: The scripted oracle's plan per search-and-rescue family: rescue order, and whether the
-#: scouts search for the targets in parallel (``mutex`` forbids searching for target 2
+#: The scripted oracle's plan per search-and-rescue family: rescue order (None: the
+#: shortest carry route, per episode), and whether the scouts search for the targets in
+#: parallel (``mutex`` forbids searching for target 2
 #: before target 1 is rescued, so its scouts search together).
-ORACLE_PLANS: dict[str, tuple[tuple[int, ...], bool]] = {
-    "sar/either": ((0, 1), True),
+ORACLE_PLANS: dict[str, tuple[tuple[int, ...] | None, bool]] = {
+    "sar/either": (None, True),
     "sar/1-first": ((0, 1), True),
     "sar/2-first": ((1, 0), True),
     "sar/mutex": ((0, 1), False),
@@ -227,18 +229,37 @@ class OracleRescue:
     Actions are proportional steering (``gain``), clipped to the unit box.
 
     Args:
-        env: the batched search-and-rescue scenario it drives (read every step).
-        order: rescue order of the target indices.
+        env: the batched search-and-rescue scenario it drives (read every step), reset
+            for the episodes this oracle runs (one oracle per batch of episodes).
+        order: rescue order of the target indices; None: per episode, the order whose
+            carry route (carriers' centre to the first target, each target to its bay,
+            each bay to the next target) is shortest, fixed at the first step.
         parallel_scouts: scouts search for different pending targets at once.
     """
 
-    def __init__(self, env, order=(0, 1), *, parallel_scouts: bool = True, gain: float = 4.0):
-        self.env, self.order, self.parallel_scouts, self.gain = (
-            env,
-            tuple(order),
-            parallel_scouts,
-            gain,
-        )
+    def __init__(
+        self, env, order=(0, 1), *, parallel_scouts: bool = True, gain: float = 4.0
+    ) -> None:
+        self.env, self.parallel_scouts, self.gain = env, parallel_scouts, gain
+        self.order = None if order is None else tuple(order)
+        self._orders: list[tuple[int, ...]] | None = None
+
+    def _route_orders(self) -> list[tuple[int, ...]]:
+        env = self.env
+        carriers = ~np.asarray(env.is_scout)
+        orders = []
+        for b in range(env.n_envs):
+            start = env.pos[b, carriers].mean(axis=0)
+
+            def length(order, b=b, start=start):
+                points = [start]
+                for t in order:
+                    points += [env.target_pos[b, t], env.bay_pos[b, t]]
+                return sum(np.linalg.norm(q - p) for p, q in itertools.pairwise(points))
+
+            targets = range(env.target_pos.shape[1])
+            orders.append(min(itertools.permutations(targets), key=length))
+        return orders
 
     def act(self, obs, cond, adjacency, deterministic: bool = True):
         """``(n_envs, n_agents, 2)`` actions, as a policy's (the inputs are ignored)."""
@@ -249,8 +270,10 @@ class OracleRescue:
         actions = np.zeros((env.n_envs, env.n_agents, 2))
         scouts = np.flatnonzero(env.is_scout)
         carriers = np.flatnonzero(~np.asarray(env.is_scout))
+        if self._orders is None:
+            self._orders = self._route_orders() if self.order is None else [self.order] * env.n_envs
         for b in range(env.n_envs):
-            pending = [t for t in self.order if not env.rescued[b, t]]
+            pending = [t for t in self._orders[b] if not env.rescued[b, t]]
             if not pending:
                 continue
             current = pending[0]

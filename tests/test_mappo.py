@@ -281,3 +281,26 @@ def test_the_oracle_rows_bound_what_a_budget_allows_in_search_and_rescue():
     assert all(60 < r.mean_steps < 800 for r in rows)
     short = oracle_rows(loaded, families[:1], episodes=4, max_steps=60, seed=1)
     assert short[0].success == 0.0
+
+
+def test_the_oracle_takes_the_shorter_carry_route_when_the_order_is_free():
+    """``order=None`` (sar/either): per episode, the rescue order whose carry route is
+    shortest; a fixed order is kept as given."""
+    from teamdfa.envs import make_batched
+    from teamdfa.policies.evaluate import OracleRescue
+
+    env = make_batched("search_rescue", n_envs=2, seed=0)
+    env.reset(seed=0)
+    centre = env.pos[:, ~np.asarray(env.is_scout)].mean(axis=1)
+    far = np.array([5.5, 5.5])
+    for b, near in ((0, 1), (1, 0)):
+        env.target_pos[b, near] = centre[b] + (0.3, 0.0)
+        env.bay_pos[b, near] = centre[b] + (0.6, 0.0)
+        env.target_pos[b, 1 - near] = far
+        env.bay_pos[b, 1 - near] = far - (0.3, 0.0)
+    oracle = OracleRescue(env, None)
+    oracle.act(None, None, None)
+    assert oracle._orders == [(1, 0), (0, 1)]
+    fixed = OracleRescue(env, (0, 1))
+    fixed.act(None, None, None)
+    assert fixed._orders == [(0, 1), (0, 1)]
