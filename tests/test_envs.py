@@ -395,7 +395,7 @@ def test_search_rescue_carriers_grasp_a_found_target_beside_a_rescued_one():
     core = make_scenario("search_rescue", n_envs=1, seed=2)
     core.stage_targets([0], [[TARGET_RESCUED, TARGET_FOUND]])
     bay = core.bay_pos[0, 0].copy()
-    core.target_pos[0, 1] = bay + (0.3, 0.0)
+    core.target_pos[0, 1] = bay + np.array([0.3, 0.0])
     core.points[0, 1] = core.target_pos[0, 1]
     carriers = np.flatnonzero(~core.is_scout)
     pos = core.pos.copy()

@@ -38,6 +38,15 @@ CASES = {
             "reproduces the difference",
         ),
     ),
+    "04_your_own_words.py": (
+        ("torch", "teamdfa.extract.embed", "teamdfa.verify.checks"),
+        (
+            "verified  retrieve-flag/blue-green: 'Blue flag first, green flag second",
+            "verified  sar/mutex:",
+            "mismatch  retrieve-flag/blue-green: 'Start with blue, follow with green",
+            "reproduces the difference",
+        ),
+    ),
     "03_rollout_from_command.py": (
         ("torch", "pymunk", "osqp", "teamdfa.policies.rollout", "teamdfa.policies.mappo"),
         (

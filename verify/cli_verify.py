@@ -54,7 +54,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="ID",
         help="with 'builtin': only these task ids (repeatable)",
     )
-    parser.add_argument("--command", default=None, help="the command of a single spec file")
+    parser.add_argument(
+        "--command",
+        default=None,
+        help="verify under these words: the command of a single spec file, or of one "
+        "--task (your own wording of a library task)",
+    )
     parser.add_argument("--depth", type=int, default=4, help="bounded check depth d")
     parser.add_argument("--samples", type=int, default=2000, help="statistical check words m")
     parser.add_argument("--delta", type=float, default=0.01, help="PAC confidence parameter")
