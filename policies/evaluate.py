@@ -162,17 +162,13 @@ def evaluate_tasks(
                 recovery = float(stats.success[lost].mean())
         steps_run = max(int(stats.steps.max()), 1)
         rows.append(
-            EvalRow(
+            _row(
+                stats,
+                env,
                 task=task_id,
                 split=split,
-                n_robots=env.n_agents,
                 max_steps=max_steps,
                 episodes=episodes,
-                success=stats.success_rate,
-                mean_steps=float(stats.steps[stats.success].mean())
-                if stats.success.any()
-                else float("nan"),
-                contacts_per_1000=stats.contacts_per_1000,
                 recovery=recovery,
                 inference_ms_per_robot=1e3
                 * stats.inference_s
@@ -180,11 +176,24 @@ def evaluate_tasks(
                 safety=safety,
                 event_drop=event_drop,
                 setting=setting,
-                violated=None if stats.violated is None else float(stats.violated.mean()),
                 aggregate=cfg.aggregate,
             )
         )
     return rows
+
+
+def _row(stats, env, **fields) -> EvalRow:
+    """An :class:`EvalRow` of ``fields`` plus what :func:`run_team`'s ``stats`` measured."""
+    return EvalRow(
+        n_robots=env.n_agents,
+        success=stats.success_rate,
+        mean_steps=float(stats.steps[stats.success].mean())
+        if stats.success.any()
+        else float("nan"),
+        contacts_per_1000=stats.contacts_per_1000,
+        violated=None if stats.violated is None else float(stats.violated.mean()),
+        **fields,
+    )
 
 
 def _task_env(cfg, task, episodes, max_steps, n_robots=None, env_overrides=None, seed=0):
@@ -334,23 +343,18 @@ def oracle_rows(
             spec=team_spec(task, cfg.scenario),
         )
         rows.append(
-            EvalRow(
+            _row(
+                stats,
+                env,
                 task=task_id,
                 split="-",
-                n_robots=env.n_agents,
                 max_steps=max_steps,
                 episodes=episodes,
-                success=stats.success_rate,
-                mean_steps=float(stats.steps[stats.success].mean())
-                if stats.success.any()
-                else float("nan"),
-                contacts_per_1000=stats.contacts_per_1000,
                 recovery=None,
                 inference_ms_per_robot=0.0,
                 safety=True,
                 event_drop=0.0,
                 setting="oracle",
-                violated=None if stats.violated is None else float(stats.violated.mean()),
                 aggregate="true state",
             )
         )
