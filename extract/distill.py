@@ -105,9 +105,10 @@ class TrainConfig:
 
     The defaults are the from-scratch recipe measured on the built-in library (27 tasks,
     hidden 96, ``"tokens"`` encoder, one thread, 2026-12-23): 3,000 steps, 6.1 CPU-minutes,
-    train 1.000, test 0.9996 / 1.000, held-out paraphrases 0.986 / 0.993, 10x length 1.000 /
-    0.996, 100x 0.996 sequence accuracy (seeds 0 / 1). The defaults before them (4,000 steps of 128 + 64 walks up to length
-    100 at lr 3e-3, no mining) reached test 0.961 and held-out 0.867 in the same CPU time.
+    train 1.000, test 0.9996 / 1.000, held-out paraphrases 0.986 / 0.993, 10x length 1.000
+    / 0.996, 100x 0.996 sequence accuracy (seeds 0 / 1). The defaults before them (4,000
+    steps of 128 + 64 walks up to length 100 at lr 3e-3, no mining) reached test 0.961 and
+    held-out 0.867 in the same CPU time.
     """
 
     seed: int = 0
@@ -685,9 +686,10 @@ def _attractor_terms(
     """``(unsaturated, gain)`` over a batch: ``inputs (B, T, n_events)``, ``projected (B,
     command_dim)``, ``hidden (B, T, hidden)`` from ``start (B, hidden)`` (``None``:
     ``x_init``; a part after a no-gradient prefix starts where the prefix left it).
-    ``unsaturated`` is ``mean(1 - x_k^2) + mean(1 - n_k^2)``; ``gain`` (see ``TrainConfig.contraction_norm``) is, for
-    ``"random"``, ``mean(relu(|J_k v|^2 - target^2))`` with ``J_k v`` a finite difference
-    along a random unit ``v`` per step, and for ``"linf"`` the row excess
+    ``unsaturated`` is ``mean(1 - x_k^2) + mean(1 - n_k^2)``; ``gain`` (see
+    ``TrainConfig.contraction_norm``) is, for ``"random"``,
+    ``mean(relu(|J_k v|^2 - target^2))`` with ``J_k v`` a finite difference along a random
+    unit ``v`` per step, and for ``"linf"`` the row excess
     ``sum_i relu(sum_j |J_ij| - target)`` of the exact Jacobian, averaged over ``samples``
     visited steps drawn with ``rng``: every row that widens a box costs, not only the
     widest."""

@@ -214,8 +214,8 @@ def _task_env(cfg, task, episodes, max_steps, n_robots=None, env_overrides=None,
 
 #: The scripted oracle's plan per search-and-rescue family: rescue order (None: the
 #: shortest carry route, per episode), and whether the scouts search for the targets in
-#: parallel (``mutex`` forbids searching for target 2
-#: before target 1 is rescued, so its scouts search together).
+#: parallel (``mutex`` forbids searching for target 2 before target 1 is rescued, so its
+#: scouts search together).
 ORACLE_PLANS: dict[str, tuple[tuple[int, ...] | None, bool]] = {
     "sar/either": (None, True),
     "sar/1-first": ((0, 1), True),
