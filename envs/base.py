@@ -58,6 +58,9 @@ class EnvConfigError(ValueError):
 class ArenaConfig:
     """Settings shared by every scenario (each scenario's config extends this)."""
 
+    training_only: ClassVar[tuple[str, ...]] = ()
+    """Fields that only augment training (evaluation resets them to their defaults)."""
+
     n_robots: int = 3
     """Number of robots in the team."""
     robot_radius: float = 0.1

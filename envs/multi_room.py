@@ -31,6 +31,7 @@ Examples:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -43,6 +44,8 @@ __all__ = ["MultiRoom", "MultiRoomConfig"]
 @dataclass(frozen=True)
 class MultiRoomConfig(ArenaConfig):
     """Multi-room scenario settings (plus the shared :class:`ArenaConfig` fields)."""
+
+    training_only: ClassVar[tuple[str, ...]] = ("open_gates",)
 
     n_rooms: int = 4
     """Rooms in the row; every room but the last has a switch."""
@@ -64,6 +67,10 @@ class MultiRoomConfig(ArenaConfig):
     """Rooms (1-based) that ``"random"`` and ``"even"`` starts use."""
     max_steps: int = 500
     """Steps after which an episode is truncated."""
+    open_gates: float = 0.0
+    """Probability that each gate starts open (its switch unpressed, no event heard): a
+    training augmentation for a team member who opened a robot's gate out of its range,
+    so the robot must still reach its switch to hear the event its task waits for."""
 
     def validate(self) -> None:
         """Raise :class:`EnvConfigError` naming the first invalid field."""
@@ -91,6 +98,8 @@ class MultiRoomConfig(ArenaConfig):
         starts = (*(f"room{k}" for k in range(1, self.n_rooms + 1)), "random", "even")
         if self.start not in starts:
             raise EnvConfigError(f"unknown start {self.start!r}; known: {starts}")
+        if not 0.0 <= self.open_gates <= 1.0:
+            raise EnvConfigError(f"open_gates must be in [0, 1], got {self.open_gates}")
         if not self.random_rooms:
             raise EnvConfigError("random_rooms must name at least one room")
         for room in self.random_rooms:
@@ -223,6 +232,8 @@ class MultiRoom(Scenario):
         start = cells[cell] + np.stack([rooms * w, np.zeros_like(rooms)], axis=-1)
         self._in_switch[ids] = False
         self._in_goal[ids] = False
+        if cfg.open_gates > 0:
+            self.gate_open[ids] = self.rng.random((k, R - 1)) < cfg.open_gates
         self.points[ids, : R - 1] = self.switch_pos[ids]
         # Geodesic table: from room j to switch t the path leaves through the room's
         # right (j < t) or left door, then covers rest[e, j, t] metres (door to door,

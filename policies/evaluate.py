@@ -42,7 +42,13 @@ from pathlib import Path
 import numpy as np
 from teamdfa.automata.library import load_library
 
-from .rollout import run_team, safety_config_for, task_env_overrides, team_spec
+from .rollout import (
+    deployment_overrides,
+    run_team,
+    safety_config_for,
+    task_env_overrides,
+    team_spec,
+)
 
 __all__ = [
     "ORACLE_PLANS",
@@ -198,10 +204,11 @@ def _row(stats, env, **fields) -> EvalRow:
 
 def _task_env(cfg, task, episodes, max_steps, n_robots=None, env_overrides=None, seed=0):
     """The batched scenario a task is evaluated in (``episodes`` copies, reset at ``seed``):
-    the checkpoint's settings, then the task's, then ``env_overrides``."""
+    the checkpoint's settings but its training-only augmentations (``training_only`` of
+    the scenario's config), then the task's, then ``env_overrides``."""
     from teamdfa.envs import make_batched
 
-    overrides = dict(cfg.env_overrides)
+    overrides = deployment_overrides(cfg)
     overrides.update(task_env_overrides(task))
     overrides.update(env_overrides or {})
     if n_robots is not None:

@@ -59,6 +59,7 @@ __all__ = [
     "RolloutError",
     "SubtaskMap",
     "TeamReasoner",
+    "deployment_overrides",
     "env_subtask_weights",
     "or_aggregate",
     "own_events",
@@ -613,6 +614,16 @@ def shortest_words(
     return dict(sorted(words.items()))
 
 
+def deployment_overrides(cfg) -> dict:
+    """A policy config's scenario settings without its training-only augmentations (the
+    ``training_only`` fields of the scenario's config, e.g. multi-room's ``open_gates``):
+    what evaluation and deployment run the policy in."""
+    from teamdfa.envs.registry import scenario_class
+
+    skip = scenario_class(cfg.scenario).config_class.training_only
+    return {key: value for key, value in cfg.env_overrides if key not in skip}
+
+
 def task_env_overrides(task: Task) -> dict:
     """Scenario settings a library task needs (``task_flags`` of retrieve-the-flag)."""
     if task.scenario == "retrieve_flag":
@@ -894,7 +905,7 @@ def rollout_command(
 
     loaded = load_policy(checkpoint)
     cfg = loaded.config
-    env_overrides = dict(cfg.env_overrides)
+    env_overrides = deployment_overrides(cfg)
     task = loaded.task_for_command(command)
     if task is not None:
         env_overrides.update(task_env_overrides(task))

@@ -280,6 +280,32 @@ def test_multi_room_scripted_team_opens_every_room_and_reaches_goals():
     assert infos["robot_0"]["success"]
 
 
+@pytest.mark.parametrize("probability", [0.0, 0.5, 1.0])
+def test_multi_room_open_gates_start_open_and_the_switch_still_fires(probability):
+    core = make_scenario("multi_room", n_envs=64, seed=1, n_robots=2, start="room1",
+                         open_gates=probability)  # fmt: skip
+    layout = core.observation_layout
+    fraction = core.gate_open.mean()
+    assert fraction == pytest.approx(probability, abs=0.1)
+    assert (core.obs[..., layout["gates_open"]] == core.gate_open[:, None, :]).all()
+    # Robot 0 drives onto the yellow switch: its event fires whether or not the gate
+    # was already open, and the gate is open afterwards.
+    started_open = core.gate_open[:, 0].copy()
+    heard = np.zeros(64, dtype=bool)
+    for _ in range(200):
+        rel = core.switch_pos[:, 0] - core.pos[:, 0]
+        actions = np.zeros((64, 2, 2))
+        actions[:, 0] = np.clip(rel * 10, -1, 1)
+        heard |= core.step(actions, autoreset=False).events[:, 0, 0]
+    assert heard.all() and core.gate_open[:, 0].all()
+    assert started_open.any() == (probability > 0) and started_open.all() == (probability == 1)
+
+
+def test_multi_room_open_gates_must_be_a_probability():
+    with pytest.raises(EnvConfigError, match="open_gates"):
+        make("multi_room", open_gates=1.5)
+
+
 def test_multi_room_geodesic_potential_matches_reference():
     core = make_scenario("multi_room", n_envs=4, seed=3, n_robots=5)
     cfg = core.config

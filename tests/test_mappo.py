@@ -304,3 +304,20 @@ def test_the_oracle_takes_the_shorter_carry_route_when_the_order_is_free():
     fixed = OracleRescue(env, (0, 1))
     fixed.act(None, None, None)
     assert fixed._orders == [(0, 1), (0, 1)]
+
+
+
+def test_training_only_augmentations_are_left_out_of_evaluation():
+    from teamdfa.automata.library import load_library
+    from teamdfa.envs import make_batched
+    from teamdfa.policies.evaluate import _task_env
+    from teamdfa.policies.rollout import deployment_overrides
+
+    cfg = MAPPOConfig(**{**TINY, "env_overrides": (("start", "room4"), ("open_gates", 1.0))})
+    assert deployment_overrides(cfg) == {"start": "room4"}
+    training = make_batched("multi_room", n_envs=4, seed=0, **dict(cfg.env_overrides))
+    training.reset(seed=0)
+    assert training.gate_open.all()  # what training sees
+    task = load_library()["multi-room/from-room-4"]
+    evaluation = _task_env(cfg, task, episodes=4, max_steps=50)
+    assert not evaluation.gate_open.any()
