@@ -135,6 +135,41 @@ def test_decoder_margin_is_a_lower_bound():
         assert (own - others >= margins[b]).all()
 
 
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), hidden=st.integers(1, 10),
+       scale=st.sampled_from([0.5, 2.0, 6.0]))  # fmt: skip
+def test_step_jacobian_matches_torch_autograd(seed, hidden, scale):
+    cell, gru = _cell_and_gru(seed, hidden, 3, scale)
+    rng = np.random.default_rng(seed + 2)
+    h = rng.uniform(-1, 1, size=(4, hidden))
+    x = np.concatenate([np.eye(3)[rng.integers(0, 3, 4)], rng.normal(size=(4, 2))], 1)
+    gates = x @ cell.w_ih.T + cell.b_ih
+    jac = cell.jacobian(h, gates)
+    for b in range(4):
+        def step(state, b=b):
+            return gru(torch.tensor(x[b])[None, None], state[None, None])[1][0, 0]
+
+        expected = torch.autograd.functional.jacobian(step, torch.tensor(h[b])).numpy()
+        np.testing.assert_allclose(jac[b], expected, atol=1e-10)
+
+
+def test_expansion_separates_a_compiled_gru_from_the_shipped_distiller():
+    from teamdfa.automata.library import load_library
+    from teamdfa.extract.distill import load_pretrained, pretrained_commands
+
+    task = load_library()["T0"]
+    compiled = certify_task(compile_dfa(task.dfa), task.dfa, None, FAST)
+    assert compiled.certified and compiled.expansion["at_least_one"] == 0.0
+    assert compiled.expansion["median_rho"] < 0.5 and compiled.expansion["pairs"] > 0
+    command = pretrained_commands()["T0"]
+    trained = certify_task(load_pretrained(), task, command.embedding, FAST,
+                           tokens=command.tokens, token_mask=command.token_mask)  # fmt: skip
+    assert not trained.certified
+    assert trained.expansion["at_least_one"] > 0.5 and trained.expansion["median_rho"] >= 1
+    assert "the step expands" in trained.summary()
+    assert trained.to_dict()["expansion"] == trained.expansion
+
+
 # ---------------------------------------------------------- compiled DFAs
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(dfas(max_states=4, events=("a", "b", "c"), labels=True))

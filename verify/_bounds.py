@@ -179,6 +179,28 @@ class CellWeights:
         n = np.tanh(input_gates[:, 2 * size :] + r * gh[:, 2 * size :])
         return (1 - z) * n + z * hidden
 
+    def jacobian(self, hidden: np.ndarray, input_gates: np.ndarray) -> np.ndarray:
+        """``(B, H, H)`` Jacobians ``d h' / d h`` of :meth:`step` at ``hidden (B, H)``:
+
+        ``diag(z) + diag(1 - z) diag(1 - n^2) (diag(r) W_hn + diag(W_hn h + b_hn) R')
+        + diag(h - n) Z'``, with ``R' = diag(r (1 - r)) W_hr``, ``Z' = diag(z (1 - z)) W_hz``.
+        """
+        size = self.hidden
+        gh = hidden @ self.w_hh.T + self.b_hh
+        with np.errstate(over="ignore"):
+            r = 1 / (1 + np.exp(-(input_gates[:, :size] + gh[:, :size])))
+            z = 1 / (1 + np.exp(-(input_gates[:, size : 2 * size] + gh[:, size : 2 * size])))
+        a_n = gh[:, 2 * size :]
+        n = np.tanh(input_gates[:, 2 * size :] + r * a_n)
+        w_r, w_z, w_n = (self.w_hh[k * size : (k + 1) * size] for k in range(3))
+        d_r = (r * (1 - r))[..., None] * w_r
+        d_z = (z * (1 - z))[..., None] * w_z
+        d_pre = r[..., None] * w_n + a_n[..., None] * d_r
+        d_n = (1 - n**2)[..., None] * d_pre
+        jac = (1 - z)[..., None] * d_n + (hidden - n)[..., None] * d_z
+        jac[:, np.arange(size), np.arange(size)] += z
+        return jac
+
 
 # ------------------------------------------------------------------ affine maps
 def affine_bounds(

@@ -406,6 +406,13 @@ class CertifyResult:
         radius_failure: why the next larger radius failed (or ``None``).
         sweeps: passes of the nominal search; seconds, radius_seconds: wall time.
         method: the enclosure used.
+        expansion: local expansion at sampled visited states (``None`` when the sampled
+            words already failed): ``pairs`` (visited state, letter that keeps the spec
+            state) examined, ``median_rho`` the median spectral radius of the GRU step's
+            Jacobian there, ``at_least_one`` the share with spectral radius >= 1. Where
+            the step expands, no region of any shape (box, zonotope, polytope) closes
+            around that point by contraction: such a model certifies only with regions
+            large enough for the nonlinearities to bound the growth.
     """
 
     task_id: str
@@ -423,6 +430,7 @@ class CertifyResult:
     seconds: float = 0.0
     radius_seconds: float = 0.0
     method: str = "both"
+    expansion: dict[str, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (the certificate itself is saved separately)."""
@@ -446,7 +454,11 @@ class CertifyResult:
             return (f"certified: {self.regions} regions, max width "
                     f"{self.sizes.get('max_width', 0):.3g}{radius}")  # fmt: skip
         f = self.failure
-        return f"not certified: {f.reason} at state {f.state!r} on {f.event!r} ({f.message})"
+        line = f"not certified: {f.reason} at state {f.state!r} on {f.event!r} ({f.message})"
+        if self.expansion is not None and self.expansion["at_least_one"] > 0:
+            line += (f"; the step expands (spectral radius of its Jacobian >= 1) at "
+                     f"{self.expansion['at_least_one']:.0%} of the sampled visited states and letters")  # fmt: skip
+        return line
 
 
 @dataclass(frozen=True)
@@ -532,6 +544,7 @@ def certify_task(
         result.failure = sampled
         result.seconds = time.perf_counter() - start
         return result
+    result.expansion = problem.expansion(*sampled)
     outcome = problem.grow(sampled, 0.0, deadline)
     if isinstance(outcome, Failure):
         result.failure = outcome
@@ -688,6 +701,29 @@ class _Problem:
                 f"letters of a sampled word",
             )
         return np.concatenate(hidden), np.concatenate(states)
+
+    def expansion(self, points: np.ndarray, states: np.ndarray, count: int = 32,
+                  letters_per_point: int = 4) -> dict[str, float]:  # fmt: skip
+        """Spectral radius of the step's Jacobian at ``count`` visited states (spread over
+        the spec states), for up to ``letters_per_point`` letters that keep each one's
+        spec state (see :attr:`CertifyResult.expansion`)."""
+        letters, cell = self.letters, self.cell
+        gates_c = self.gates(0.0)[0]
+        rng = np.random.default_rng(self.cfg.seed + 1)
+        pick = rng.permutation(len(points))[:count]
+        rows, inputs = [], []
+        for i in pick:
+            q = int(states[i])
+            keep = np.flatnonzero(letters.table[q] == q)
+            for a in rng.permutation(keep)[:letters_per_point]:
+                rows.append(points[i])
+                inputs.append(gates_c[a])
+        if not rows:
+            return {"pairs": 0, "median_rho": float("nan"), "at_least_one": 0.0}
+        jac = cell.jacobian(np.array(rows), np.array(inputs))
+        rho = np.abs(np.linalg.eigvals(jac)).max(-1)
+        return {"pairs": len(rows), "median_rho": float(np.median(rho)),
+                "at_least_one": float((rho >= 1.0).mean())}  # fmt: skip
 
     def seeds(self, points: np.ndarray, states: np.ndarray):
         """Tight boxes around the visited states, clustered per spec state (L_inf leader)."""

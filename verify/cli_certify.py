@@ -178,8 +178,9 @@ class CertifyReport:
     def to_markdown(self) -> str:
         """A Markdown table: task, verdict, regions, widths, radius, time, failure."""
         rows = [
-            "| task | certificate | regions | max width | radius | seconds | where it fails |",
-            "|---|---|---|---|---|---|---|",
+            "| task | certificate | regions | max width | radius | seconds | step expands "
+            "(rho(J) >= 1) | where it fails |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for r in self.results:
             where = ""
@@ -189,10 +190,11 @@ class CertifyReport:
                 if f.word:
                     where += f", word ({' . '.join(f.word)})"
             radius = "" if r.radius is None else f"{r.radius:.3g} ({r.radius_norm})"
+            expands = "" if r.expansion is None else f"{r.expansion['at_least_one']:.0%}"
             rows.append(
                 f"| {r.task_id} | {'certified' if r.certified else 'not certified'} | "
                 f"{r.regions or ''} | {r.sizes.get('max_width', 0):.3g} | {radius} | "
-                f"{r.seconds + r.radius_seconds:.2f} | {where} |"
+                f"{r.seconds + r.radius_seconds:.2f} | {expands} | {where} |"
             )
         rows.append(f"\n{sum(r.certified for r in self.results)}/{len(self.results)} certified")
         return "\n".join(rows)
