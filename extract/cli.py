@@ -71,6 +71,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="gain penalised: along a random direction, or the row sums of |J| (boxes)",
     )
     distill.add_argument(
+        "--update-cap-weight", type=float, default=None, help="penalty on update gates z > cap"
+    )
+    distill.add_argument("--update-cap", type=float, default=None, help="its cap (default 0.8)")
+    distill.add_argument(
         "--attractor-weight", type=float, default=None, help="per-state hidden spread penalty"
     )
     distill.add_argument(
@@ -211,6 +215,8 @@ def _distill(args: argparse.Namespace) -> int:
                 "contraction_target": args.contraction_target,
                 "contraction_norm": args.contraction_norm,
                 "attractor_weight": args.attractor_weight,
+                "update_cap_weight": args.update_cap_weight,
+                "update_cap": args.update_cap,
                 "box_weight": args.box_weight,
                 "box_radius": args.box_radius,
                 "box_rate": args.box_rate,

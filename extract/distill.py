@@ -171,11 +171,24 @@ class TrainConfig:
     ``contraction_target``, summed over the rows: a row sum is the factor by which
     interval bounds widen a box per step, so a target below 1 makes certificate boxes
     shrink under the step (:mod:`teamdfa.verify.certify`)."""
+    update_cap_weight: float = 0.0
+    """Weight of a penalty ``mean(relu(z_k - update_cap)^2)`` on the GRU's update gate at
+    every visited step. Units whose update gate holds them (``z`` near 1) keep history
+    the automaton does not need and make the step neutral or expanding along them (the
+    spectral radius of the step's Jacobian is >= 1 at 99.6% of the visited states of the
+    model shipped 2026-12-23, its leading eigenvector 90% on units with ``z > 0.95``),
+    which no certificate region can close around; capped, the state must be held by
+    saturated candidates ``n`` instead, as in a compiled GRU. From scratch, weight 100 at
+    cap 0.5 with saturation 0.2 makes two thirds of the visited states contract, at 2%
+    test accuracy, and still certifies nothing (README, Status) (0 disables)."""
+    update_cap: float = 0.8
+    """Update-gate values up to this are not penalised."""
     contraction_samples: int = 256
     """Visited steps per minibatch part at which ``"linf"`` evaluates the Jacobian."""
     saturation_warmup_fraction: float = 0.3
-    """The saturation, contraction and attractor penalties ramp up linearly over this
-    fraction of ``steps`` (first learn the automata, then saturate them)."""
+    """The saturation, contraction, update-cap, box and attractor penalties ramp up
+    linearly over this fraction of ``steps`` (first learn the automata, then saturate
+    them)."""
     attractor_weight: float = 0.0
     """Weight of an attractor penalty: the mean squared distance of each visited hidden
     state to the minibatch mean of the hidden states in the same (task, spec state), over
@@ -435,6 +448,7 @@ def _train(cfg, data, *, model_config, output, resume, init, should_stop) -> Tra
             saturation, contraction = cfg.saturation_weight * ramp, cfg.contraction_weight * ramp
             attractor = cfg.attractor_weight * ramp
             boxed = cfg.box_weight * ramp
+            held = cfg.update_cap_weight * ramp
             n_correct_seq = n_seq = 0
             projected = _encode_parts(cfg, data, rng, model, parts, tensors, train_commands)
             outputs = _forward_parts(model, parts, projected)
@@ -461,6 +475,10 @@ def _train(cfg, data, *, model_config, output, resume, init, should_stop) -> Tra
                         cfg.contraction_norm, cfg.contraction_samples, rng, start,
                     )  # fmt: skip
                     loss = loss + weight * (saturation * unsaturated + contraction * gain)
+                if held > 0:
+                    excess = _update_excess(model, inputs, mb_projected, hidden, start,
+                                            cfg.update_cap)  # fmt: skip
+                    loss = loss + weight * held * excess
                 if boxed > 0:
                     loss = loss + weight * boxed * _box_terms(
                         model, inputs, mb_projected, hidden, start, targets, cfg, rng
@@ -710,6 +728,14 @@ def _attractor_terms(
     here = (1 - update) * candidate + update * previous
     gain = ((moved - here) / eps).pow(2).sum(-1)
     return unsaturated, torch.relu(gain - target**2).mean()
+
+
+def _update_excess(model: Distiller, inputs, projected, hidden, start, cap: float):
+    """``mean(relu(z_k - cap)^2)`` over every visited step of a batch (see
+    ``TrainConfig.update_cap_weight``); arguments as :func:`_attractor_terms`."""
+    step_inputs, previous = _step_pairs(model, inputs, projected, hidden, start)
+    update = model.gates(step_inputs, previous)[1]
+    return torch.relu(update - cap).pow(2).mean()
 
 
 def _box_terms(model: Distiller, inputs, projected, hidden, start, targets, cfg, rng):

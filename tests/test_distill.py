@@ -337,6 +337,29 @@ def test_contraction_term_is_the_jacobian_gain():
     torch.testing.assert_close(gain, jv.pow(2).sum(-1).mean(), rtol=0.05, atol=1e-4)
 
 
+def test_update_excess_is_the_update_gate_above_its_cap():
+    from teamdfa.extract.distill import _update_excess
+
+    model = _token_model(2)
+    projected = torch.randn(1, 4, dtype=torch.float64)
+    events = model.one_hot(torch.tensor([[2, 0, 1, 1]]))
+    _, hidden = model(events, None, projected=projected)
+    previous = torch.cat([model.initial_state.expand(1, 1, -1), hidden[:, :-1]], dim=1)
+    inputs = torch.cat([events, projected[:, None].expand(1, 4, 4)], dim=-1)
+    _, update, _ = model.gates(inputs, previous)
+    assert _update_excess(model, events, projected, hidden, None, 1.0) == 0.0
+    for cap in (0.0, float(update.median())):
+        expected = torch.relu(update - cap).pow(2).mean()
+        torch.testing.assert_close(_update_excess(model, events, projected, hidden, None, cap),
+                                   expected)  # fmt: skip
+    # Its gradient closes the update gates: it lowers the update-gate biases.
+    model.zero_grad()
+    _update_excess(model, events, projected, hidden.detach(), None, 0.0).backward()
+    size = model.config.hidden
+    assert (model.gru.bias_hh_l0.grad[size : 2 * size] >= 0).all()
+    assert model.gru.bias_hh_l0.grad[size : 2 * size].abs().sum() > 0
+
+
 def test_penalties_after_a_prefix_start_where_the_prefix_left_the_state():
     """A part that starts after a no-gradient prefix (burn-in, hard words): the saturation
     term's candidates at step 0 are computed from that start, not from ``x_init``."""
