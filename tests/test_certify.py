@@ -161,12 +161,16 @@ def test_expansion_separates_a_compiled_gru_from_the_shipped_distiller():
     compiled = certify_task(compile_dfa(task.dfa), task.dfa, None, FAST)
     assert compiled.certified and compiled.expansion["at_least_one"] == 0.0
     assert compiled.expansion["median_rho"] < 0.5 and compiled.expansion["pairs"] > 0
+    assert compiled.expansion["worst_letter_box_growth"] < 1.0
     command = pretrained_commands()["T0"]
     trained = certify_task(load_pretrained(), task, command.embedding, FAST,
                            tokens=command.tokens, token_mask=command.token_mask)  # fmt: skip
     assert not trained.certified
     assert trained.expansion["at_least_one"] > 0.5 and trained.expansion["median_rho"] >= 1
     assert "the step expands" in trained.summary()
+    assert trained.expansion["worst_letter_box_growth"] > 1.0  # boxes widen: Status, README
+    assert trained.expansion["worst_letter"] in load_pretrained().config.events
+    assert "widens a small box" in trained.summary()
     assert trained.to_dict()["expansion"] == trained.expansion
 
 

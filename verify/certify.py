@@ -409,10 +409,14 @@ class CertifyResult:
         expansion: local expansion at sampled visited states (``None`` when the sampled
             words already failed): ``pairs`` (visited state, letter that keeps the spec
             state) examined, ``median_rho`` the median spectral radius of the GRU step's
-            Jacobian there, ``at_least_one`` the share with spectral radius >= 1. Where
+            Jacobian there, ``at_least_one`` the share with spectral radius >= 1 (where
             the step expands, no region of any shape (box, zonotope, polytope) closes
             around that point by contraction: such a model certifies only with regions
-            large enough for the nonlinearities to bound the growth.
+            large enough for the nonlinearities to bound the growth);
+            ``median_box_growth`` the median largest row sum of ``|J|`` (the factor by
+            which one step widens a small box, to first order: above 1, boxes must grow
+            or change shape), and the letter with the largest median of it
+            (``worst_letter``, ``worst_letter_box_growth``).
     """
 
     task_id: str
@@ -455,9 +459,13 @@ class CertifyResult:
                     f"{self.sizes.get('max_width', 0):.3g}{radius}")  # fmt: skip
         f = self.failure
         line = f"not certified: {f.reason} at state {f.state!r} on {f.event!r} ({f.message})"
-        if self.expansion is not None and self.expansion["at_least_one"] > 0:
+        e = self.expansion
+        if e is not None and e["at_least_one"] > 0:
             line += (f"; the step expands (spectral radius of its Jacobian >= 1) at "
-                     f"{self.expansion['at_least_one']:.0%} of the sampled visited states and letters")  # fmt: skip
+                     f"{e['at_least_one']:.0%} of the sampled visited states and letters")  # fmt: skip
+        if e is not None and e["worst_letter"] is not None and e["worst_letter_box_growth"] > 1:
+            line += (f"; one step widens a small box {e['worst_letter_box_growth']:.1f}x "
+                     f"under {e['worst_letter']!r} (median)")  # fmt: skip
         return line
 
 
@@ -702,28 +710,33 @@ class _Problem:
             )
         return np.concatenate(hidden), np.concatenate(states)
 
-    def expansion(self, points: np.ndarray, states: np.ndarray, count: int = 32,
-                  letters_per_point: int = 4) -> dict[str, float]:  # fmt: skip
-        """Spectral radius of the step's Jacobian at ``count`` visited states (spread over
-        the spec states), for up to ``letters_per_point`` letters that keep each one's
-        spec state (see :attr:`CertifyResult.expansion`)."""
+    def expansion(self, points: np.ndarray, states: np.ndarray, count: int = 16):
+        """The step's Jacobian at ``count`` visited states (spread over the spec states),
+        under every letter that keeps each one's spec state (see
+        :attr:`CertifyResult.expansion`)."""
         letters, cell = self.letters, self.cell
         gates_c = self.gates(0.0)[0]
         rng = np.random.default_rng(self.cfg.seed + 1)
-        pick = rng.permutation(len(points))[:count]
-        rows, inputs = [], []
-        for i in pick:
-            q = int(states[i])
-            keep = np.flatnonzero(letters.table[q] == q)
-            for a in rng.permutation(keep)[:letters_per_point]:
-                rows.append(points[i])
-                inputs.append(gates_c[a])
+        rows, used = [], []
+        for i in rng.permutation(len(points))[:count]:
+            keep = np.flatnonzero(letters.table[int(states[i])] == int(states[i]))
+            rows += [points[i]] * len(keep)
+            used += keep.tolist()
         if not rows:
-            return {"pairs": 0, "median_rho": float("nan"), "at_least_one": 0.0}
-        jac = cell.jacobian(np.array(rows), np.array(inputs))
+            return {"pairs": 0, "median_rho": float("nan"), "at_least_one": 0.0,
+                    "median_box_growth": float("nan"), "worst_letter": None,
+                    "worst_letter_box_growth": float("nan")}  # fmt: skip
+        used = np.array(used)
+        jac = cell.jacobian(np.array(rows), gates_c[used])
         rho = np.abs(np.linalg.eigvals(jac)).max(-1)
+        growth = np.abs(jac).sum(-1).max(-1)  # first-order widening of an interval box
+        by_letter = {int(a): float(np.median(growth[used == a])) for a in np.unique(used)}
+        worst = max(by_letter, key=by_letter.get)
         return {"pairs": len(rows), "median_rho": float(np.median(rho)),
-                "at_least_one": float((rho >= 1.0).mean())}  # fmt: skip
+                "at_least_one": float((rho >= 1.0).mean()),
+                "median_box_growth": float(np.median(growth)),
+                "worst_letter": letters.names[worst],
+                "worst_letter_box_growth": by_letter[worst]}  # fmt: skip
 
     def seeds(self, points: np.ndarray, states: np.ndarray):
         """Tight boxes around the visited states, clustered per spec state (L_inf leader)."""

@@ -179,8 +179,8 @@ class CertifyReport:
         """A Markdown table: task, verdict, regions, widths, radius, time, failure."""
         rows = [
             "| task | certificate | regions | max width | radius | seconds | step expands "
-            "(rho(J) >= 1) | where it fails |",
-            "|---|---|---|---|---|---|---|---|",
+            "(rho(J) >= 1) | box growth, worst letter | where it fails |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in self.results:
             where = ""
@@ -190,11 +190,15 @@ class CertifyReport:
                 if f.word:
                     where += f", word ({' . '.join(f.word)})"
             radius = "" if r.radius is None else f"{r.radius:.3g} ({r.radius_norm})"
-            expands = "" if r.expansion is None else f"{r.expansion['at_least_one']:.0%}"
+            e = r.expansion
+            expands = "" if e is None else f"{e['at_least_one']:.0%}"
+            growth = "" if e is None or e["worst_letter"] is None else (
+                f"{e['median_box_growth']:.2g}, {e['worst_letter_box_growth']:.2g} "
+                f"({e['worst_letter']})")  # fmt: skip
             rows.append(
                 f"| {r.task_id} | {'certified' if r.certified else 'not certified'} | "
                 f"{r.regions or ''} | {r.sizes.get('max_width', 0):.3g} | {radius} | "
-                f"{r.seconds + r.radius_seconds:.2f} | {expands} | {where} |"
+                f"{r.seconds + r.radius_seconds:.2f} | {expands} | {growth} | {where} |"
             )
         rows.append(f"\n{sum(r.certified for r in self.results)}/{len(self.results)} certified")
         return "\n".join(rows)
