@@ -552,10 +552,11 @@ def certify_task(
         result.failure = sampled
         result.seconds = time.perf_counter() - start
         return result
-    result.expansion = problem.expansion(*sampled)
     outcome = problem.grow(sampled, 0.0, deadline)
+    # The diagnostic runs after the search (outside its time budget).
     if isinstance(outcome, Failure):
         result.failure = outcome
+        result.expansion = problem.expansion(*sampled)
         result.sweeps = problem.sweeps
         result.seconds = time.perf_counter() - start
         return result
@@ -595,6 +596,7 @@ def certify_task(
         return result
     result.certified = True
     result.certificate = certificate
+    result.expansion = problem.expansion(*sampled)
     result.regions = len(nominal.lo)
     result.sizes = nominal.sizes(spec.n_states)
     result.min_decoder_margin = float(nominal.decoder.min())
@@ -710,15 +712,18 @@ class _Problem:
             )
         return np.concatenate(hidden), np.concatenate(states)
 
-    def expansion(self, points: np.ndarray, states: np.ndarray, count: int = 16):
-        """The step's Jacobian at ``count`` visited states (spread over the spec states),
-        under every letter that keeps each one's spec state (see
-        :attr:`CertifyResult.expansion`)."""
+    def expansion(self, points: np.ndarray, states: np.ndarray, count: int = 16,
+                  max_pairs: int = 160):  # fmt: skip
+        """The step's Jacobian at up to ``count`` visited states (spread over the spec
+        states), under every letter that keeps each one's spec state; no state is added
+        once ``max_pairs`` pairs are reached (see :attr:`CertifyResult.expansion`)."""
         letters, cell = self.letters, self.cell
         gates_c = self.gates(0.0)[0]
         rng = np.random.default_rng(self.cfg.seed + 1)
         rows, used = [], []
         for i in rng.permutation(len(points))[:count]:
+            if len(rows) >= max_pairs:
+                break
             keep = np.flatnonzero(letters.table[int(states[i])] == int(states[i]))
             rows += [points[i]] * len(keep)
             used += keep.tolist()
