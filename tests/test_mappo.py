@@ -306,7 +306,6 @@ def test_the_oracle_takes_the_shorter_carry_route_when_the_order_is_free():
     assert fixed._orders == [(0, 1), (0, 1)]
 
 
-
 def test_training_only_augmentations_are_left_out_of_evaluation():
     from teamdfa.automata.library import load_library
     from teamdfa.envs import make_batched

@@ -169,14 +169,19 @@ class CellWeights:
             return None
         return self.w_ih[:, self.n_events :] * np.asarray(command_radius)[None, :]
 
-    def step(self, hidden: np.ndarray, input_gates: np.ndarray) -> np.ndarray:
-        """Plain float64 GRU step (no bounds): ``hidden (B, H)``, ``input_gates (B, 3H)``."""
+    def _gates(self, hidden: np.ndarray, input_gates: np.ndarray):
+        """``(r, z, n, W_hn h + b_hn)`` of one step at ``hidden (B, H)``."""
         size = self.hidden
         gh = hidden @ self.w_hh.T + self.b_hh
         with np.errstate(over="ignore"):
             r = 1 / (1 + np.exp(-(input_gates[:, :size] + gh[:, :size])))
             z = 1 / (1 + np.exp(-(input_gates[:, size : 2 * size] + gh[:, size : 2 * size])))
-        n = np.tanh(input_gates[:, 2 * size :] + r * gh[:, 2 * size :])
+        a_n = gh[:, 2 * size :]
+        return r, z, np.tanh(input_gates[:, 2 * size :] + r * a_n), a_n
+
+    def step(self, hidden: np.ndarray, input_gates: np.ndarray) -> np.ndarray:
+        """Plain float64 GRU step (no bounds): ``hidden (B, H)``, ``input_gates (B, 3H)``."""
+        _, z, n, _ = self._gates(hidden, input_gates)
         return (1 - z) * n + z * hidden
 
     def jacobian(self, hidden: np.ndarray, input_gates: np.ndarray) -> np.ndarray:
@@ -186,12 +191,7 @@ class CellWeights:
         + diag(h - n) Z'``, with ``R' = diag(r (1 - r)) W_hr``, ``Z' = diag(z (1 - z)) W_hz``.
         """
         size = self.hidden
-        gh = hidden @ self.w_hh.T + self.b_hh
-        with np.errstate(over="ignore"):
-            r = 1 / (1 + np.exp(-(input_gates[:, :size] + gh[:, :size])))
-            z = 1 / (1 + np.exp(-(input_gates[:, size : 2 * size] + gh[:, size : 2 * size])))
-        a_n = gh[:, 2 * size :]
-        n = np.tanh(input_gates[:, 2 * size :] + r * a_n)
+        r, z, n, a_n = self._gates(hidden, input_gates)
         w_r, w_z, w_n = (self.w_hh[k * size : (k + 1) * size] for k in range(3))
         d_r = (r * (1 - r))[..., None] * w_r
         d_z = (z * (1 - z))[..., None] * w_z

@@ -434,7 +434,7 @@ class CertifyResult:
     seconds: float = 0.0
     radius_seconds: float = 0.0
     method: str = "both"
-    expansion: dict[str, float] | None = None
+    expansion: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (the certificate itself is saved separately)."""
