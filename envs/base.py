@@ -684,6 +684,13 @@ def _check_positive(config: Any, name: str, allow_zero: bool = False) -> None:
         raise EnvConfigError(f"{name} must be a finite number {bound}, got {value!r}")
 
 
+def _check_probability(config: Any, name: str) -> None:
+    value = getattr(config, name)
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not 0.0 <= value <= 1.0:
+        raise EnvConfigError(f"{name} must be in [0, 1], got {value!r}")
+
+
 def config_fields(config_class: type) -> tuple[str, ...]:
     """Names of a config dataclass's fields."""
     return tuple(f.name for f in dataclasses.fields(config_class))

@@ -35,7 +35,15 @@ from typing import ClassVar
 
 import numpy as np
 
-from .base import ArenaConfig, EnvConfigError, Scenario, _check_int, _check_positive, norm
+from .base import (
+    ArenaConfig,
+    EnvConfigError,
+    Scenario,
+    _check_int,
+    _check_positive,
+    _check_probability,
+    norm,
+)
 from .render import COLOURS
 
 __all__ = ["MultiRoom", "MultiRoomConfig"]
@@ -98,8 +106,7 @@ class MultiRoomConfig(ArenaConfig):
         starts = (*(f"room{k}" for k in range(1, self.n_rooms + 1)), "random", "even")
         if self.start not in starts:
             raise EnvConfigError(f"unknown start {self.start!r}; known: {starts}")
-        if not 0.0 <= self.open_gates <= 1.0:
-            raise EnvConfigError(f"open_gates must be in [0, 1], got {self.open_gates}")
+        _check_probability(self, "open_gates")
         if not self.random_rooms:
             raise EnvConfigError("random_rooms must name at least one room")
         for room in self.random_rooms:

@@ -37,7 +37,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base import ArenaConfig, EnvConfigError, Scenario, _check_positive, norm
+from .base import (
+    ArenaConfig,
+    EnvConfigError,
+    Scenario,
+    _check_positive,
+    _check_probability,
+    norm,
+)
 from .render import COLOURS
 
 __all__ = ["FLAG_AT_HOME", "FLAG_CARRIED", "FLAG_DELIVERED", "RetrieveFlag", "RetrieveFlagConfig"]
@@ -102,8 +109,7 @@ class RetrieveFlagConfig(ArenaConfig):
         for step in self.flag_lost_steps:
             if isinstance(step, bool) or not isinstance(step, int) or step < 1:
                 raise EnvConfigError(f"flag_lost_steps entry {step!r} must be an int >= 1")
-        if not 0.0 <= self.flag_lost_prob <= 1.0:
-            raise EnvConfigError(f"flag_lost_prob must be in [0, 1], got {self.flag_lost_prob!r}")
+        _check_probability(self, "flag_lost_prob")
 
 
 class RetrieveFlag(Scenario):

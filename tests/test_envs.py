@@ -301,9 +301,13 @@ def test_multi_room_open_gates_start_open_and_the_switch_still_fires(probability
     assert started_open.any() == (probability > 0) and started_open.all() == (probability == 1)
 
 
-def test_multi_room_open_gates_must_be_a_probability():
-    with pytest.raises(EnvConfigError, match="open_gates"):
-        make("multi_room", open_gates=1.5)
+@pytest.mark.parametrize(
+    ("name", "field"), [("multi_room", "open_gates"), ("retrieve_flag", "flag_lost_prob")]
+)
+@pytest.mark.parametrize("value", [1.5, -0.1, float("nan"), "abc", True])
+def test_probabilities_must_be_numbers_in_the_unit_interval(name, field, value):
+    with pytest.raises(EnvConfigError, match=rf"{field} must be in \[0, 1\]"):
+        make(name, **{field: value})
 
 
 def test_multi_room_geodesic_potential_matches_reference():
