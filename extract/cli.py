@@ -193,7 +193,7 @@ def _distill(args: argparse.Namespace) -> int:
 
     from .checkpoint import CheckpointError, load_model, read_checkpoint_json, write_metrics
     from .dataset import DatasetError, load_dataset
-    from .distill import TrainConfig, model_config_for, train
+    from .distill import TrainConfig, TrainConfigError, model_config_for, train
     from .distill_eval import EvalConfig, evaluate, plot_rollouts
 
     try:
@@ -269,7 +269,7 @@ def _distill(args: argparse.Namespace) -> int:
                 init=args.init,
             )
             model = result.model
-    except (CheckpointError, DatasetError) as error:
+    except (CheckpointError, DatasetError, TrainConfigError) as error:
         raise CommandError(str(error)) from error
     report = evaluate(model, data, EvalConfig(threads=args.threads or 2))
     metrics: dict[str, Any] = {"eval": report.to_json()}

@@ -83,6 +83,7 @@ __all__ = [
     "HardWords",
     "PretrainedCommand",
     "TrainConfig",
+    "TrainConfigError",
     "TrainResult",
     "load_hard_words",
     "load_pretrained",
@@ -97,6 +98,10 @@ __all__ = [
 COMMANDS_FILE = "commands.safetensors"
 #: File of a pretrained folder recording how it was made.
 ORIGIN_FILE = "ORIGIN.json"
+
+
+class TrainConfigError(ValueError):
+    """An invalid :class:`TrainConfig` value (the message names the field)."""
 
 
 @dataclass(frozen=True)
@@ -267,6 +272,15 @@ class TrainConfig:
     """Stop (and save) after this many seconds of training (0: no limit)."""
     progress: bool = True
     """Show a progress bar with loss and sequence accuracy."""
+
+    def __post_init__(self) -> None:
+        # A negative loss weight rewards what its term penalises: name it instead.
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name.endswith("_weight") and not (math.isfinite(value) and value >= 0):
+                raise TrainConfigError(f"{f.name} must be a finite number >= 0, got {value!r}")
+        if not 0.0 <= self.update_cap <= 1.0:
+            raise TrainConfigError(f"update_cap must be in [0, 1], got {self.update_cap!r}")
 
 
 @dataclass

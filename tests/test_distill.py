@@ -360,6 +360,22 @@ def test_update_excess_is_the_update_gate_above_its_cap():
     assert model.gru.bias_hh_l0.grad[size : 2 * size].abs().sum() > 0
 
 
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("update_cap_weight", -1.0), ("saturation_weight", float("nan")), ("box_weight", -0.1),
+     ("update_cap", 1.5), ("update_cap", -0.2)],
+)  # fmt: skip
+def test_bad_penalty_settings_are_named(field, value, tmp_path, data):
+    from teamdfa.extract.distill import TrainConfigError
+
+    with pytest.raises(TrainConfigError, match=field):
+        TrainConfig(**{field: value})
+    save_dataset(data, tmp_path / "d")
+    flag = "--" + field.replace("_", "-")
+    done = main(["distill", str(tmp_path / "d"), "-o", str(tmp_path / "m"), flag, str(value)])
+    assert done != 0 and not (tmp_path / "m").exists()
+
+
 def test_penalties_after_a_prefix_start_where_the_prefix_left_the_state():
     """A part that starts after a no-gradient prefix (burn-in, hard words): the saturation
     term's candidates at step 0 are computed from that start, not from ``x_init``."""
