@@ -124,6 +124,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     distill.add_argument("--command-hidden", type=int, nargs="*", default=None)
     distill.add_argument("--command-dim", type=int, default=None)
     distill.add_argument(
+        "--state-levels", type=int, default=None, metavar="L",
+        help="round the hidden state to the grid k/L after every step (a power of two; "
+        "a finite-state GRU that 'teamdfa verify --certify' can enumerate; with --init: "
+        "quantize the fine-tuned model)",
+    )  # fmt: skip
+    distill.add_argument(
         "--encoder", choices=["mlp", "tokens"], default=None,
         help="command encoder (default: 'tokens' when the dataset has token embeddings)",
     )  # fmt: skip
@@ -256,17 +262,23 @@ def _distill(args: argparse.Namespace) -> int:
                 "command_dim": args.command_dim,
                 "command_encoder": args.encoder,
                 "token_dim": args.token_dim,
+                "state_levels": args.state_levels,
             }
             shape = {k: v for k, v in shape.items() if v is not None}
             if args.encoder is None and data.command_tokens is not None:
                 shape["command_encoder"] = "tokens"  # word order matters (1-first/2-first)
+            try:
+                model_config = model_config_for(data, **shape)
+            except ValueError as error:  # a bad shape (e.g. --state-levels 3)
+                raise CommandError(str(error)) from error
             result = train(
                 cfg,
                 data,
-                model_config=model_config_for(data, **shape),
+                model_config=model_config,
                 output=args.output,
                 resume=args.resume,
                 init=args.init,
+                state_levels=args.state_levels,
             )
             model = result.model
     except (CheckpointError, DatasetError, TrainConfigError) as error:

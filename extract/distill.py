@@ -321,6 +321,7 @@ def train(
     output: str | Path | None = None,
     resume: bool = False,
     init: str | Path | None = None,
+    state_levels: int | None = None,
     should_stop: Callable[[int], bool] | None = None,
 ) -> TrainResult:
     """Train a distiller on ``data``; see the module docstring.
@@ -335,6 +336,8 @@ def train(
             RNG state: the run continues as if uninterrupted).
         init: fine-tune: start from this model folder's weights (and shape) with a fresh
             optimizer and schedule (ignored with ``resume``).
+        state_levels: with ``init``, quantize the fine-tuned model's state on this grid
+            (:attr:`DistillerConfig.state_levels`; ``None`` keeps the init model's).
         should_stop: called after every step with the step count; True saves a checkpoint
             and returns (an interrupt). SIGINT does the same.
     """
@@ -346,11 +349,12 @@ def train(
             output=output,
             resume=resume,
             init=init,
+            state_levels=state_levels,
             should_stop=should_stop,
         )
 
 
-def _train(cfg, data, *, model_config, output, resume, init, should_stop) -> TrainResult:
+def _train(cfg, data, *, model_config, output, resume, init, state_levels, should_stop):
     # --- seeding
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -368,6 +372,11 @@ def _train(cfg, data, *, model_config, output, resume, init, should_stop) -> Tra
             raise CheckpointError(output, "resume with a different seed than the checkpoint")
     elif init is not None:
         model = load_model(init, device=device)
+        if state_levels is not None:
+            try:
+                model.config = dataclasses.replace(model.config, state_levels=state_levels)
+            except ValueError as error:
+                raise TrainConfigError(str(error)) from error
     else:
         model = Distiller(model_config or model_config_for(data)).to(device)
     _check_vocabulary(model.config, data)
@@ -915,7 +924,8 @@ def load_hard_words(path: str | Path, data: Dataset) -> HardWords:
 
     Args:
         path: a ``teamdfa verify --json`` report (its tasks' counterexamples that replayed on
-            the GRU) or a JSON list of ``{"task": task id, "word": [event name, ...]}``.
+            the GRU, and with ``--certify`` the words on which a certificate search met a
+            wrong sub-task) or a JSON list of ``{"task": task id, "word": [event name, ...]}``.
         data: the dataset whose task ids and events the words name.
 
     Returns:
@@ -932,11 +942,15 @@ def load_hard_words(path: str | Path, data: Dataset) -> HardWords:
     except (OSError, ValueError) as error:
         raise DatasetError(f"hard words {path}: cannot read JSON ({error})") from None
     if isinstance(raw, dict) and "tasks" in raw:  # a verification report
+        report = raw
         raw = [
             {"task": t["task_id"], "word": t["counterexample"]["word"]}
-            for t in raw["tasks"]
+            for t in report["tasks"]
             if t.get("counterexample") and t["counterexample"].get("replay_confirmed", True)
         ]
+        # With --certify: the words on which a certificate search met a wrong sub-task.
+        for r in (report.get("certification") or {}).get("results", []):
+            raw += [{"task": r["task_id"], "word": list(w)} for w in r.get("counterexamples", [])]
     if not isinstance(raw, list):
         raise DatasetError(f"hard words {path}: expected a verify report or a list of words")
     task_index = {t: i for i, t in enumerate(data.task_ids)}

@@ -8,6 +8,16 @@ one-hot of ``"No event"``, so ``h_0 = argmax d(GRU(x_init, [No event ; c]))`` is
 initial sub-task, decided by the command alone. Inputs ``p_k`` may be multi-hot
 (aggregated neighbour events) or all-zero (an event bit dropped) at inference.
 
+Quantized state (``DistillerConfig.state_levels = L > 0``, off by default): after every
+step each hidden unit is rounded to the grid ``{k / L : k = -L..L}`` (``L = 1``: ternary
+``{-1, 0, 1}``), trained with the straight-through estimator (the rounding's gradient is
+taken as the identity), as in the quantized bottleneck networks of Koul, Greydanus and Fern
+(ICLR 2019). The GRU is then a finite-state machine: the states it can reach form a finite
+set, which :mod:`teamdfa.verify.certify` enumerates exactly (the enclosure of a step's
+pre-rounding value is a point box unless it straddles a rounding threshold). ``L`` must be a
+power of two, so that scaling, rounding and the grid values are exact in float32 and
+float64 alike.
+
 Command encoders (``DistillerConfig.command_encoder``):
 
 * ``"mlp"``: ``c = MLP(E)`` on the pooled sentence embedding (the paper's);
@@ -35,7 +45,15 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-__all__ = ["Distiller", "DistillerConfig"]
+__all__ = ["Distiller", "DistillerConfig", "round_to_grid"]
+
+
+def round_to_grid(hidden: torch.Tensor, levels: int) -> torch.Tensor:
+    """``round(levels * hidden) / levels`` (half to even), the quantized state of
+    :attr:`DistillerConfig.state_levels`; identity for ``levels == 0``. No gradient."""
+    if not levels:
+        return hidden
+    return torch.round(hidden * levels) / levels
 
 
 @dataclass(frozen=True)
@@ -60,6 +78,9 @@ class DistillerConfig:
     """``"tokens"`` encoder: projection size of each token and of each GRU direction."""
     learn_initial_state: bool = True
     """Whether ``x_init`` is learned (else fixed at zero)."""
+    state_levels: int = 0
+    """``L > 0``: round each hidden unit to the grid ``k / L`` after every step (a power of
+    two; see the module docstring); 0: a continuous state (the paper's GRU)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "events", tuple(self.events))
@@ -71,6 +92,9 @@ class DistillerConfig:
             )
         if not self.events or not self.subtasks:
             raise ValueError("a distiller needs at least one event and one sub-task")
+        levels = self.state_levels
+        if not isinstance(levels, int) or levels < 0 or (levels & (levels - 1)):
+            raise ValueError(f"state_levels must be 0 or a power of two, got {levels!r}")
 
     @property
     def n_events(self) -> int:
@@ -170,7 +194,11 @@ class Distiller(nn.Module):
             ``n_k``, with ``x_k = (1 - z_k) * n_k + z_k * x_{k-1}``.
         """
         gru = self.gru
-        gi = nn.functional.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0)
+        return self._gates(nn.functional.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0), previous)
+
+    def _gates(self, gi: torch.Tensor, previous: torch.Tensor):
+        """:meth:`gates` from the input pre-activations ``gi = W_ih [p ; c] + b_ih``."""
+        gru = self.gru
         gh = nn.functional.linear(previous, gru.weight_hh_l0, gru.bias_hh_l0)
         i_r, i_z, i_n = gi.chunk(3, dim=-1)
         h_r, h_z, h_n = gh.chunk(3, dim=-1)
@@ -178,6 +206,13 @@ class Distiller(nn.Module):
         update = torch.sigmoid(i_z + h_z)
         candidate = torch.tanh(i_n + reset * h_n)
         return reset, update, candidate
+
+    def quantize(self, hidden: torch.Tensor) -> torch.Tensor:
+        """The state grid of ``state_levels`` (identity when 0): rounded values forward,
+        the identity's gradient backward (straight-through)."""
+        if not self.config.state_levels:
+            return hidden
+        return hidden + (round_to_grid(hidden, self.config.state_levels) - hidden).detach()
 
     def forward(
         self,
@@ -207,7 +242,20 @@ class Distiller(nn.Module):
         inputs = torch.cat([events, projected.unsqueeze(1).expand(batch, steps, -1)], dim=-1)
         if state is None:
             state = self.initial_state.expand(batch, -1)
-        hidden, _ = self.gru(inputs, state.unsqueeze(0).contiguous())
+        if not self.config.state_levels:
+            hidden, _ = self.gru(inputs, state.unsqueeze(0).contiguous())
+            return self.decoder(hidden), hidden
+        # Quantized: the rounding sits between steps, so the cell runs one step at a time.
+        gru = self.gru
+        gi = nn.functional.linear(inputs, gru.weight_ih_l0, gru.bias_ih_l0)
+        steps_out = []
+        for k in range(steps):
+            _, update, candidate = self._gates(gi[:, k], state)
+            state = self.quantize((1 - update) * candidate + update * state)
+            steps_out.append(state)
+        if not steps_out:
+            return self.decoder(inputs.new_zeros(batch, 0, self.config.hidden)), inputs[..., :0]
+        hidden = torch.stack(steps_out, 1)
         return self.decoder(hidden), hidden
 
     def parameter_count(self) -> int:

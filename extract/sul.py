@@ -54,6 +54,8 @@ from teamdfa.automata.dfa import DFA, Word
 from teamdfa.automata.ops import restrict
 from teamdfa.automata.search import find_counterexample
 
+from .model import round_to_grid
+
 __all__ = [
     "NO_EVENT",
     "EquivalenceOracle",
@@ -168,6 +170,7 @@ class GRUSystem:
         self.device = next(model.parameters()).device
         projected = self._project(model, command_embedding, tokens, token_mask)
         gru = model.gru
+        self._levels = model.config.state_levels
         n_events = len(self.model_events)
         with torch.no_grad():
             w_ih = gru.weight_ih_l0.detach()
@@ -453,7 +456,7 @@ class GRUSystem:
         reset = torch.sigmoid(gates_in[:, :size] + gates_h[:, :size])
         update = torch.sigmoid(gates_in[:, size : 2 * size] + gates_h[:, size : 2 * size])
         candidate = torch.tanh(gates_in[:, 2 * size :] + reset * gates_h[:, 2 * size :])
-        return (1 - update) * candidate + update * h
+        return round_to_grid((1 - update) * candidate + update * h, self._levels)
 
     def _label_of(self, h: torch.Tensor) -> str:
         return self.subtasks[int((h @ self._w_dec + self._b_dec).argmax(-1)[0])]

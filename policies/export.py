@@ -507,6 +507,7 @@ def _torch_modules():
     if _CLASSES is not None:
         return _CLASSES
     import torch
+    from teamdfa.extract.model import round_to_grid
     from torch import nn
 
     class CommandProjection(nn.Module):
@@ -531,9 +532,11 @@ def _torch_modules():
             self.cell.weight_ih, self.cell.weight_hh = gru.weight_ih_l0, gru.weight_hh_l0
             self.cell.bias_ih, self.cell.bias_hh = gru.bias_ih_l0, gru.bias_hh_l0
             self.decoder = model.decoder
+            self.levels = model.config.state_levels
 
         def forward(self, hidden, events, projected):
             new = self.cell(torch.cat([events, projected], dim=-1), hidden)
+            new = round_to_grid(new, self.levels)  # DistillerConfig.state_levels
             return new, self.decoder(new)
 
     class RobotUpdate(nn.Module):
@@ -876,6 +879,7 @@ def _manifest(model, policy, config, graphs, diffs, decomposition, source, weigh
             "embed_dim": cfg.embed_dim,
             "command_dim": cfg.command_dim,
             "command_encoder": cfg.command_encoder,
+            "state_levels": cfg.state_levels,
             "no_event_index": cfg.events.index(NO_EVENT) if NO_EVENT in cfg.events else None,
             "initial_state": [float(x) for x in model.initial_state.detach().numpy()],
             "step_zero": "hidden = initial_state, then one gru_step on the one-hot of 'No event'",

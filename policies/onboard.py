@@ -133,6 +133,8 @@ class OnboardRobot:
         policy: ``None`` (GRU only) or the policy's description: ``{"cond_dim": int,
             "config": dataclasses.asdict(GNNConfig)}`` (the export manifest's ``policy``).
         config: the :class:`OnboardConfig`.
+        state_levels: the distiller's quantized state grid (``DistillerConfig.state_levels``;
+            0: continuous): the new state is rounded to ``k / state_levels`` every step.
 
     Use (as :class:`teamdfa.policies.export.OnnxRobot`): :meth:`reset` with the projected
     command, then every control loop :meth:`step` (GRU, plus the node message when there is
@@ -149,8 +151,10 @@ class OnboardRobot:
         subtasks: Sequence[str],
         policy: Mapping[str, Any] | None = None,
         config: OnboardConfig | None = None,
+        state_levels: int = 0,
     ) -> None:
         self.config = config or OnboardConfig()
+        self.state_levels = int(state_levels)
         self.events: tuple[str, ...] = tuple(events)
         self.subtasks: tuple[str, ...] = tuple(subtasks)
         if NO_EVENT not in self.events:
@@ -197,7 +201,8 @@ class OnboardRobot:
                 "config": dataclasses.asdict(policy.config),
             }
         cfg = model.config
-        return cls(onboard_tensors(model, policy), cfg.events, cfg.subtasks, description, config)
+        return cls(onboard_tensors(model, policy), cfg.events, cfg.subtasks, description, config,
+                   state_levels=cfg.state_levels)  # fmt: skip
 
     @classmethod
     def from_export(cls, directory: str | os.PathLike, config: OnboardConfig | None = None):
@@ -223,7 +228,8 @@ class OnboardRobot:
         except Exception as error:  # safetensors raises its own error types
             raise OnboardError(f"{directory / entry['file']}: unreadable ({error})") from error
         gru = manifest["gru"]
-        return cls(tensors, gru["events"], gru["subtasks"], manifest.get("policy"), config)
+        return cls(tensors, gru["events"], gru["subtasks"], manifest.get("policy"), config,
+                   state_levels=int(gru.get("state_levels", 0)))  # fmt: skip
 
     # ------------------------------------------------------------------------- loop
     def reset(self, projected) -> None:
@@ -385,7 +391,7 @@ class OnboardRobot:
             for i, row in enumerate(np.eye(E, dtype=dtype))
         }
         self._gru_event, self._gru_bits, self._gru_refresh = _gru_kernels(
-            recurrent, base, self._event_table, self._event_constant, u, g, H
+            recurrent, base, self._event_table, self._event_constant, u, g, H, self.state_levels
         )
 
     def _conditioning_columns(self, t: Mapping[str, np.ndarray]) -> np.ndarray | None:
@@ -508,7 +514,8 @@ class OnboardRobot:
         self._act = _act_kernel(attention, score, slope, elu, tuple(head), K, F, finish)
 
 
-def _gru_kernels(recurrent, base, table, constant, u: np.ndarray, g: np.ndarray, H: int):
+def _gru_kernels(recurrent, base, table, constant, u: np.ndarray, g: np.ndarray, H: int,
+                 levels: int = 0):  # fmt: skip
     """The GRU step on ``u = [n ; x ; 1]`` in place (``x`` becomes the new state), from a
     row of ``table = base + constant`` (``step_event(index)``) or any input vector
     (``step_bits(bits)``: ``bits @ base + constant``), and
@@ -517,7 +524,8 @@ def _gru_kernels(recurrent, base, table, constant, u: np.ndarray, g: np.ndarray,
     With ``t = tanh(a / 2)``, ``sigmoid(a) = (1 + t) / 2``: the candidate's ``i_n +
     sigmoid(a_r) h_n`` is ``(i_n + h_n / 2) + t_r (h_n / 2)``, and the new state ``n + z (x -
     n)`` is ``(x + n) / 2 + t_z (x - n) / 2``, whose two halves are one product of ``[n ;
-    x]``."""
+    x]``. With ``levels > 0`` the new state is rounded to ``k / levels`` (half to even, as
+    ``torch.round``; exact, ``levels`` being a power of two) before the product."""
     s = np.zeros(3 * H, np.float32)  # [a_r / 2, a_z / 2 | i_n + h_n / 2]
     gates, t_r, t_z, candidate = s[: 2 * H], s[:H], s[H : 2 * H], s[2 * H :]
     recurrence, hidden_half = g[: 3 * H], g[2 * H : 3 * H]
@@ -560,6 +568,24 @@ def _gru_kernels(recurrent, base, table, constant, u: np.ndarray, g: np.ndarray,
 
     def refresh() -> None:
         dot(x1, recurrent, g)
+
+    if levels:  # the quantized state grid: round x, then the product for the next step
+        plain_event, plain_finish = step_event, finish
+        rint, scale, unscale = np.rint, np.float32(levels), np.float32(1.0 / levels)
+
+        def rounded() -> None:
+            multiply(x, scale, x)
+            rint(x, x)
+            multiply(x, unscale, x)
+            dot(x1, recurrent, g)
+
+        def finish() -> None:  # step_bits calls this one (late binding)
+            plain_finish()
+            rounded()
+
+        def step_event(index) -> None:
+            plain_event(index)
+            rounded()
 
     return step_event, step_bits, refresh
 

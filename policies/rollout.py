@@ -50,6 +50,7 @@ import numpy as np
 import torch
 from teamdfa.automata import live_mask
 from teamdfa.automata.library import Task
+from teamdfa.extract.model import round_to_grid
 
 __all__ = [
     "AGGREGATORS",
@@ -287,6 +288,7 @@ class TeamReasoner:
             }
         )
         self.cell.to(device=self.device, dtype=self.dtype).requires_grad_(False)
+        self.levels = cfg.state_levels
         self.state: torch.Tensor | None = None
         self.projected: torch.Tensor | None = None
 
@@ -383,7 +385,8 @@ class TeamReasoner:
     def _cell(self, inputs: torch.Tensor, state: torch.Tensor, projected: torch.Tensor):
         B, N = inputs.shape[:2]
         x = torch.cat([inputs, projected], dim=-1).reshape(B * N, -1)
-        return self.cell(x, state.reshape(B * N, -1)).reshape(B, N, -1)
+        new = round_to_grid(self.cell(x, state.reshape(B * N, -1)), self.levels)
+        return new.reshape(B, N, -1)
 
 
 def _one_hot_steps(bits: np.ndarray, no_event: int, key: np.ndarray | None = None):
@@ -972,6 +975,7 @@ class RobotController:
         self.b_ih, self.b_hh = array(gru.bias_ih_l0), array(gru.bias_hh_l0)
         self.hidden_size = model.config.hidden
         self.n_events = model.config.n_events
+        self.levels = model.config.state_levels
         self.projected = np.asarray(projected, dtype=np.float32)
         # The command's share of the input projection never changes: fold it into the bias.
         self.b_input = self.b_ih + self.w_ih[:, self.n_events :] @ self.projected
@@ -1030,6 +1034,8 @@ class RobotController:
         n = np.tanh(gi[2 * H :] + gates[:H] * gh[2 * H :])
         z = gates[H:]
         self.x = n + z * (self.x - n)
+        if self.levels:  # the quantized state grid (exact: levels is a power of two)
+            self.x = np.round(self.x * self.levels) / self.levels
         return self.x
 
     def broadcast(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,6 +1,7 @@
 """Unbounded GRU certificates: sound enclosures, certificates for compiled DFAs, none for
 faulty models, an independent checker that rejects tampering, and the CLI."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -11,6 +12,7 @@ from hypothesis import strategies as st
 from teamdfa.automata.dfa import DFA
 from teamdfa.extract.checkpoint import save_model
 from teamdfa.extract.compile import compile_dfa, compile_dfas
+from teamdfa.extract.model import round_to_grid
 from teamdfa.verify import _bounds
 from teamdfa.verify.certify import (
     Certificate,
@@ -70,9 +72,12 @@ def _cell_and_gru(seed: int, hidden: int, n_events: int, scale: float):
     scale=st.sampled_from([0.5, 2.0, 6.0]),
     width=st.sampled_from([0.0, 1e-6, 1e-2, 0.3]),
     command_radius=st.sampled_from([0.0, 0.05]),
+    levels=st.sampled_from([0, 1, 4]),
 )
-def test_step_enclosures_contain_every_torch_step(seed, hidden, scale, width, command_radius):
+def test_step_enclosures_contain_every_torch_step(seed, hidden, scale, width, command_radius,
+                                                  levels):  # fmt: skip
     cell, gru = _cell_and_gru(seed, hidden, 3, scale)
+    cell = dataclasses.replace(cell, levels=levels)
     rng = np.random.default_rng(seed + 1)
     lo = rng.uniform(-1, 1, size=(2, hidden))
     hi = lo + width * rng.uniform(0, 1, size=(2, hidden))
@@ -94,7 +99,8 @@ def test_step_enclosures_contain_every_torch_step(seed, hidden, scale, width, co
         for a, letter in enumerate(letters):
             x = np.concatenate([np.tile(letter, (n, 1)), c], 1)
             with torch.no_grad():
-                out = gru(torch.tensor(x)[:, None], torch.tensor(h)[None])[0][:, 0].numpy()
+                out = gru(torch.tensor(x)[:, None], torch.tensor(h)[None])[0][:, 0]
+                out = round_to_grid(out, levels).numpy()
             for box_lo, box_hi in boxes:
                 assert (out >= box_lo[b, a]).all() and (out <= box_hi[b, a]).all()
 
@@ -199,6 +205,88 @@ def test_a_compiled_mutant_is_never_certified(dfa, seed):
     result = certify_task(faulty, dfa, None, FAST)
     assert not result.certified
     assert result.failure.reason == "mismatch"
+
+
+def _quantized(model, levels: int = 1):
+    """The model with its state rounded to the grid k / levels after every step."""
+    model.config = dataclasses.replace(model.config, state_levels=levels)
+    return model
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(dfas(max_states=4, events=("a", "b", "c"), labels=True))
+def test_quantized_compiled_dfas_are_certified_by_grid_points(dfa):
+    """A compiled GRU sits within 1e-20 of the corners: rounded to {-1, 0, 1} it is the
+    same machine, and every region of its certificate is a grid point (plus the seed
+    margin), since no enclosure straddles a rounding threshold."""
+    model = _quantized(compile_dfa(dfa))
+    result = certify_task(model, dfa, None, FAST)
+    assert result.certified, result.failure
+    cert = result.certificate
+    assert cert.state_levels == 1
+    widths = cert.regions.hi - cert.regions.lo
+    assert widths.max() <= 2 * FAST.seed_margin + 1e-9
+    centers = (cert.regions.hi + cert.regions.lo) / 2
+    np.testing.assert_allclose(centers, np.round(centers), atol=1e-9)
+    check = check_certificate(Certificate.from_dict(json.loads(cert.to_json())), model, spec=dfa)
+    assert check.valid, check.problems
+    continuous = compile_dfa(dfa)  # the same weights, no rounding: another model
+    assert weights_sha256(continuous) == cert.weights_sha256
+    again = check_certificate(cert, continuous, spec=dfa)
+    assert not again.valid and any("state_levels" in p for p in again.problems)
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(dfas(max_states=4, events=("a", "b", "c"), labels=True, min_states=2), st.integers(0, 99))
+def test_a_quantized_mutant_is_never_certified(dfa, seed):
+    try:
+        mutation = mutate_transition(dfa, seed)
+    except FaultError:
+        return
+    faulty = _quantized(compile_dfa(mutation.dfa, events=(*dfa.events, "No event")), 2)
+    result = certify_task(faulty, dfa, None, FAST)
+    assert not result.certified
+    assert result.failure.reason == "mismatch"
+    # With (almost) no sampled words, the search itself meets the wrong grid point, and
+    # its word is a real counterexample: replayed on torch, the last sub-task is wrong.
+    # With max_counterexamples it goes on and collects more, each one real.
+    blind = dataclasses.replace(FAST, sample_words=1, sample_length=1, max_counterexamples=5)
+    result = certify_task(faulty, dfa, None, blind)
+    assert result.failure.reason == "mismatch" and result.failure.word is not None
+    assert 1 <= len(result.counterexamples) <= 6 and result.failure.word in result.counterexamples
+    events = faulty.config.events
+    for word in result.counterexamples:
+        codes = [events.index("No event")] + [events.index(e) for e in word]
+        with torch.no_grad():
+            logits, _ = faulty(faulty.one_hot(torch.tensor([codes])),
+                               torch.zeros(1, faulty.config.embed_dim, dtype=torch.float64))  # fmt: skip
+        got = [faulty.config.subtasks[c] for c in logits.argmax(-1)[0].tolist()]
+        spec_word = [e for e in word if e != "No event"]  # "No event" keeps the spec state
+        assert got[-1] != str(dfa.run_labels(spec_word)[-1])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_perturbed_quantized_weights_certified_only_if_right(seed):
+    """Soundness with the rounding in the loop: whenever a perturbed quantized model is
+    certified, long random words on torch's quantized forward pass follow the spec."""
+    model = _quantized(perturb_weights(compile_dfa(SPEC), scale=1.0 + seed, seed=seed,
+                                       parameters=("gru.",)))  # fmt: skip
+    result = certify_task(model, SPEC, None, FAST)
+    if not result.certified:
+        assert result.failure.state is not None or result.failure.word == ()
+        return
+    rng = np.random.default_rng(seed)
+    events = model.config.events
+    words = rng.integers(0, len(events), size=(64, 200))
+    inputs = torch.nn.functional.one_hot(torch.tensor(words), len(events)).double()
+    inputs = torch.cat([model.one_hot(torch.full((64, 1), events.index("No event"))), inputs], 1)
+    with torch.no_grad():
+        logits, hidden = model(inputs, torch.zeros(64, model.config.embed_dim, dtype=torch.float64))
+    assert torch.equal(hidden, torch.round(hidden))
+    got = logits.argmax(-1).numpy()
+    for row in range(64):
+        expected = SPEC.run_labels([events[k] for k in words[row]])
+        assert [model.config.subtasks[c] for c in got[row]] == [str(x) for x in expected]
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -1,6 +1,7 @@
 """Training the distiller: reaches 100% on a tiny library, resumes without losing progress,
 evaluates, plots, and runs from the CLI."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -291,6 +292,62 @@ def test_gates_reproduce_the_gru_step():
     previous = torch.cat([model.initial_state.expand(1, 1, -1), hidden[:, :-1]], dim=1)
     _, update, candidate = model.gates(inputs, previous)
     torch.testing.assert_close((1 - update) * candidate + update * previous, hidden)
+
+
+@pytest.mark.parametrize("levels", [1, 2, 8])
+def test_quantized_state_is_on_the_grid_and_trains_straight_through(levels):
+    """``state_levels = L``: every hidden state is the GRU step rounded to k / L (the same
+    gates as the continuous cell), and the rounding passes gradients unchanged."""
+    model = _token_model(levels)
+    model.config = dataclasses.replace(model.config, state_levels=levels)
+    events = model.one_hot(torch.tensor([[2, 0, 1, 1, 0, 2, 1]]))
+    projected = torch.randn(1, 4, dtype=torch.float64, requires_grad=True)
+    logits, hidden = model(events, None, projected=projected)
+    assert torch.equal(hidden * levels, torch.round(hidden * levels))
+    inputs = torch.cat([events, projected[:, None].expand(1, 7, 4)], dim=-1)
+    previous = torch.cat([model.initial_state.expand(1, 1, -1), hidden[:, :-1]], dim=1)
+    _, update, candidate = model.gates(inputs, previous)
+    step = (1 - update) * candidate + update * previous
+    torch.testing.assert_close(hidden, torch.round(step * levels) / levels)
+    logits.sum().backward()
+    assert model.gru.weight_ih_l0.grad.abs().sum() > 0 and projected.grad.abs().sum() > 0
+
+
+def test_state_levels_are_a_power_of_two_and_saved(tmp_path, data):
+    from teamdfa.extract.checkpoint import save_model
+    from teamdfa.extract.model import Distiller
+
+    with pytest.raises(ValueError, match="power of two"):
+        model_config_for(data, state_levels=3)
+    model = Distiller(model_config_for(data, **SHAPE, state_levels=2))
+    save_model(model, tmp_path / "m")
+    assert load_model(tmp_path / "m").config.state_levels == 2
+    save_dataset(data, tmp_path / "d")
+    out = tmp_path / "bad"
+    assert main(["distill", str(tmp_path / "d"), "-o", str(out), "--state-levels", "3"]) == 2
+    assert not out.exists()
+
+
+def test_fine_tune_quantizes_the_init_model(tmp_path, data, trained):
+    """``--init M --state-levels L``: the fine-tuned model keeps M's weights as its start
+    and rounds its state; the result's hidden states are grid points."""
+    cfg = dataclasses.replace(FAST, steps=30, eval_every=10)
+    result = train(cfg, data, init=trained.output or _saved(trained, tmp_path), state_levels=1,
+                   output=tmp_path / "q")  # fmt: skip
+    model = load_model(tmp_path / "q")
+    assert model.config.state_levels == 1 and result.model.config.state_levels == 1
+    rows = data.indices("test")[:16]
+    command = torch.as_tensor(data.command_embeddings[data.command[rows]], dtype=torch.float32)
+    with torch.no_grad():
+        _, hidden = model(model.one_hot(torch.as_tensor(data.events[rows])), command)
+    assert torch.equal(hidden, torch.round(hidden))
+
+
+def _saved(trained, tmp_path):
+    from teamdfa.extract.checkpoint import save_model
+
+    save_model(trained.model, tmp_path / "init")
+    return tmp_path / "init"
 
 
 def test_saturation_penalty_saturates_hidden_states(data, trained):

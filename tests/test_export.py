@@ -7,6 +7,7 @@ Runtime about 30 s on a loaded 2-core machine.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import os
@@ -550,19 +551,26 @@ def test_onboard_gru_takes_any_encoding_of_its_input_as_the_torch_gru_does():
     assert float(state.abs().max()) > 1e-2  # not trivially equal
 
 
-def test_onboard_runtimes_step_multi_hot_events_as_the_simulated_team_does(tmp_path):
+@pytest.mark.parametrize("levels", [0, 2])
+def test_onboard_runtimes_step_multi_hot_events_as_the_simulated_team_does(tmp_path, levels):
     """Several events heard in one loop step the GRU once per event in alphabet order,
-    exactly like teamdfa.policies.rollout.TeamReasoner (the GRU is trained on one-hot)."""
+    exactly like teamdfa.policies.rollout.TeamReasoner (the GRU is trained on one-hot);
+    with a quantized state (``state_levels``) every runtime rounds it the same way."""
     from teamdfa.policies.rollout import TeamReasoner
 
     model = _distiller(seed=5)
+    if levels:
+        model.config = dataclasses.replace(model.config, state_levels=levels)
+        with torch.no_grad():
+            model.gru.weight_ih_l0.mul_(4.0)  # states far from 0: a nontrivial grid
     export_onnx(model, None, tmp_path, ExportConfig(check=False))
     robots = [OnboardRobot.from_torch(model) for _ in range(3)] + [OnnxRobot(tmp_path)]
+    robots.append(OnboardRobot.from_export(tmp_path))
     reasoner = TeamReasoner(model, EVENTS)
     rng = np.random.default_rng(2)
     projected = rng.normal(size=(3, 6)).astype(np.float32)
-    for robot, command in zip(robots, [*projected, projected[0]], strict=True):
-        robot.reset(command)  # the OnnxRobot is a second robot 0
+    for robot, command in zip(robots, [*projected, projected[0], projected[0]], strict=True):
+        robot.reset(command)  # the OnnxRobot and the exported one are more robots 0
     reasoner.reset(torch.as_tensor(projected)[None])
     alone = np.zeros((1, 3, 3), dtype=bool)  # nobody hears anybody: own events only
     words = [[0, 1], [1, 2, 3], [4], [], [0, 3]]  # robot 0; robots 1, 2 shifted
@@ -571,13 +579,18 @@ def test_onboard_runtimes_step_multi_hot_events_as_the_simulated_team_does(tmp_p
         for r in range(3):
             events[0, r, [(e + r) % 4 for e in word]] = True
         state = reasoner.step(events, alone)[0].numpy()
-        state = np.concatenate([state, state[:1]])
+        state = np.concatenate([state, state[:1], state[:1]])
         for r, robot in enumerate(robots):
-            bits = events[0, r % 3].astype(np.float32)
+            bits = events[0, r if r < 3 else 0].astype(np.float32)
             if not bits.any():
                 bits[EVENTS.index("No event")] = 1.0
             robot.step(bits)
         assert np.abs(np.stack([r.hidden for r in robots]) - state).max() <= 1e-5
+        if levels:
+            assert np.array_equal(state * levels, np.round(state * levels))
+            assert np.abs(state).max() >= 0.5
+    if levels:
+        return
     # ... which is not what one multi-hot step gives.
     raw = OnboardRobot.from_torch(model, config=OnboardConfig(split_events=False))
     split = OnboardRobot.from_torch(model)

@@ -1,5 +1,8 @@
 """GRUSystem (batched white-box SUL), SpecOracle and SamplingOracle."""
 
+import copy
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -53,6 +56,22 @@ def test_batched_runs_equal_the_model_forward_pass(random_model):
     np.testing.assert_allclose(hidden, want_hidden, atol=1e-12)
     np.testing.assert_array_equal(labels, want_labels)
     np.testing.assert_allclose(system.initial_hidden(), want_hidden[0, 0], atol=1e-12)
+
+
+@pytest.mark.parametrize("levels", [1, 2, 4])
+def test_quantized_runs_equal_the_model_forward_pass(random_model, levels):
+    """The white-box system rounds the state to the model's grid after every step, as
+    the model's own forward pass does."""
+    model, command = random_model
+    model = copy.deepcopy(model)
+    model.config = dataclasses.replace(model.config, state_levels=levels)
+    system = GRUSystem(model, command)
+    codes = np.random.default_rng(levels).integers(0, len(EVENTS), size=(40, 9))
+    labels, hidden = system.run_words(codes, return_hidden=True)
+    want_labels, want_hidden = _forward_reference(model, command.numpy(), codes)
+    np.testing.assert_array_equal(hidden * levels, np.round(hidden * levels))
+    np.testing.assert_allclose(hidden, want_hidden, atol=1e-12)
+    np.testing.assert_array_equal(labels, want_labels)
 
 
 def test_white_box_steps_agree_with_runs(random_model):

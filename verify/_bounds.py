@@ -18,6 +18,12 @@ relaxation of Singh et al., NeurIPS 2018, for sigmoid and tanh):
   ``min(f'(l), f'(u))``, products keep their linear part and bound the quadratic rest, so
   correlations between the gates and ``h`` cancel where intervals add them up.
 
+Quantized states (:attr:`~teamdfa.extract.model.DistillerConfig.state_levels` ``= L``):
+the step ends with ``h' <- round(L h') / L``, elementwise and nondecreasing, so both
+enclosures end with it applied to their lower and upper bounds. ``L`` is a power of two:
+the scaling, the rounding and the grid values are exact, and an enclosure that does not
+straddle a rounding threshold becomes a single grid point.
+
 Soundness against rounding: every sum of ``k`` products gets the a-priori error bound
 ``gamma_k (|W| (|c| + r) + |b|)`` (Higham, Thm. 3.5) with the unit roundoff ``u`` of the
 *evaluation* precision (``float64`` by default, ``float32`` for float32 inference),
@@ -79,6 +85,7 @@ class CellWeights:
         dec_w: ``(S, H)`` decoder weights; ``dec_b``: ``(S,)``.
         mlp: the command MLP's ``(weight, bias)`` pairs, ReLU between them.
         no_event: the input column of ``"No event"`` (the step-0 input).
+        levels: the state grid ``k / levels`` (0: continuous), see :meth:`quantize`.
     """
 
     w_ih: np.ndarray
@@ -91,6 +98,7 @@ class CellWeights:
     dec_b: np.ndarray
     mlp: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
     no_event: int = -1
+    levels: int = 0
 
     @property
     def hidden(self) -> int:
@@ -117,6 +125,7 @@ class CellWeights:
             dec_b=arr(model.decoder.bias),
             mlp=tuple((arr(m.weight), arr(m.bias)) for m in layers),
             no_event=list(model.config.events).index("No event"),
+            levels=int(model.config.state_levels),
         )
 
     @classmethod
@@ -179,16 +188,27 @@ class CellWeights:
         a_n = gh[:, 2 * size :]
         return r, z, np.tanh(input_gates[:, 2 * size :] + r * a_n), a_n
 
+    def quantize(self, hidden: np.ndarray) -> np.ndarray:
+        """The state grid: ``round(levels * h) / levels`` (half to even, as ``torch.round``;
+        nondecreasing, so it maps the bounds of an enclosure to bounds); identity at 0."""
+        if not self.levels:
+            return hidden
+        return np.round(hidden * self.levels) / self.levels
+
     def step(self, hidden: np.ndarray, input_gates: np.ndarray) -> np.ndarray:
         """Plain float64 GRU step (no bounds): ``hidden (B, H)``, ``input_gates (B, 3H)``."""
         _, z, n, _ = self._gates(hidden, input_gates)
-        return (1 - z) * n + z * hidden
+        return self.quantize((1 - z) * n + z * hidden)
 
     def jacobian(self, hidden: np.ndarray, input_gates: np.ndarray) -> np.ndarray:
         """``(B, H, H)`` Jacobians ``d h' / d h`` of :meth:`step` at ``hidden (B, H)``:
 
         ``diag(z) + diag(1 - z) diag(1 - n^2) (diag(r) W_hn + diag(W_hn h + b_hn) R')
         + diag(h - n) Z'``, with ``R' = diag(r (1 - r)) W_hr``, ``Z' = diag(z (1 - z)) W_hz``.
+
+        For a quantized state (``levels > 0``) this is the Jacobian of the cell before the
+        rounding (the rounded step is piecewise constant: its own Jacobian is 0 wherever it
+        exists).
         """
         size = self.hidden
         r, z, n, a_n = self._gates(hidden, input_gates)
@@ -298,7 +318,8 @@ def interval_step(
     # range over the three intervals is attained at the endpoints of z.
     lows = [(1 - z) * n_lo + z * h_lo for z in (z_lo, z_hi)]
     highs = [(1 - z) * n_hi + z * h_hi for z in (z_lo, z_hi)]
-    return _widen(np.minimum(*lows), np.maximum(*highs), u)
+    out_lo, out_hi = _widen(np.minimum(*lows), np.maximum(*highs), u)
+    return cell.quantize(out_lo), cell.quantize(out_hi)
 
 
 # ---------------------------------------------------------------- zonotope step
@@ -413,7 +434,7 @@ def zonotope_step(
         moved = _times(z, diff, u)
         new = _rounded(_Form(n.center + moved.center, n.gens + moved.gens, n.err + moved.err), u)
         out_lo[b], out_hi[b] = new.bounds()
-    return out_lo, out_hi
+    return cell.quantize(out_lo), cell.quantize(out_hi)
 
 
 def _gate(rows, pre_h, inputs, u: float) -> _Form:

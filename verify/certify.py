@@ -136,6 +136,14 @@ class CertifyConfig:
     """Most regions per spec state (beyond, images always enlarge the nearest)."""
     max_sweeps: int = 300
     """Most passes over the changed regions."""
+    max_counterexamples: int = 1
+    """A quantized state: the search goes on past a grid point that decodes wrong (not
+    stepping from it) until it has this many counterexample words, all of them in
+    :attr:`CertifyResult.counterexamples` (training data for the next fine-tune)."""
+    max_grid_points: int = 5000
+    """A quantized state (``state_levels > 0``): its regions are single grid points (no
+    margin, no merging: a box around two grid points would straddle a rounding threshold);
+    the most points in total, in place of ``max_regions`` and ``max_regions_per_state``."""
     time_limit_s: float = 10.0
     """Wall-clock budget of the whole task (nominal certificate, then the radius search)."""
     radius: bool = True
@@ -156,7 +164,8 @@ class CertifyConfig:
             raise CertificateError(f"precision must be one of {sorted(UNIT_ROUNDOFF)}")
         if self.radius_norm not in ("l2", "linf"):
             raise CertificateError(f"radius_norm must be 'l2' or 'linf', got {self.radius_norm!r}")
-        for name in ("sample_words", "sample_length", "max_regions", "max_sweeps"):
+        for name in ("sample_words", "sample_length", "max_regions", "max_sweeps",
+                     "max_grid_points", "max_counterexamples"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise CertificateError(f"CertifyConfig.{name} must be >= 1")
         if self.max_radius < 0 or self.time_limit_s <= 0:
@@ -172,13 +181,16 @@ class Failure:
     """Why a certificate was not found.
 
     Attributes:
-        reason: ``"mismatch"`` (a sampled word already disagrees with the spec),
+        reason: ``"mismatch"`` (a sampled word already disagrees with the spec, or, for a
+            quantized state, a word reaches a grid point that decodes wrong),
             ``"decoder margin"`` (an image region cannot keep its sub-task),
+            ``"rounding threshold"`` (quantized state: an image may round either way),
             ``"too many regions"``, ``"no fixed point"`` (sweep limit), ``"time limit"``,
             ``"no sub-task"`` (the model lacks a state's sub-task).
         state, event: the spec state and letter whose step could not be closed.
         target: the successor spec state.
-        word: for ``"mismatch"``: the shortest failing sampled word.
+        word: for ``"mismatch"``: the shortest failing sampled word (quantized state: the
+            word of the search, which reaches the wrong grid point).
         message: one line for people.
     """
 
@@ -268,6 +280,8 @@ class Certificate:
         tokens, token_mask: token embeddings of a ``"tokens"`` command encoder, if any.
         command: the command text, if known.
         command_sha256: as read from JSON (checked against the embedding).
+        state_levels: the model's state grid (:attr:`DistillerConfig.state_levels`; 0:
+            continuous): the step the enclosures were computed for.
         regions: the nominal regions (the command itself).
         radius: the certified embedding radius (0: only the command itself).
         radius_norm: ``"l2"`` or ``"linf"``.
@@ -294,6 +308,7 @@ class Certificate:
     token_mask: np.ndarray | None = None
     command: str | None = None
     command_sha256: str | None = None
+    state_levels: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         embedding = self.command_embedding
@@ -301,6 +316,7 @@ class Certificate:
             "format": CERTIFICATE_FORMAT,
             "task_id": self.task_id,
             "weights_sha256": self.weights_sha256,
+            "state_levels": int(self.state_levels),
             "precision": self.precision,
             "method": self.method,
             "model_events": list(self.model_events),
@@ -373,6 +389,7 @@ class Certificate:
                 token_mask=None if mask is None else np.asarray(mask, dtype=bool),
                 command=command.get("text"),
                 command_sha256=command.get("sha256"),
+                state_levels=int(data.get("state_levels", 0)),
             )
         except (KeyError, TypeError, ValueError, AttributeError) as error:
             raise CertificateError(f"malformed certificate: {error!r}") from error
@@ -406,6 +423,9 @@ class CertifyResult:
         radius_failure: why the next larger radius failed (or ``None``).
         sweeps: passes of the nominal search; seconds, radius_seconds: wall time.
         method: the enclosure used.
+        counterexamples: words on which the GRU decodes another sub-task than the spec
+            (the failing sampled word; for a quantized state, also every word of the search
+            that reached a wrong grid point, up to ``max_counterexamples``).
         expansion: local expansion at sampled visited states (``None`` when the sampled
             words already failed): ``pairs`` (visited state, letter that keeps the spec
             state) examined, ``median_rho`` the median spectral radius of the GRU step's
@@ -435,6 +455,7 @@ class CertifyResult:
     radius_seconds: float = 0.0
     method: str = "both"
     expansion: dict[str, Any] | None = None
+    counterexamples: list[tuple[str, ...]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (the certificate itself is saved separately)."""
@@ -549,10 +570,21 @@ def certify_task(
     # Sampled words: a mismatch fails at once; the visited states seed the regions.
     sampled = problem.sample()
     if isinstance(sampled, Failure):
+        result.counterexamples.append(sampled.word)
+        if not (problem.points and cfg.max_counterexamples > 1):
+            result.failure = sampled
+            result.seconds = time.perf_counter() - start
+            return result
+        # Grid points: the search collects more counterexamples (and shorter ones).
         result.failure = sampled
+        outcome = problem.grow(([], []), 0.0, deadline)
+        words = [f.word for f in problem.counterexamples if f.word is not None]
+        result.counterexamples += [w for w in words if w != sampled.word]
+        result.sweeps = problem.sweeps
         result.seconds = time.perf_counter() - start
         return result
     outcome = problem.grow(sampled, 0.0, deadline)
+    result.counterexamples += [f.word for f in problem.counterexamples if f.word is not None]
     # The diagnostic runs after the search (outside its time budget).
     if isinstance(outcome, Failure):
         result.failure = outcome
@@ -580,6 +612,7 @@ def certify_task(
         tokens=None if tokens is None else np.asarray(tokens, dtype=np.float64),
         token_mask=None if token_mask is None else np.asarray(token_mask, dtype=bool),
         command=command,
+        state_levels=cell.levels,
     )
     result.seconds = time.perf_counter() - start
     if cfg.radius and cfg.max_radius > 0:
@@ -660,6 +693,14 @@ class _Problem:
         self.features, self.slack, self.embed_dim = features, slack, embed_dim
         self.no_event = np.zeros(cell.n_events)
         self.sweeps = 0
+        # A quantized state: a step maps a grid point to a grid point unless its pre-rounding
+        # value straddles a threshold, so regions are exact points (see max_grid_points).
+        self.points = bool(cell.levels)
+        self.margin = 0.0 if self.points else cfg.seed_margin
+        self.merge = -1.0 if self.points else cfg.merge_distance
+        self.max_regions = cfg.max_grid_points if self.points else cfg.max_regions
+        self.per_state = cfg.max_grid_points if self.points else cfg.max_regions_per_state
+        self.counterexamples: list[Failure] = []  # of the last search (grid points)
 
     # --------------------------------------------------------------- command box
     def gates(self, radius: float):
@@ -791,8 +832,11 @@ class _Problem:
         """The fixed-point search; a :class:`RegionSet` or a :class:`Failure`."""
         cfg, letters, cell = self.cfg, self.letters, self.cell
         gates_c, gates_r, init_c, init_r, command_gens = self.gates(radius)
+        self.counterexamples = []
         if isinstance(seeds, tuple):
-            seeds = self.seeds(*seeds)
+            # Grid points: a breadth-first search from the initial point finds exactly the
+            # reachable ones, each with the word that reaches it.
+            seeds = [] if self.points else self.seeds(*seeds)
         lo = [s[1].copy() for s in seeds]
         hi = [s[2].copy() for s in seeds]
         state = [s[0] for s in seeds]
@@ -814,6 +858,8 @@ class _Problem:
         def place(img_lo, img_hi, target, source, letter):
             """Index of a region of ``target`` holding the image (enlarged or new)."""
             candidates = by_state.setdefault(target, [])
+            if self.points:
+                return place_point(img_lo, img_hi, target, source, letter, candidates)
             if candidates:
                 c_lo = np.array([lo[k] for k in candidates])
                 c_hi = np.array([hi[k] for k in candidates])
@@ -823,7 +869,7 @@ class _Problem:
                     return candidates[best], float(margin[best])
                 need = np.maximum(c_lo - img_lo, img_hi - c_hi).max(1)
                 j = int(np.argmin(need))
-                if need[j] <= cfg.merge_distance or len(candidates) >= cfg.max_regions_per_state:
+                if need[j] <= self.merge or len(candidates) >= self.per_state:
                     k = candidates[j]
                     need_lo = np.maximum(lo[k] - img_lo, 0.0)
                     need_hi = np.maximum(img_hi - hi[k], 0.0)
@@ -835,13 +881,13 @@ class _Problem:
                         lo[k], hi[k], decoder[k] = new_lo, new_hi, m
                         dirty.add(k)
                         return k, 0.0
-                    if len(candidates) >= cfg.max_regions_per_state:
+                    if len(candidates) >= self.per_state:
                         return fail("decoder margin", source, letter, target,
                                     "enlarging a region to hold the image loses the sub-task")  # fmt: skip
-            if len(lo) >= cfg.max_regions:
+            if len(lo) >= self.max_regions:
                 return fail("too many regions", source, letter, target,
-                            f"more than {cfg.max_regions} regions needed")  # fmt: skip
-            for pad in (cfg.seed_margin, 0.0):
+                            f"more than {self.max_regions} regions needed")  # fmt: skip
+            for pad in (self.margin, 0.0):
                 new_lo = img_lo - pad - 1e-12
                 new_hi = img_hi + pad + 1e-12
                 m = decoder_margins(cell, new_lo[None], new_hi[None], classes[[target]], self.u)[0]
@@ -852,6 +898,58 @@ class _Problem:
                             "the enclosure of the image already mixes sub-tasks")  # fmt: skip
             lo.append(new_lo)
             hi.append(new_hi)
+            state.append(target)
+            decoder.append(m)
+            candidates.append(len(lo) - 1)
+            dirty.add(len(lo) - 1)
+            return len(lo) - 1, 0.0
+
+        parent: dict[int, tuple[int | None, int | None]] = {}
+        point_index = {(q, lo[k].tobytes()): k for k, q in enumerate(state)}
+        origin: list[int | None] = [None]  # the region whose images are being placed
+
+        def word_to(k: int, letter: int) -> tuple[str, ...] | None:
+            """The letters from the initial point to region ``k``, then ``letter``."""
+            word = [letter]
+            while k in parent and parent[k][0] is not None:
+                k, a = parent[k]
+                word.append(a)
+            if k not in parent:  # a seed of the radius search: no known word
+                return None
+            return tuple(letters.names[a] for a in reversed(word))
+
+        def place_point(img_lo, img_hi, target, source, letter, candidates):
+            """A quantized state: the image must be one grid point, found or added."""
+            if (img_hi > img_lo).any():
+                unit = int(np.argmax(img_hi - img_lo))
+                return fail("rounding threshold", source, letter, target,
+                            f"unit {unit} of the image may round either way (its enclosure "
+                            f"spans {img_lo[unit]:.6g} to {img_hi[unit]:.6g})")  # fmt: skip
+            key = (target, img_lo.tobytes())
+            if key in point_index:
+                return point_index[key], 0.0
+            if len(lo) >= self.max_regions:
+                return fail("too many regions", source, letter, target,
+                            f"more than {self.max_regions} reachable grid points")  # fmt: skip
+            m = decoder_margins(cell, img_lo[None], img_hi[None], classes[[target]], self.u)[0]
+            if m <= 0:
+                word = () if origin[0] is None else word_to(origin[0], letter)
+                if word is None:
+                    return fail("decoder margin", source, letter, target,
+                                "a reachable grid point decodes another sub-task")  # fmt: skip
+                found = Failure("mismatch", state=None if source is None else names[source],
+                                event=None if letter is None else letters.names[letter],
+                                target=names[target], word=word,
+                                message=f"the GRU decodes another sub-task than the spec "
+                                f"after {len(word)} letters (a reachable grid point, exact)")  # fmt: skip
+                self.counterexamples.append(found)
+                if len(self.counterexamples) >= cfg.max_counterexamples or origin[0] is None:
+                    return self.counterexamples[0]
+                return -1, 0.0  # not stepped from: the search goes on for more
+            parent[len(lo)] = (origin[0], letter)
+            point_index[key] = len(lo)
+            lo.append(img_lo.copy())
+            hi.append(img_hi.copy())
             state.append(target)
             decoder.append(m)
             candidates.append(len(lo) - 1)
@@ -882,7 +980,11 @@ class _Problem:
                                          gates_c, gates_r, command_gens)  # fmt: skip
             for i, k in enumerate(batch):
                 q = state[k]
-                if self.cfg.method == "both" and not self._fits(
+                origin[0] = k
+                if time.perf_counter() > deadline:
+                    return fail("time limit", last[0], last[1], last[2],
+                                f"regions still growing at the time limit ({cfg.time_limit_s} s)")  # fmt: skip
+                if self.cfg.method == "both" and not self.points and not self._fits(
                     img_lo[i], img_hi[i], letters.table[q], lo, hi, by_state
                 ):
                     # Intervals are not enough here: tighten this region's images.
@@ -902,7 +1004,10 @@ class _Problem:
                     if len(dirty) != before or margins[a] == 0.0:
                         last = (q, a, target)
                 transitions[k], slack[k] = row, margins
+        if self.counterexamples:
+            return self.counterexamples[0]
         # Step 0 again on the final regions (its region may have been enlarged: still in).
+        origin[0] = None
         placed = place(i_lo[0, 0], i_hi[0, 0], letters.initial, None, None)
         if isinstance(placed, Failure) or dirty:
             return fail("no fixed point", None, None, letters.initial,
@@ -1024,6 +1129,9 @@ def check_certificate(
 
     if cert.weights_sha256 != weights_sha256(model):
         problems.append("the certificate is for other weights (sha256 differs)")
+    if cert.state_levels != model.config.state_levels:
+        problems.append(f"the certificate is for state_levels {cert.state_levels}, the model "
+                        f"has {model.config.state_levels}")  # fmt: skip
     events, subtasks = tuple(model.config.events), tuple(model.config.subtasks)
     n_states, n_letters = len(cert.states), len(cert.letters)
     if cert.model_events != events:

@@ -130,6 +130,9 @@ def add_certify_arguments(parser: argparse.ArgumentParser) -> None:
                        help="largest embedding radius tried (0: no radius search)")  # fmt: skip
     group.add_argument("--certify-time-limit", type=float, default=10.0,
                        help="seconds per task")  # fmt: skip
+    group.add_argument("--certify-counterexamples", type=int, default=1, metavar="N",
+                       help="quantized state: collect up to N counterexample words per task "
+                       "(in the JSON; 'teamdfa distill --hard-words' reads them)")  # fmt: skip
     group.add_argument("--certify-drop", action="store_true",
                        help="also certify the all-zero input (a dropped event)")  # fmt: skip
     group.add_argument("--certificates", default=None, metavar="DIR",
@@ -150,6 +153,7 @@ def certify_config_from_args(args: argparse.Namespace):
             radius=args.certify_max_radius > 0,
             radius_norm=args.certify_radius_norm,
             max_radius=max(args.certify_max_radius, 0.0),
+            max_counterexamples=getattr(args, "certify_counterexamples", 1),
             seed=getattr(args, "seed", 0),
         )
     except CertificateError as error:
