@@ -110,6 +110,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     distill.add_argument(
         "--init", default=None, metavar="MODEL", help="fine-tune: start from MODEL's weights"
     )
+    distill.add_argument(
+        "--freeze-command", action="store_true",
+        help="train the GRU cell and decoder only (the command encoder stays as it is)",
+    )  # fmt: skip
     distill.add_argument("--saturation-warmup", type=float, default=None, help="ramp fraction")
     distill.add_argument("--curriculum", type=float, default=None, help="curriculum fraction")
     distill.add_argument("--warmup", type=float, default=None, help="lr warmup fraction")
@@ -235,6 +239,7 @@ def _distill(args: argparse.Namespace) -> int:
                 "hard_words": args.hard_words,
                 "hard_words_batch_size": args.hard_words_batch_size,
                 "token_drop_prob": args.token_drop,
+                "freeze_command": args.freeze_command or None,
                 "curriculum_fraction": args.curriculum,
                 "warmup_fraction": args.warmup,
                 "eval_every": args.eval_every,

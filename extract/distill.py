@@ -154,8 +154,9 @@ class TrainConfig:
     different tasks apart (pooled embeddings of commands that differ by word order or by
     one word are ~0.999 similar); 0 disables."""
     stability_weight: float = 0.0
-    """Weight of a penalty ``|x_k - x_{k-1}|^2`` on steps whose sub-task does not change
-    (pulls hidden states towards fixed points; 0 disables)."""
+    """Weight of a penalty ``|x_k - x_{k-1}|^2`` on steps that keep the spec state (pulls
+    hidden states towards fixed points; for a quantized state measured before the rounding,
+    which makes the self-loops exact fixed points with a margin; 0 disables)."""
     saturation_weight: float = 0.0
     """Weight of a saturation penalty ``mean(1 - x_k^2) + mean(1 - n_k^2)`` over every
     visited hidden state ``x_k`` and GRU candidate ``n_k`` (pushes the hidden states to
@@ -254,6 +255,10 @@ class TrainConfig:
     """Command augmentation for the ``"tokens"`` encoder: each token of a training command
     is dropped with this probability (at least one kept), so paraphrases with other or
     fewer words land on the same automaton; 0 disables."""
+    freeze_command: bool = False
+    """Train the GRU cell, decoder and ``x_init`` only, with the command encoder (token
+    encoder and MLP) fixed: a fine-tune (``--init``) keeps what the encoder learned about
+    paraphrases, e.g. while the cell learns a quantized state."""
     eval_every: int = 100
     """Validate every this many steps."""
     val_long_factor: int = 10
@@ -301,6 +306,10 @@ class TrainResult:
     history: list[dict[str, float]] = field(default_factory=list)
     output: Path | None = None
     max_steps: int = 0
+
+
+#: Parameter-name prefixes of the command encoder (see ``TrainConfig.freeze_command``).
+_COMMAND_ENCODER = ("token_projection.", "token_gru.", "command_mlp.")
 
 
 def model_config_for(data: Dataset, **shape: Any) -> DistillerConfig:
@@ -382,6 +391,11 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
     _check_vocabulary(model.config, data)
     task_probe = nn.Linear(model.config.command_dim, data.n_tasks).to(device)
     parameters = list(model.parameters())
+    if cfg.freeze_command:
+        frozen = [p for name, p in model.named_parameters() if name.startswith(_COMMAND_ENCODER)]
+        for parameter in frozen:
+            parameter.requires_grad_(False)
+        parameters = [p for p in parameters if all(p is not f for f in frozen)]
     if cfg.task_loss_weight > 0:
         parameters += list(task_probe.parameters())
     optimizer = torch.optim.AdamW(parameters, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -489,9 +503,9 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
                         task_probe(mb_projected), mb_task_t
                     ) / len(parts)
                 if cfg.stability_weight > 0:
-                    same = (targets[:, 1:] == targets[:, :-1]).to(hidden.dtype)
-                    drift = (hidden[:, 1:] - hidden[:, :-1]).pow(2).sum(-1)
-                    loss = loss + cfg.stability_weight * weight * (same * drift).mean()
+                    loss = loss + cfg.stability_weight * weight * _self_loop_drift(
+                        model, inputs, mb_projected, hidden, start, part.states
+                    )
                 if saturation > 0 or contraction > 0:
                     unsaturated, gain = _attractor_terms(
                         model, inputs, mb_projected, hidden, cfg.contraction_target,
@@ -711,6 +725,22 @@ def _step_pairs(model: Distiller, inputs, projected, hidden, start=None):
     if start is None:
         start = model.initial_state.expand(batch, -1)
     return step_inputs, torch.cat([start.unsqueeze(1), hidden[:, :-1]], dim=1)
+
+
+def _self_loop_drift(model: Distiller, inputs, projected, hidden, start, states) -> torch.Tensor:
+    """Mean over the steps that keep the spec state (``states (B, T)``, after each step) of
+    ``|x_k - x_{k-1}|^2``. For a quantized state the distance is taken before the rounding
+    (the cell's value against ``x_{k-1}``): it trains the self-loops to land on their own
+    grid point with room to spare, so that they are exact fixed points."""
+    same = torch.as_tensor(states[:, 1:] == states[:, :-1], device=hidden.device)
+    if not model.config.state_levels:
+        drift = (hidden[:, 1:] - hidden[:, :-1]).pow(2).sum(-1)
+        return (same.to(hidden.dtype) * drift).mean()
+    step_inputs, previous = _step_pairs(model, inputs, projected, hidden, start)
+    _, update, candidate = model.gates(step_inputs[:, 1:], previous[:, 1:])
+    value = (1 - update) * candidate + update * previous[:, 1:]
+    drift = (value - previous[:, 1:]).pow(2).sum(-1)
+    return (same.to(hidden.dtype) * drift).mean()
 
 
 def _attractor_terms(

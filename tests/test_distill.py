@@ -313,6 +313,30 @@ def test_quantized_state_is_on_the_grid_and_trains_straight_through(levels):
     assert model.gru.weight_ih_l0.grad.abs().sum() > 0 and projected.grad.abs().sum() > 0
 
 
+def test_self_loop_drift_of_a_quantized_state_is_taken_before_the_rounding():
+    """On steps that keep the spec state, the drift is the cell's value against x_{k-1}
+    (what decides whether the rounding lands back on x_{k-1}), so it has a gradient even
+    where the rounded states are already equal; steps that move the spec are free."""
+    from teamdfa.extract.distill import _self_loop_drift
+
+    model = _token_model(3)
+    model.config = dataclasses.replace(model.config, state_levels=1)
+    events = model.one_hot(torch.tensor([[2, 0, 1, 1, 0, 0]]))
+    projected = torch.randn(1, 4, dtype=torch.float64)
+    _, hidden = model(events, None, projected=projected)
+    states = np.array([[0, 0, 1, 1, 1, 2]])
+    drift = _self_loop_drift(model, events, projected, hidden, None, states)
+    inputs = torch.cat([events, projected[:, None].expand(1, 6, 4)], dim=-1)
+    previous = torch.cat([model.initial_state.expand(1, 1, -1), hidden[:, :-1]], dim=1)
+    _, z, n = model.gates(inputs, previous)
+    value = (1 - z) * n + z * previous
+    per_step = (value - previous).pow(2).sum(-1)[0, 1:]
+    keep = torch.tensor([1.0, 0.0, 1.0, 1.0, 0.0], dtype=torch.float64)
+    torch.testing.assert_close(drift, (keep * per_step).sum() / 5)
+    drift.backward()
+    assert model.gru.weight_ih_l0.grad.abs().sum() > 0
+
+
 def test_state_levels_are_a_power_of_two_and_saved(tmp_path, data):
     from teamdfa.extract.checkpoint import save_model
     from teamdfa.extract.model import Distiller
@@ -341,6 +365,16 @@ def test_fine_tune_quantizes_the_init_model(tmp_path, data, trained):
     with torch.no_grad():
         _, hidden = model(model.one_hot(torch.as_tensor(data.events[rows])), command)
     assert torch.equal(hidden, torch.round(hidden))
+
+
+def test_freeze_command_trains_the_cell_only(tmp_path, data, trained):
+    cfg = dataclasses.replace(FAST, steps=20, eval_every=10, freeze_command=True)
+    init = _saved(trained, tmp_path)
+    before = load_model(init).state_dict()
+    after = train(cfg, data, init=init).model.state_dict()
+    for name, value in after.items():
+        same = torch.equal(value, before[name])
+        assert same == name.startswith("command_mlp."), name
 
 
 def _saved(trained, tmp_path):

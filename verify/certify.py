@@ -24,6 +24,15 @@ starts a new one, until nothing changes (a fixed point: the certificate) or a re
 its decoder margin, or a limit is hit; the failing spec state and letter are reported.
 A mismatch already visible on the sampled words fails at once with the word.
 
+A quantized state (:attr:`~teamdfa.extract.model.DistillerConfig.state_levels` ``> 0``)
+makes the GRU a finite-state machine, and the search exact: regions are single grid points
+(zero width), found by breadth-first search from the initial point, each step's enclosure
+rounded like the model (a point unless a pre-rounding value lies within the enclosure's
+rounding error of a threshold: then "rounding threshold"). The search either closes (the
+reachable points, every one decoding right: the certificate) or reaches a point that
+decodes wrong, and then the word that reached it is a counterexample of the model (not of
+the bounds); ``max_counterexamples`` collects several for the next fine-tune.
+
 The language side: a ball of radius ``r`` (L2 or L_inf) around the command embedding,
 pushed through the command MLP (exact dual-norm bound on the first layer, intervals after),
 makes the projected command a box; the same search with that box certifies that *every*
@@ -427,7 +436,8 @@ class CertifyResult:
             (the failing sampled word; for a quantized state, also every word of the search
             that reached a wrong grid point, up to ``max_counterexamples``).
         expansion: local expansion at sampled visited states (``None`` when the sampled
-            words already failed): ``pairs`` (visited state, letter that keeps the spec
+            words already failed, and for a quantized state, whose step is piecewise
+            constant): ``pairs`` (visited state, letter that keeps the spec
             state) examined, ``median_rho`` the median spectral radius of the GRU step's
             Jacobian there, ``at_least_one`` the share with spectral radius >= 1 (where
             the step expands, no region of any shape (box, zonotope, polytope) closes
@@ -588,7 +598,7 @@ def certify_task(
     # The diagnostic runs after the search (outside its time budget).
     if isinstance(outcome, Failure):
         result.failure = outcome
-        result.expansion = problem.expansion(*sampled)
+        result.expansion = None if problem.points else problem.expansion(*sampled)
         result.sweeps = problem.sweeps
         result.seconds = time.perf_counter() - start
         return result
@@ -629,7 +639,7 @@ def certify_task(
         return result
     result.certified = True
     result.certificate = certificate
-    result.expansion = problem.expansion(*sampled)
+    result.expansion = None if problem.points else problem.expansion(*sampled)
     result.regions = len(nominal.lo)
     result.sizes = nominal.sizes(spec.n_states)
     result.min_decoder_margin = float(nominal.decoder.min())
