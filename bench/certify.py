@@ -8,8 +8,9 @@ Three parts, each a table:
   :func:`teamdfa.verify.checks.verify_task` with sampling and extraction off), measured
   in the same run: it proves far less (words up to the depth only);
 * **faults**: seeded faults (``mutate_transition`` before ``compile_dfa``, and
-  ``perturb_weights`` where a replayed counterexample shows the perturbed model wrong):
-  certificates issued (target: zero);
+  ``perturb_weights`` where a replayed counterexample shows the perturbed model wrong),
+  with a continuous state and with the state rounded to {-1, 0, 1} (``state_levels=1``,
+  the exact grid search): certificates issued (target: zero);
 * **trained** (``--model DIR``): for each task that verifies by extraction
   (``verify_task``), the certificate verdict and time (target: >= 80% certified, each
   <= 10 s on 2 cores).
@@ -79,39 +80,53 @@ def main(argv=None) -> int:
           f"{totals['ours']:.1f} s ours vs {totals['peer']:.1f} s peer\n")  # fmt: skip
 
     print("## seeded faults (certificates issued must be 0)\n")
-    print("| fault | models | known wrong | certified |")
-    print("|---|---|---|---|")
+    print("| fault | state | models | known wrong | certified |")
+    print("|---|---|---|---|---|")
     fault_cfg = CertifyConfig(time_limit_s=args.time_limit, radius=False)
-    issued, wrong_total, models_total = 0, 0, 0
-    for task in tasks:
-        for seed in range(args.faults):
-            try:
-                mutation = mutate_transition(task.dfa, seed, events=task.relevant_events)
-            except FaultError:
-                continue
-            model = compile_dfa(mutation.dfa, events=events)
-            models_total += 1
-            wrong_total += 1
-            issued += certify_task(model, task, None, fault_cfg).certified
-    print(f"| mutated transition | {models_total} | {wrong_total} | {issued} |")
-    perturbed_wrong = perturbed_issued = perturbed_total = 0
-    for task in tasks[: 2 if args.quick else len(tasks)]:
-        for seed in range(args.faults):
-            model = perturb_weights(compile_dfa(task.dfa, events=events), 1.0 + seed, seed,
-                                    parameters=("gru.",))  # fmt: skip
-            perturbed_total += 1
-            verdict = verify_task(model, task.dfa, None, peer_cfg)
-            known_wrong = verdict.status == "mismatch"
-            certified = certify_task(model, task, None, fault_cfg).certified
-            perturbed_wrong += known_wrong
-            perturbed_issued += certified and known_wrong
-    print(f"| perturbed weights (known wrong by a replayed word) | {perturbed_total} | "
-          f"{perturbed_wrong} | {perturbed_issued} |\n")  # fmt: skip
-    faults_issued = issued + perturbed_issued
+    faults_issued = 0
+    # Continuous and quantized (the state rounded to {-1, 0, 1}: the exact grid search).
+    for levels, state in ((0, "continuous"), (1, "ternary")):
+        issued, wrong_total, models_total = 0, 0, 0
+        for task in tasks:
+            for seed in range(args.faults):
+                try:
+                    mutation = mutate_transition(task.dfa, seed, events=task.relevant_events)
+                except FaultError:
+                    continue
+                model = _with_levels(compile_dfa(mutation.dfa, events=events), levels)
+                models_total += 1
+                wrong_total += 1
+                issued += certify_task(model, task, None, fault_cfg).certified
+        print(f"| mutated transition | {state} | {models_total} | {wrong_total} | {issued} |")
+        perturbed_wrong = perturbed_issued = perturbed_total = 0
+        for task in tasks[: 2 if args.quick else len(tasks)]:
+            for seed in range(args.faults):
+                model = perturb_weights(compile_dfa(task.dfa, events=events), 1.0 + seed, seed,
+                                        parameters=("gru.",))  # fmt: skip
+                model = _with_levels(model, levels)
+                perturbed_total += 1
+                verdict = verify_task(model, task.dfa, None, peer_cfg)
+                known_wrong = verdict.status == "mismatch"
+                certified = certify_task(model, task, None, fault_cfg).certified
+                perturbed_wrong += known_wrong
+                perturbed_issued += certified and known_wrong
+        print(f"| perturbed weights (known wrong by a replayed word) | {state} | "
+              f"{perturbed_total} | {perturbed_wrong} | {perturbed_issued} |")  # fmt: skip
+        faults_issued += issued + perturbed_issued
+    print()
 
     if args.model:
         _trained(args, library, ids, cfg)
     return 0 if faults_issued == 0 else 1
+
+
+def _with_levels(model, levels: int):
+    """The model with its state rounded to the grid k / levels (0: unchanged)."""
+    import dataclasses
+
+    if levels:
+        model.config = dataclasses.replace(model.config, state_levels=levels)
+    return model
 
 
 def _trained(args, library, ids, cfg) -> None:

@@ -30,8 +30,9 @@ contracting attractors), ``TrainConfig.saturation_weight`` adds a penalty
 ramped in after the automata are learned (cf. the saturation / quantization constraints
 used to extract automata from trained RNNs). ``TrainResult`` reports wall and CPU seconds.
 
-The shipped model (``extract/pretrained/distiller``, made by ``teamdfa distill``) is
-read by :func:`load_pretrained`, its folder by :func:`pretrained_path`, and the stored
+The shipped models (``extract/pretrained/distiller`` and the quantized
+``extract/pretrained/distiller-ternary``, made by ``teamdfa distill``) are read by
+:func:`load_pretrained`, its folder by :func:`pretrained_path`, and the stored
 embeddings of each task's canonical command by :func:`pretrained_commands`.
 
 Examples:
@@ -627,7 +628,9 @@ def pretrained_path(name: str = "distiller") -> Path:
 
 
 def load_pretrained(name: str = "distiller", *, device: str | torch.device = "cpu") -> Distiller:
-    """The shipped distiller (built-in library vocabulary), in eval mode.
+    """A shipped distiller (built-in library vocabulary), in eval mode: ``"distiller"`` (the
+    default, continuous state, the most accurate) or ``"distiller-ternary"`` (state rounded
+    to {-1, 0, 1} after every step; certified on every task it verifies on, README Status).
 
     Examples:
         >>> model = load_pretrained()

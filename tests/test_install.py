@@ -41,6 +41,8 @@ def test_wheel_contains_the_namespace(tmp_path):
     assert "teamdfa/automata/dfa.py" in names
     # the shipped models travel with the package (the demo loads them offline)
     assert "teamdfa/extract/pretrained/distiller/weights.safetensors" in names
+    assert "teamdfa/extract/pretrained/distiller-ternary/weights.safetensors" in names
+    assert "teamdfa/extract/pretrained/distiller-ternary/ORIGIN.json" in names
     assert "teamdfa/policies/pretrained/retrieve-flag/policy.safetensors" in names
     assert "teamdfa/policies/pretrained/retrieve-flag/gru/weights.safetensors" in names
     assert "teamdfa/policies/pretrained/search-rescue/policy.safetensors" in names
