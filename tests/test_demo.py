@@ -63,3 +63,17 @@ def test_the_shipped_distiller_is_verified_on_its_own_embedder(tmp_path):
     (tmp_path / "ORIGIN.json").write_text("{not json")
     assert _model_embedder(tmp_path, "minilm") == "minilm"
     assert _model_embedder(tmp_path / "missing", "hashing") == "hashing"
+
+
+def test_certify_stage_writes_checkable_certificates_and_names_the_failures(tmp_path):
+    """The demo's certify-ternary stage: a certificate per certified task, valid under
+    `teamdfa check-certificate`, and for sar/either the counterexample word."""
+    from teamdfa.verify.cli import main
+    from teamdfa.verify.cli_demo import _certify_stage, _shipped_distiller
+
+    model = _shipped_distiller("distiller-ternary")
+    only = ["--task", "T2", "--task", "sar/either"]
+    out = _certify_stage(tmp_path, model, "minilm", only, ["--no-progress"])
+    assert out["tasks"] == 2 and out["certified_tasks"] == ["T2"]
+    assert out["failures"]["sar/either"].startswith("mismatch: ")
+    assert main(["check-certificate", str(tmp_path / "certificates" / "T2.json"), str(model)]) == 0

@@ -8,10 +8,12 @@ Stages, each also its own subcommand (run here in-process with the same argument
 4. ``verify``: ``teamdfa verify`` of the fresh GRU against the task specs (one task per
    family by default, ``--all-tasks`` for the library), and of the shipped pretrained GRU
    when the package has one (the verdict tables);
-5. ``team``, ``team-sar``: the shipped team policies with the safety filter on
+5. ``certify-ternary``: ``teamdfa verify --certify`` of the shipped ternary distiller on
+   the same tasks: certificates for every word length, or the counterexample word;
+6. ``team``, ``team-sar``: the shipped team policies with the safety filter on
    retrieve-the-flag with random ``Flag lost`` disruptions and on search-and-rescue
    (episode GIF, trajectory PNG, ``team.json`` each; :data:`TEAMS`);
-6. ``report``: ``README.md`` in the output folder linking every table and picture.
+7. ``report``: ``README.md`` in the output folder linking every table and picture.
 
 A stage whose inputs (arguments, upstream outputs, package version) are unchanged is
 skipped (:mod:`teamdfa.verify.pipeline`), so a re-run is quick and an interrupted run
@@ -161,6 +163,15 @@ def run_demo(
         verdicts[name] = pipe.run(f"verify-{name}", stage_args, verify)
     summary["verify"] = verdicts
 
+    ternary = _shipped_distiller("distiller-ternary") if shipped else None
+    if ternary is not None:
+        own = _model_embedder(ternary, embedder)
+        certify_args = {"model": _tree(ternary), "tasks": tasks, "embedder": own, **base}
+        summary["certify"] = pipe.run(
+            "certify-ternary", certify_args,
+            lambda folder: _certify_stage(folder, ternary, own, only, quiet),
+        )  # fmt: skip
+
     teams: dict[str, Any] = {}
     for run in TEAMS if shipped else ():
         policy = _shipped_policy(run.policy)
@@ -217,6 +228,38 @@ def _cli(argv: list[str], *, allow: tuple[int, ...] = (0,)) -> dict[str, Any]:
         return json.loads(text) if text else {}
     except ValueError:
         return {"output": text}
+
+
+def _certify_stage(folder: Path, model: Path, embedder: str, only, quiet) -> dict[str, Any]:
+    """Certificates of the shipped ternary distiller (every word length), one JSON per
+    certified task in ``folder/certificates``; for the others the failure (a real
+    counterexample word where the search met a wrong grid point)."""
+    report = _cli(
+        [
+            "verify", str(model), "builtin", "--samples", "200", "--depth", "2",
+            "--embedder", embedder, "--long-factors", "10", "--certify",
+            "--certify-max-radius", "0", "--certificates", str(folder / "certificates"),
+            "--report", str(folder), *only, *quiet,
+        ],
+        allow=(0, 1),
+    )  # fmt: skip
+    results = report.get("certification", {}).get("results", [])
+    failures = {}
+    for r in results:
+        failure = r.get("failure")
+        if not r.get("certified") and failure:
+            word = failure.get("word")
+            failures[r["task_id"]] = failure["reason"] + (
+                f": {' . '.join(word)}" if word else f" at {failure.get('state')!r}"
+            )
+    return {
+        "certified": sum(bool(r.get("certified")) for r in results),
+        "tasks": len(results),
+        "certified_tasks": [r["task_id"] for r in results if r.get("certified")],
+        "failures": failures,
+        "seconds": [round(r.get("seconds", 0.0), 2) for r in results],
+        "verified": _verdict_summary(report)["verified"],
+    }
 
 
 def _verdict_summary(report: dict[str, Any]) -> dict[str, Any]:
@@ -338,8 +381,8 @@ def _shipped_policy(name: str = "retrieve-flag") -> Path | None:
     return _packaged("teamdfa.policies", name, "policy.safetensors")
 
 
-def _shipped_distiller() -> Path | None:
-    return _packaged("teamdfa.extract", "distiller", "weights.safetensors")
+def _shipped_distiller(name: str = "distiller") -> Path | None:
+    return _packaged("teamdfa.extract", name, "weights.safetensors")
 
 
 def _packaged(package: str, name: str, marker: str) -> Path | None:
@@ -398,6 +441,21 @@ def _write_report(root: Path, summary: dict[str, Any]) -> dict[str, Any]:
         ]
         if verdict.get("failed"):
             lines += ["Not verified: " + ", ".join(map(str, verdict["failed"])), ""]
+    certify = summary.get("certify")
+    if certify:
+        lines += [
+            "## Certificates of the ternary GRU (every word length)",
+            "",
+            f"The shipped `distiller-ternary` (state rounded to {{-1, 0, 1}} each step): "
+            f"{certify['certified']} of {certify['tasks']} tasks certified, i.e. its "
+            f"sub-task trace equals the spec's on every event word of any length "
+            f"({certify['verified']} of them verify by extraction); certificates in "
+            f"`certify-ternary/certificates/` (re-check: `teamdfa check-certificate "
+            f"CERT extract/pretrained/distiller-ternary`).",
+            "",
+            *(f"- not certified: {task}: {why}" for task, why in certify["failures"].items()),
+            "",
+        ]
     stages = {run.scenario: run.stage for run in TEAMS}
     for scenario, team in summary.get("teams", {}).items():
         stage = stages.get(scenario, "team")
@@ -424,6 +482,10 @@ def _human(summary: dict[str, Any]) -> str:
     lines = [f"demo report: {summary['output']}/README.md"]
     for name, verdict in summary.get("verify", {}).items():
         lines.append(f"  {name} GRU: {verdict.get('verified')}/{verdict.get('tasks')} verified")
+    certify = summary.get("certify")
+    if certify:
+        lines.append(f"  ternary GRU: {certify['certified']}/{certify['tasks']} certified "
+                     "for every word length")  # fmt: skip
     for scenario, team in summary.get("teams", {}).items():
         lines.append(
             f"  team ({scenario}, filter on): {team['success_rate']:.0%} success, "
