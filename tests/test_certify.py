@@ -194,17 +194,41 @@ def test_compiled_dfas_are_certified(dfa):
     assert check_certificate(again, model, spec=dfa).valid
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(dfas(max_states=4, events=("a", "b", "c"), labels=True, min_states=2), st.integers(0, 99))
-def test_a_compiled_mutant_is_never_certified(dfa, seed):
+@settings(max_examples=16, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(dfas(max_states=4, events=("a", "b", "c"), labels=True, min_states=2), st.integers(0, 99),
+       st.sampled_from([0, 2]))  # fmt: skip
+def test_a_compiled_mutant_is_never_certified(dfa, seed, levels):
+    """Continuous or quantized (levels 2: the exact grid search)."""
     try:
         mutation = mutate_transition(dfa, seed)
     except FaultError:
         return  # no observable single-transition fault in this DFA
     faulty = compile_dfa(mutation.dfa, events=(*dfa.events, "No event"))
+    if levels:
+        faulty = _quantized(faulty, levels)
     result = certify_task(faulty, dfa, None, FAST)
     assert not result.certified
     assert result.failure.reason == "mismatch"
+    if not levels:
+        return
+    # With (almost) no sampled words, the search itself meets the wrong grid point, and
+    # its word is a real counterexample: replayed on torch, the last sub-task is wrong.
+    # With max_counterexamples it goes on and collects more, each one real.
+    blind = dataclasses.replace(FAST, sample_words=1, sample_length=1, max_counterexamples=5)
+    result = certify_task(faulty, dfa, None, blind)
+    assert result.failure.reason == "mismatch" and result.failure.word is not None
+    assert 1 <= len(result.counterexamples) <= 6 and result.failure.word in result.counterexamples
+    events = faulty.config.events
+    for word in result.counterexamples:
+        codes = [events.index("No event")] + [events.index(e) for e in word]
+        with torch.no_grad():
+            logits, _ = faulty(faulty.one_hot(torch.tensor([codes])),
+                               torch.zeros(1, faulty.config.embed_dim, dtype=torch.float64))  # fmt: skip
+        got = [faulty.config.subtasks[c] for c in logits.argmax(-1)[0].tolist()]
+        spec_word = [e for e in word if e != "No event"]  # "No event" keeps the spec state
+        assert got[-1] != str(dfa.run_labels(spec_word)[-1])
+
+
 
 
 def _quantized(model, levels: int = 1):
@@ -236,66 +260,16 @@ def test_quantized_compiled_dfas_are_certified_by_grid_points(dfa):
     assert not again.valid and any("state_levels" in p for p in again.problems)
 
 
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(dfas(max_states=4, events=("a", "b", "c"), labels=True, min_states=2), st.integers(0, 99))
-def test_a_quantized_mutant_is_never_certified(dfa, seed):
-    try:
-        mutation = mutate_transition(dfa, seed)
-    except FaultError:
-        return
-    faulty = _quantized(compile_dfa(mutation.dfa, events=(*dfa.events, "No event")), 2)
-    result = certify_task(faulty, dfa, None, FAST)
-    assert not result.certified
-    assert result.failure.reason == "mismatch"
-    # With (almost) no sampled words, the search itself meets the wrong grid point, and
-    # its word is a real counterexample: replayed on torch, the last sub-task is wrong.
-    # With max_counterexamples it goes on and collects more, each one real.
-    blind = dataclasses.replace(FAST, sample_words=1, sample_length=1, max_counterexamples=5)
-    result = certify_task(faulty, dfa, None, blind)
-    assert result.failure.reason == "mismatch" and result.failure.word is not None
-    assert 1 <= len(result.counterexamples) <= 6 and result.failure.word in result.counterexamples
-    events = faulty.config.events
-    for word in result.counterexamples:
-        codes = [events.index("No event")] + [events.index(e) for e in word]
-        with torch.no_grad():
-            logits, _ = faulty(faulty.one_hot(torch.tensor([codes])),
-                               torch.zeros(1, faulty.config.embed_dim, dtype=torch.float64))  # fmt: skip
-        got = [faulty.config.subtasks[c] for c in logits.argmax(-1)[0].tolist()]
-        spec_word = [e for e in word if e != "No event"]  # "No event" keeps the spec state
-        assert got[-1] != str(dfa.run_labels(spec_word)[-1])
-
-
+@pytest.mark.parametrize("levels", [0, 1])
 @pytest.mark.parametrize("seed", range(4))
-def test_perturbed_quantized_weights_certified_only_if_right(seed):
-    """Soundness with the rounding in the loop: whenever a perturbed quantized model is
-    certified, long random words on torch's quantized forward pass follow the spec."""
-    model = _quantized(perturb_weights(compile_dfa(SPEC), scale=1.0 + seed, seed=seed,
-                                       parameters=("gru.",)))  # fmt: skip
-    result = certify_task(model, SPEC, None, FAST)
-    if not result.certified:
-        assert result.failure.state is not None or result.failure.word == ()
-        return
-    rng = np.random.default_rng(seed)
-    events = model.config.events
-    words = rng.integers(0, len(events), size=(64, 200))
-    inputs = torch.nn.functional.one_hot(torch.tensor(words), len(events)).double()
-    inputs = torch.cat([model.one_hot(torch.full((64, 1), events.index("No event"))), inputs], 1)
-    with torch.no_grad():
-        logits, hidden = model(inputs, torch.zeros(64, model.config.embed_dim, dtype=torch.float64))
-    assert torch.equal(hidden, torch.round(hidden))
-    got = logits.argmax(-1).numpy()
-    for row in range(64):
-        expected = SPEC.run_labels([events[k] for k in words[row]])
-        assert [model.config.subtasks[c] for c in got[row]] == [str(x) for x in expected]
-
-
-@pytest.mark.parametrize("seed", range(4))
-def test_perturbed_weights_certified_only_if_right(seed):
-    """Soundness against unknown faults: whenever a perturbed model is certified, long
-    random words replayed on torch's GRU follow the spec."""
-    model = perturb_weights(
-        compile_dfa(SPEC), scale=0.5 + 0.5 * seed, seed=seed, parameters=("gru.",)
-    )
+def test_perturbed_weights_certified_only_if_right(seed, levels):
+    """Soundness against unknown faults (for a quantized state with the rounding in the
+    loop): whenever a perturbed model is certified, long random words replayed on torch's
+    GRU follow the spec."""
+    scale = 1.0 + seed if levels else 0.5 + 0.5 * seed
+    model = perturb_weights(compile_dfa(SPEC), scale=scale, seed=seed, parameters=("gru.",))
+    if levels:
+        model = _quantized(model, levels)
     result = certify_task(model, SPEC, None, FAST)
     if not result.certified:
         failure = result.failure
@@ -308,7 +282,9 @@ def test_perturbed_weights_certified_only_if_right(seed):
     inputs = torch.nn.functional.one_hot(torch.tensor(words), len(events)).double()
     inputs = torch.cat([model.one_hot(torch.full((64, 1), events.index("No event"))), inputs], 1)
     with torch.no_grad():
-        logits, _ = model(inputs, torch.zeros(64, model.config.embed_dim, dtype=torch.float64))
+        logits, hidden = model(inputs, torch.zeros(64, model.config.embed_dim, dtype=torch.float64))
+    if levels:
+        assert torch.equal(hidden * levels, torch.round(hidden * levels))
     got = logits.argmax(-1).numpy()
     for row in range(64):
         expected = SPEC.run_labels([events[k] for k in words[row]])
