@@ -9,6 +9,7 @@ one that starts (update the list and the README).
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from teamdfa.automata.library import load_library
@@ -55,7 +56,11 @@ def test_certified_exactly_where_recorded(model, commands, task_id):
         assert result.certified, result.failure
         check = check_certificate(result.certificate, model, spec=spec, state_texts=texts)
         assert check.valid, check.problems
-        assert (result.certificate.regions.hi == result.certificate.regions.lo).all()
+        regions = result.certificate.regions
+        assert (regions.hi == regions.lo).all()
+        for q in np.unique(regions.state):  # one region per grid point (-0.0 is 0.0)
+            points = regions.lo[regions.state == q] + 0.0
+            assert len(np.unique(points, axis=0)) == len(points)
         return
     assert not result.certified
     failure = result.failure

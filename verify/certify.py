@@ -580,17 +580,14 @@ def certify_task(
     # Sampled words: a mismatch fails at once; the visited states seed the regions.
     sampled = problem.sample()
     if isinstance(sampled, Failure):
-        result.counterexamples.append(sampled.word)
-        if not (problem.points and cfg.max_counterexamples > 1):
-            result.failure = sampled
-            result.seconds = time.perf_counter() - start
-            return result
-        # Grid points: the search collects more counterexamples (and shorter ones).
         result.failure = sampled
-        outcome = problem.grow(([], []), 0.0, deadline)
-        words = [f.word for f in problem.counterexamples if f.word is not None]
-        result.counterexamples += [w for w in words if w != sampled.word]
-        result.sweeps = problem.sweeps
+        result.counterexamples.append(sampled.word)
+        if problem.points and cfg.max_counterexamples > 1:
+            # Grid points: the search collects more counterexamples (and shorter ones).
+            problem.grow(([], []), 0.0, deadline)
+            words = [f.word for f in problem.counterexamples if f.word is not None]
+            result.counterexamples += [w for w in words if w != sampled.word]
+            result.sweeps = problem.sweeps
         result.seconds = time.perf_counter() - start
         return result
     outcome = problem.grow(sampled, 0.0, deadline)
@@ -915,7 +912,10 @@ class _Problem:
             return len(lo) - 1, 0.0
 
         parent: dict[int, tuple[int | None, int | None]] = {}
-        point_index = {(q, lo[k].tobytes()): k for k, q in enumerate(state)}
+        def point_key(q: int, point: np.ndarray) -> tuple[int, bytes]:
+            return q, (point + 0.0).tobytes()  # + 0.0: -0.0 and 0.0 are one grid value
+
+        point_index = {point_key(q, lo[k]): k for k, q in enumerate(state)}
         origin: list[int | None] = [None]  # the region whose images are being placed
 
         def word_to(k: int, letter: int) -> tuple[str, ...] | None:
@@ -935,7 +935,7 @@ class _Problem:
                 return fail("rounding threshold", source, letter, target,
                             f"unit {unit} of the image may round either way (its enclosure "
                             f"spans {img_lo[unit]:.6g} to {img_hi[unit]:.6g})")  # fmt: skip
-            key = (target, img_lo.tobytes())
+            key = point_key(target, img_lo)
             if key in point_index:
                 return point_index[key], 0.0
             if len(lo) >= self.max_regions:
