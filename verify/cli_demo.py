@@ -449,7 +449,8 @@ def _write_report(root: Path, summary: dict[str, Any]) -> dict[str, Any]:
             f"The shipped `distiller-ternary` (state rounded to {{-1, 0, 1}} each step): "
             f"{certify['certified']} of {certify['tasks']} tasks certified, i.e. its "
             f"sub-task trace equals the spec's on every event word of any length "
-            f"({certify['verified']} of them verify by extraction); certificates in "
+            f"({certify['verified']} of the {certify['tasks']} verify by extraction); "
+            f"certificates in "
             f"`certify-ternary/certificates/` (re-check: `teamdfa check-certificate "
             f"CERT extract/pretrained/distiller-ternary`).",
             "",
