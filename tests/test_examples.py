@@ -47,6 +47,17 @@ CASES = {
             "reproduces the difference",
         ),
     ),
+    "05_certify_every_length.py": (
+        ("torch", "teamdfa.verify.certify"),
+        (
+            "T2: certified: 6 regions",
+            "re-checked from cert.json: valid=True, 6 grid points",
+            "multi-room: certified",
+            "sar/either: not certified: mismatch",
+            "counterexample (8 events): Target 2 found . Target 2 lifted",
+            "torch replay ends on:",
+        ),
+    ),
     "03_rollout_from_command.py": (
         ("torch", "pymunk", "osqp", "teamdfa.policies.rollout", "teamdfa.policies.mappo"),
         (
