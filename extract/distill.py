@@ -393,10 +393,11 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
     task_probe = nn.Linear(model.config.command_dim, data.n_tasks).to(device)
     parameters = list(model.parameters())
     if cfg.freeze_command:
-        frozen = [p for name, p in model.named_parameters() if name.startswith(_COMMAND_ENCODER)]
-        for parameter in frozen:
-            parameter.requires_grad_(False)
-        parameters = [p for p in parameters if all(p is not f for f in frozen)]
+        frozen = {id(p) for name, p in model.named_parameters() if name.startswith(_COMMAND_ENCODER)}
+        for parameter in parameters:
+            if id(parameter) in frozen:
+                parameter.requires_grad_(False)
+        parameters = [p for p in parameters if id(p) not in frozen]
     if cfg.task_loss_weight > 0:
         parameters += list(task_probe.parameters())
     optimizer = torch.optim.AdamW(parameters, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -736,13 +737,12 @@ def _self_loop_drift(model: Distiller, inputs, projected, hidden, start, states)
     (the cell's value against ``x_{k-1}``): it trains the self-loops to land on their own
     grid point with room to spare, so that they are exact fixed points."""
     same = torch.as_tensor(states[:, 1:] == states[:, :-1], device=hidden.device)
-    if not model.config.state_levels:
-        drift = (hidden[:, 1:] - hidden[:, :-1]).pow(2).sum(-1)
-        return (same.to(hidden.dtype) * drift).mean()
-    step_inputs, previous = _step_pairs(model, inputs, projected, hidden, start)
-    _, update, candidate = model.gates(step_inputs[:, 1:], previous[:, 1:])
-    value = (1 - update) * candidate + update * previous[:, 1:]
-    drift = (value - previous[:, 1:]).pow(2).sum(-1)
+    value = hidden[:, 1:]
+    if model.config.state_levels:
+        step_inputs, previous = _step_pairs(model, inputs, projected, hidden, start)
+        _, update, candidate = model.gates(step_inputs[:, 1:], previous[:, 1:])
+        value = (1 - update) * candidate + update * previous[:, 1:]
+    drift = (value - hidden[:, :-1]).pow(2).sum(-1)
     return (same.to(hidden.dtype) * drift).mean()
 
 

@@ -253,9 +253,7 @@ class Distiller(nn.Module):
             _, update, candidate = self._gates(gi[:, k], state)
             state = self.quantize((1 - update) * candidate + update * state)
             steps_out.append(state)
-        if not steps_out:
-            return self.decoder(inputs.new_zeros(batch, 0, self.config.hidden)), inputs[..., :0]
-        hidden = torch.stack(steps_out, 1)
+        hidden = torch.stack(steps_out, 1) if steps else state.new_zeros(batch, 0, state.shape[-1])
         return self.decoder(hidden), hidden
 
     def parameter_count(self) -> int:

@@ -538,7 +538,7 @@ def _gru_kernels(recurrent, base, table, constant, u: np.ndarray, g: np.ndarray,
     slot = np.zeros(len(rows), np.float32)
     dot, tanh, multiply, add = np.dot, np.tanh, np.multiply, np.add
 
-    def finish() -> None:
+    def advance() -> None:  # the new state x, from the pre-activations in s
         tanh(gates, gates)  # t_r, t_z
         multiply(t_r, hidden_half, n)
         add(n, candidate, n)
@@ -546,6 +546,9 @@ def _gru_kernels(recurrent, base, table, constant, u: np.ndarray, g: np.ndarray,
         dot(mix, pair, halves)  # (x + n) / 2, (x - n) / 2
         multiply(spread, t_z, spread)
         add(mean, spread, x)
+
+    def finish() -> None:
+        advance()
         dot(x1, recurrent, g)
 
     def step_event(index) -> None:  # finish(), inlined: the common case
@@ -570,22 +573,18 @@ def _gru_kernels(recurrent, base, table, constant, u: np.ndarray, g: np.ndarray,
         dot(x1, recurrent, g)
 
     if levels:  # the quantized state grid: round x, then the product for the next step
-        plain_event, plain_finish = step_event, finish
         rint, scale, unscale = np.rint, np.float32(levels), np.float32(1.0 / levels)
 
-        def rounded() -> None:
+        def finish() -> None:  # step_bits calls this one (late binding)
+            advance()
             multiply(x, scale, x)
             rint(x, x)
             multiply(x, unscale, x)
             dot(x1, recurrent, g)
 
-        def finish() -> None:  # step_bits calls this one (late binding)
-            plain_finish()
-            rounded()
-
         def step_event(index) -> None:
-            plain_event(index)
-            rounded()
+            add(recurrence, rows[index], s)
+            finish()
 
     return step_event, step_bits, refresh
 

@@ -311,6 +311,8 @@ def test_quantized_state_is_on_the_grid_and_trains_straight_through(levels):
     torch.testing.assert_close(hidden, torch.round(step * levels) / levels)
     logits.sum().backward()
     assert model.gru.weight_ih_l0.grad.abs().sum() > 0 and projected.grad.abs().sum() > 0
+    no_logits, no_hidden = model(events[:, :0], None, projected=projected)
+    assert no_logits.shape == (1, 0, 2) and no_hidden.shape == (1, 0, 10)
 
 
 def test_self_loop_drift_of_a_quantized_state_is_taken_before_the_rounding():
