@@ -976,14 +976,18 @@ def load_hard_words(path: str | Path, data: Dataset) -> HardWords:
         raise DatasetError(f"hard words {path}: cannot read JSON ({error})") from None
     if isinstance(raw, dict) and "tasks" in raw:  # a verification report
         report = raw
-        raw = [
-            {"task": t["task_id"], "word": t["counterexample"]["word"]}
-            for t in report["tasks"]
-            if t.get("counterexample") and t["counterexample"].get("replay_confirmed", True)
-        ]
-        # With --certify: the words on which a certificate search met a wrong sub-task.
-        for r in (report.get("certification") or {}).get("results", []):
-            raw += [{"task": r["task_id"], "word": list(w)} for w in r.get("counterexamples", [])]
+        try:
+            raw = [
+                {"task": t["task_id"], "word": list(t["counterexample"]["word"])}
+                for t in report["tasks"]
+                if t.get("counterexample") and t["counterexample"].get("replay_confirmed", True)
+            ]
+            # With --certify: the words on which a certificate search met a wrong sub-task.
+            for r in (report.get("certification") or {}).get("results", []):
+                raw += [{"task": r["task_id"], "word": list(w)}
+                        for w in r.get("counterexamples", [])]  # fmt: skip
+        except (KeyError, TypeError, AttributeError) as error:
+            raise DatasetError(f"hard words {path}: malformed verify report ({error!r})") from None
     if not isinstance(raw, list):
         raise DatasetError(f"hard words {path}: expected a verify report or a list of words")
     task_index = {t: i for i, t in enumerate(data.task_ids)}

@@ -696,6 +696,18 @@ def test_hard_words_seed_every_batch_with_the_known_counterexamples(tmp_path, da
     (tmp_path / "report.json").write_text(json.dumps(report))
     words = load_hard_words(tmp_path / "report.json", data)
     assert words.task.tolist() == [0]  # the unconfirmed and the missing ones are skipped
+    # With --certify: every counterexample word of the certificate searches, too.
+    report["certification"] = {"results": [
+        {"task_id": "blue", "counterexamples": [["Blue", "Lost"], ["Lost"]]},
+        {"task_id": "red", "counterexamples": []},
+    ]}  # fmt: skip
+    (tmp_path / "report.json").write_text(json.dumps(report))
+    words = load_hard_words(tmp_path / "report.json", data)
+    assert words.task.tolist() == [0, 1, 1] and words.lengths.tolist() == [4, 3, 2]
+    report["certification"]["results"][0]["counterexamples"] = [5]
+    (tmp_path / "bad.json").write_text(json.dumps(report))
+    with pytest.raises(DatasetError, match="malformed verify report"):
+        load_hard_words(tmp_path / "bad.json", data)
     long_word = ["Enemy", "Clear"] * 30
     listed = [{"task": "red", "word": ["Red", "Lost"]}, {"task": "defend", "word": long_word}]
     (tmp_path / "list.json").write_text(json.dumps(listed))
