@@ -123,6 +123,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     distill.add_argument("--command-mix", type=float, default=None, help="mixing probability")
     distill.add_argument("--seed", type=int, default=None)
     distill.add_argument("--threads", type=int, default=None)
+    distill.add_argument(
+        "--workers", type=int, default=None,
+        help="data-parallel processes (2 on a 2-core machine: 1.2x faster than 2 threads)",
+    )  # fmt: skip
     distill.add_argument("--time-limit", type=float, default=None, help="seconds")
     distill.add_argument("--hidden", type=int, default=None, help="GRU hidden size")
     distill.add_argument("--command-hidden", type=int, nargs="*", default=None)
@@ -205,6 +209,7 @@ def _distill(args: argparse.Namespace) -> int:
     from .dataset import DatasetError, load_dataset
     from .distill import TrainConfig, TrainConfigError, model_config_for, train
     from .distill_eval import EvalConfig, evaluate, plot_rollouts
+    from .peers import PeerError
 
     try:
         data = load_dataset(args.dataset)
@@ -247,6 +252,7 @@ def _distill(args: argparse.Namespace) -> int:
                 "command_mix_prob": args.command_mix,
                 "seed": args.seed,
                 "threads": args.threads,
+                "workers": args.workers,
                 "time_limit_s": args.time_limit,
             }
             base = TrainConfig()
@@ -286,7 +292,7 @@ def _distill(args: argparse.Namespace) -> int:
                 state_levels=args.state_levels,
             )
             model = result.model
-    except (CheckpointError, DatasetError, TrainConfigError) as error:
+    except (CheckpointError, DatasetError, TrainConfigError, PeerError) as error:
         raise CommandError(str(error)) from error
     report = evaluate(model, data, EvalConfig(threads=args.threads or 2))
     metrics: dict[str, Any] = {"eval": report.to_json()}

@@ -78,6 +78,7 @@ from .checkpoint import (
 )
 from .dataset import Dataset, DatasetError, random_walks
 from .model import Distiller, DistillerConfig
+from .peers import Peers, run_peers
 from .runtime import torch_threads
 
 __all__ = [
@@ -271,7 +272,17 @@ class TrainConfig:
     checkpoint_every: int = 500
     """Write an atomic resume checkpoint every this many steps (needs an output folder)."""
     threads: int = 2
-    """``torch.set_num_threads`` during training."""
+    """``torch.set_num_threads`` during training (with ``workers > 1``: split among them,
+    at least one each)."""
+    workers: int = 1
+    """Data-parallel processes (:mod:`teamdfa.extract.peers`): each draws ``1/workers``
+    of every minibatch and of each mining round with its own random stream, and the
+    gradients are averaged before every step, so the models stay identical. On the 2-core
+    development machine a step of the default recipe takes 85-88 ms with 2 workers against
+    105 ms in one process with 2 threads (1.2x): half a batch still costs 73% of a step,
+    the GRU's time loop being bound by per-step overhead. A run is seeded but not
+    the same run as with another ``workers`` (the batches differ); a resumed run with
+    ``workers > 1`` continues the leader's random stream and reseeds the others."""
     device: str = "cpu"
     """Torch device."""
     time_limit_s: float = 0.0
@@ -287,6 +298,8 @@ class TrainConfig:
                 raise TrainConfigError(f"{f.name} must be a finite number >= 0, got {value!r}")
         if not 0.0 <= self.update_cap <= 1.0:
             raise TrainConfigError(f"update_cap must be in [0, 1], got {self.update_cap!r}")
+        if self.workers < 1:
+            raise TrainConfigError(f"workers must be >= 1, got {self.workers!r}")
 
 
 @dataclass
@@ -298,7 +311,8 @@ class TrainResult:
     wall_s: float
     """Wall-clock seconds of this call's training loop (shared machines inflate it)."""
     cpu_s: float
-    """CPU seconds this process spent in the loop (all threads): less load-dependent."""
+    """CPU seconds spent in the loop (all threads; summed over the processes of a
+    ``workers`` run): less load-dependent than ``wall_s``."""
     stopped_early: bool
     interrupted: bool
     val_sequence_accuracy: float
@@ -351,23 +365,51 @@ def train(
         should_stop: called after every step with the step count; True saves a checkpoint
             and returns (an interrupt). SIGINT does the same.
     """
-    with torch_threads(cfg.threads):
-        return _train(
-            cfg,
-            data,
-            model_config=model_config,
-            output=output,
-            resume=resume,
-            init=init,
-            state_levels=state_levels,
-            should_stop=should_stop,
-        )
+    options = dict(
+        model_config=model_config, output=output, resume=resume, init=init,
+        state_levels=state_levels,
+    )  # fmt: skip
+    threads = max(1, cfg.threads // cfg.workers)
+    if cfg.workers == 1:
+        with torch_threads(threads):
+            return _train(cfg, data, **options, should_stop=should_stop, peers=Peers())
+
+    def lead(peers: Peers) -> TrainResult:
+        with torch_threads(threads):
+            return _train(cfg, data, **options, should_stop=should_stop, peers=peers)
+
+    return run_peers(cfg.workers, lead, _peer_train, (threads, cfg, data, options))
 
 
-def _train(cfg, data, *, model_config, output, resume, init, state_levels, should_stop):
-    # --- seeding
+def _peer_train(peers: Peers, threads: int, cfg: TrainConfig, data: Dataset, options) -> None:
+    """A worker process of a data-parallel run (:func:`run_peers`)."""
+    with torch_threads(threads):
+        _train(cfg, data, **options, should_stop=None, peers=peers)
+
+
+def _share(cfg: TrainConfig, rank: int, world: int) -> TrainConfig:
+    """This process's part of the per-step sizes (the parts add up to ``cfg``'s)."""
+    if world == 1:
+        return cfg
+    fields = (
+        "batch_size", "fresh_batch_size", "mine_walks", "hard_batch_size", "hard_buffer_size",
+        "hard_words_batch_size", "contraction_samples", "box_samples",
+    )  # fmt: skip
+
+    def part(n: int) -> int:
+        return 0 if n <= 0 else max(1, (n + world - 1 - rank) // world)
+
+    return dataclasses.replace(cfg, **{f: part(getattr(cfg, f)) for f in fields})
+
+
+def _train(cfg, data, *, model_config, output, resume, init, state_levels, should_stop, peers):
+    # ``cfg`` is the run's (saved); ``work`` this process's share of the batch sizes.
+    rank, world = peers.rank, peers.world
+    work = _share(cfg, rank, world)
+    # --- seeding (one stream per process; the leader's is the single-process one)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+    rng = np.random.default_rng(cfg.seed if rank == 0 else [cfg.seed, rank])
+    lengths = np.random.default_rng([cfg.seed, 104729])  # shared by a group's processes
     device = torch.device(cfg.device)
     output = Path(output) if output is not None else None
 
@@ -418,9 +460,14 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
                 }
             )
         optimizer.load_state_dict(state.optimizer)
-        rng.bit_generator.state = state.numpy_rng
-        torch.set_rng_state(state.torch_rng)
+        if rank == 0:
+            rng.bit_generator.state = state.numpy_rng
+            torch.set_rng_state(state.torch_rng)
+        else:  # only the leader's streams are saved: the others start anew from here
+            rng = np.random.default_rng([cfg.seed, rank, state.step])
+            torch.manual_seed(cfg.seed + 7919 * rank + state.step)
         start_step = state.step
+        lengths = np.random.default_rng([cfg.seed, 104729, start_step])
         history = list(state.extra.get("history", []))
         good_streak = int(state.extra.get("good_streak", 0))
 
@@ -430,16 +477,23 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
     token_mask = _optional(data.command_token_mask, device)
     train_rows = data.indices("train")
     train_commands = _command_table(data)
-    val_batches = _validation_batches(cfg, data)
+    val_batches = {  # each process validates every world-th row
+        name: tuple(a[rank::world] for a in arrays)
+        for name, arrays in _validation_batches(cfg, data).items()
+    }
     tensors = (commands, tokens, token_mask)
-    hard = _HardBuffer(cfg.hard_buffer_size)
+    hard = _HardBuffer(work.hard_buffer_size)
     seeded = load_hard_words(cfg.hard_words, data) if cfg.hard_words else None
-    if resume:
-        hard = _HardBuffer.from_aux(cfg.hard_buffer_size, state.aux)
+    if resume and rank == 0:
+        hard = _HardBuffer.from_aux(work.hard_buffer_size, state.aux)
+    if world > 1:
+        if rank > 0 and not resume:
+            torch.manual_seed(cfg.seed + 7919 * rank)
+        peers.broadcast([*model.parameters(), *task_probe.parameters()])
 
     stop_requested = threading.Event()
     restore_sigint = _install_sigint(stop_requested)
-    bar = _Progress(cfg.steps, enabled=cfg.progress, start=start_step)
+    bar = _Progress(cfg.steps, enabled=cfg.progress and peers.leader, start=start_step)
     started = time.perf_counter()
     started_cpu = time.process_time()
     step, stopped_early, interrupted = start_step, False, False
@@ -455,7 +509,7 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
                 group["lr"] = _learning_rate(cfg, step)
 
             # --- minibatch: D's train split + fresh curriculum walks + mined hard walks
-            mb_rows = rng.choice(train_rows, size=min(cfg.batch_size, len(train_rows)))
+            mb_rows = rng.choice(train_rows, size=min(work.batch_size, len(train_rows)))
             mb_events = data.events[mb_rows].astype(np.int64)
             parts = [
                 _Batch(
@@ -469,17 +523,27 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
                     np.zeros((len(mb_rows), 0), dtype=bool),
                 )
             ]
-            if cfg.fresh_batch_size > 0:
-                parts.append(_fresh_walks(cfg, data, rng, step, train_commands))
-            if cfg.mine_every > 0 and step % cfg.mine_every == 0:
-                mined = _mine(cfg, model, data, rng, step, train_commands, tensors)
-                last_mined = len(mined.task)
+            # Processes of a group draw the same walk lengths (a step waits for the
+            # slowest process); a single process keeps its one stream (seeded runs).
+            fresh_length, mine_length = (
+                (None, None) if world == 1
+                else (_curriculum_length(cfg, data, lengths, step) for _ in range(2))
+            )  # fmt: skip
+            if work.fresh_batch_size > 0:
+                parts.append(
+                    _fresh_walks(work, data, rng, step, train_commands, length=fresh_length)
+                )
+            if work.mine_every > 0 and step % work.mine_every == 0:
+                mined = _mine(
+                    work, model, data, rng, step, train_commands, tensors, mine_length
+                )
+                last_mined = round(peers.total(len(mined.task))[0])
                 hard.add(mined)
                 model.train()
-            if cfg.hard_batch_size > 0 and len(hard):
-                parts.append(hard.sample(rng, cfg.hard_batch_size))
-            if seeded is not None and cfg.hard_words_batch_size > 0:
-                parts.append(_hard_word_walks(cfg, data, rng, seeded, train_commands))
+            if work.hard_batch_size > 0 and len(hard):
+                parts.append(hard.sample(rng, work.hard_batch_size))
+            if seeded is not None and work.hard_words_batch_size > 0:
+                parts.append(_hard_word_walks(work, data, rng, seeded, train_commands))
 
             # --- loss: cross-entropy over every step (+ optional penalties)
             loss = torch.zeros((), device=device)
@@ -489,13 +553,16 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
             boxed = cfg.box_weight * ramp
             held = cfg.update_cap_weight * ramp
             n_correct_seq = n_seq = 0
-            projected = _encode_parts(cfg, data, rng, model, parts, tensors, train_commands)
+            projected = _encode_parts(work, data, rng, model, parts, tensors, train_commands)
             outputs = _forward_parts(model, parts, projected)
+            # Every step of the group's minibatch weighs the same, wherever it ran (the
+            # gradients are averaged over the processes, hence the factor world).
+            (steps_total,) = peers.total(_total_steps(parts))
             for part, (mb_projected, inputs, start, logits, hidden) in zip(
                 parts, outputs, strict=True
             ):
                 targets = torch.as_tensor(part.targets, device=device)
-                weight = targets.numel() / _total_steps(parts)
+                weight = targets.numel() * world / steps_total
                 loss = loss + weight * nn.functional.cross_entropy(
                     logits.reshape(-1, logits.shape[-1]), targets.reshape(-1)
                 )
@@ -511,7 +578,7 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
                 if saturation > 0 or contraction > 0:
                     unsaturated, gain = _attractor_terms(
                         model, inputs, mb_projected, hidden, cfg.contraction_target,
-                        cfg.contraction_norm, cfg.contraction_samples, rng, start,
+                        cfg.contraction_norm, work.contraction_samples, rng, start,
                     )  # fmt: skip
                     loss = loss + weight * (saturation * unsaturated + contraction * gain)
                 if held > 0:
@@ -520,7 +587,7 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
                     loss = loss + weight * held * excess
                 if boxed > 0:
                     loss = loss + weight * boxed * _box_terms(
-                        model, inputs, mb_projected, hidden, start, targets, cfg, rng
+                        model, inputs, mb_projected, hidden, start, targets, work, rng
                     )
                 if attractor > 0:
                     groups = part.task[:, None] * data.walk.table.shape[1] + part.states
@@ -531,6 +598,7 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
 
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            peers.average_gradients(parameters)
             if cfg.grad_clip > 0:
                 nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
@@ -539,8 +607,13 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
 
             # --- validation and early stopping
             if step % cfg.eval_every == 0 or step == cfg.steps:
-                val_acc, val_long_acc = _validate(model, val_batches, commands, tokens, token_mask)
+                counts = _validate(model, val_batches, commands, tokens, token_mask)
                 model.train()
+                *counts, cpu_s = peers.total(*counts, time.process_time() - started_cpu)
+                val_acc, val_long_acc = (
+                    right / seen if seen else 1.0
+                    for right, seen in (counts[:2], counts[2:])
+                )
                 clean = min(val_acc, val_long_acc) == 1.0 and last_mined == 0
                 good_streak = good_streak + 1 if clean else 0
                 history.append(
@@ -553,7 +626,7 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
                         "mined_wrong": last_mined,
                         "hard_buffer": len(hard),
                         "elapsed_s": time.perf_counter() - started,
-                        "cpu_s": time.process_time() - started_cpu,
+                        "cpu_s": cpu_s,
                     }
                 )
                 bar.note(f"val {val_acc:.4f} long {val_long_acc:.4f} mined {last_mined}")
@@ -564,7 +637,13 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
             # --- checkpoints and interrupts
             over_time = cfg.time_limit_s > 0 and time.perf_counter() - started > cfg.time_limit_s
             stop = stop_requested.is_set() or (should_stop is not None and should_stop(step))
-            if output is not None and (step % cfg.checkpoint_every == 0 or stop or over_time):
+            if world > 1:  # every process stops at the same step
+                stop, over_time = (flag > 0 for flag in peers.total(stop, over_time))
+            if (
+                output is not None
+                and peers.leader
+                and (step % cfg.checkpoint_every == 0 or stop or over_time)
+            ):
                 _save(
                     output, model, optimizer, rng, cfg, step, history, good_streak, task_probe, hard
                 )
@@ -575,13 +654,14 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
         bar.close()
         restore_sigint()
     model.eval()
-    if output is not None:
+    (cpu_s,) = peers.total(time.process_time() - started_cpu)
+    if output is not None and peers.leader:
         _save(output, model, optimizer, rng, cfg, step, history, good_streak, task_probe, hard)
     return TrainResult(
         model=model,
         steps=step,
         wall_s=time.perf_counter() - started,
-        cpu_s=time.process_time() - started_cpu,
+        cpu_s=cpu_s,
         stopped_early=stopped_early,
         interrupted=interrupted,
         val_sequence_accuracy=val_acc,
@@ -872,12 +952,21 @@ class _Batch(NamedTuple):
     prefix_keep: np.ndarray
 
 
-def _fresh_walks(cfg, data: Dataset, rng, step, train_commands, *, n=None, relevant=None):
-    """A curriculum batch of ``n`` walks (default ``fresh_batch_size``) whose length grows
-    with ``step``; ``relevant``: share of relevant events (default: the dataset's)."""
+def _curriculum_length(cfg, data: Dataset, rng, step) -> int:
+    """A fresh walk length, uniform up to a longest length that grows with ``step``."""
     ramp = min(1.0, step / max(1.0, cfg.curriculum_fraction * cfg.steps))
     longest = max(data.length, round(data.length + ramp * (cfg.max_length - data.length)))
-    length = int(rng.integers(data.length, longest + 1))
+    return int(rng.integers(data.length, longest + 1))
+
+
+def _fresh_walks(
+    cfg, data: Dataset, rng, step, train_commands, *, n=None, relevant=None, length=None
+):
+    """A curriculum batch of ``n`` walks (default ``fresh_batch_size``) whose length grows
+    with ``step`` (or is ``length``); ``relevant``: share of relevant events (default: the
+    dataset's)."""
+    if length is None:
+        length = _curriculum_length(cfg, data, rng, step)
     n = cfg.fresh_batch_size if n is None else n
     if relevant is None:
         relevant = float(data.manifest["config"].get("relevant_fraction", 0.5))
@@ -1164,7 +1253,9 @@ def _after_prefix(model: Distiller, part: _Batch, projected: torch.Tensor):
 
 
 @torch.no_grad()
-def _mine(cfg, model: Distiller, data: Dataset, rng, step, train_commands, tensors) -> _Batch:
+def _mine(
+    cfg, model: Distiller, data: Dataset, rng, step, train_commands, tensors, length=None
+) -> _Batch:
     """The walks of one mining round that ``model`` gets wrong (any step)."""
     commands, tokens, token_mask = tensors
     walks = _fresh_walks(
@@ -1175,6 +1266,7 @@ def _mine(cfg, model: Distiller, data: Dataset, rng, step, train_commands, tenso
         train_commands,
         n=cfg.mine_walks,
         relevant=float(rng.uniform(0.1, 0.9)),
+        length=length,
     )
     model.eval()
     device = commands.device
@@ -1302,13 +1394,13 @@ def _validation_batches(cfg: TrainConfig, data: Dataset):
 
 
 @torch.no_grad()
-def _validate(model, batches, commands, tokens, token_mask) -> tuple[float, float]:
+def _validate(model, batches, commands, tokens, token_mask) -> tuple[int, int, int, int]:
+    """Right and validated sequences of the ``val`` and ``val_long`` batches."""
     model.eval()
     device = commands.device
     scores = {}
     for name, (events, targets, command) in batches.items():
         if len(events) == 0:
-            scores[name] = 1.0
             continue
         command = torch.as_tensor(command, dtype=torch.long, device=device)
         logits, _ = model(
@@ -1317,8 +1409,8 @@ def _validate(model, batches, commands, tokens, token_mask) -> tuple[float, floa
             projected=model.encode_command(commands[command], tokens, token_mask, rows=command),
         )
         correct = logits.argmax(-1).cpu().numpy() == targets
-        scores[name] = float(correct.all(1).mean())
-    return scores.get("val", 1.0), scores.get("val_long", 1.0)
+        scores[name] = (int(correct.all(1).sum()), len(events))
+    return (*scores.get("val", (0, 0)), *scores.get("val_long", (0, 0)))
 
 
 def _save(output, model, optimizer, rng, cfg, step, history, good_streak, probe, hard) -> None:
