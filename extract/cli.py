@@ -40,6 +40,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--heldout", type=int, default=None, help="held-out walks per task")
     build.add_argument("--seed", type=int, default=None)
     build.add_argument("--tokens", action="store_true", help="store token embeddings too")
+    build.add_argument(
+        "--max-tokens", type=int, default=None,
+        help="pad token embeddings to this many (default: the longest command; a longer "
+        "command is an error, never cut)",
+    )  # fmt: skip
     build.add_argument("--no-progress", action="store_true")
     build.add_argument("--json", action="store_true", help="machine-readable output")
     build.set_defaults(handler=_dataset_build, json=False)
@@ -165,6 +170,7 @@ def _dataset_build(args: argparse.Namespace) -> int:
         "length": args.length,
         "heldout_per_task": args.heldout,
         "seed": args.seed,
+        "max_tokens": args.max_tokens,
     }
     config = DatasetConfig(
         **{k: v for k, v in overrides.items() if v is not None}, token_embeddings=args.tokens

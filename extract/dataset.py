@@ -112,8 +112,12 @@ class DatasetConfig:
     token_embeddings: bool = False
     """Also store token-level command embeddings (needs ``embed_tokens``; for order-aware
     command encoders)."""
-    max_tokens: int = 32
-    """Token embeddings are cut or zero-padded to this many tokens."""
+    max_tokens: int | None = None
+    """Token embeddings are zero-padded to this many tokens; ``None``: to the longest
+    command's count. A longer command is an error, never cut: the verifier embeds a
+    command whole, so a model trained on a cut one would be checked on words it never
+    saw (until 2026-12-24 commands were cut at 32 tokens: 3 of the built-in library's
+    1,392 and 77% of the procedural ones)."""
 
 
 @dataclass(frozen=True)
@@ -532,10 +536,20 @@ def _token_embeddings(embedder: Any, texts: Sequence[str], max_tokens: int):
     if hasattr(raw, "vectors"):  # teamdfa.extract.embed.TokenEmbeddings
         raw = [raw.vectors[i][raw.mask[i]] for i in range(len(texts))]
     dim = int(np.asarray(raw[0]).shape[-1])
+    counts = [len(item) for item in raw]
+    if max_tokens is None:
+        max_tokens = max(counts)
+    elif max(counts) > max_tokens:
+        longest = int(np.argmax(counts))
+        raise DatasetError(
+            f"{sum(c > max_tokens for c in counts)} commands have more than max_tokens = "
+            f"{max_tokens} tokens, the longest {counts[longest]}: {texts[longest]!r} "
+            "(raise the limit, or leave it unset to pad to the longest)"
+        )
     tokens = np.zeros((len(texts), max_tokens, dim), dtype=np.float32)
     mask = np.zeros((len(texts), max_tokens), dtype=bool)
     for i, item in enumerate(raw):
-        item = np.asarray(item, dtype=np.float32)[:max_tokens]
+        item = np.asarray(item, dtype=np.float32)
         tokens[i, : len(item)] = item
         mask[i, : len(item)] = True
     return tokens, mask

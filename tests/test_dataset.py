@@ -1,5 +1,6 @@
 """Dataset D: ground truth, splits, determinism, the safetensors + manifest round trip."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -129,10 +130,20 @@ def test_round_trip(tmp_path, data):
 def test_token_embeddings_round_trip(tmp_path):
     cfg = DatasetConfig(sequences_per_task=5, length=4, heldout_per_task=2, token_embeddings=True)
     data = build_dataset(TASKS, cfg, embedder=HashingEmbedder(dim=8))
-    assert data.command_tokens.shape == (6, cfg.max_tokens, 8)
+    longest = max(len(c.split()) for spec in TASKS for c in spec.commands)
+    assert data.command_tokens.shape == (6, longest, 8)  # padded to the longest, none cut
     assert data.command_token_mask[0].sum() == len("find the blue flag then the switch".split())
     save_dataset(data, tmp_path)
     assert np.array_equal(load_dataset(tmp_path).command_tokens, data.command_tokens)
+    wide = build_dataset(
+        TASKS, dataclasses.replace(cfg, max_tokens=longest + 3), embedder=HashingEmbedder(dim=8)
+    )
+    assert wide.command_tokens.shape == (6, longest + 3, 8)
+    assert np.array_equal(wide.command_tokens[:, :longest], data.command_tokens)
+    with pytest.raises(DatasetError, match=f"more than max_tokens = {longest - 1} tokens"):
+        build_dataset(
+            TASKS, dataclasses.replace(cfg, max_tokens=longest - 1), embedder=HashingEmbedder(8)
+        )
 
 
 def test_corruption_and_bad_input(tmp_path, data):
