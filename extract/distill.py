@@ -371,20 +371,19 @@ def train(
     )  # fmt: skip
     threads = max(1, cfg.threads // cfg.workers)
     if cfg.workers == 1:
-        with torch_threads(threads):
-            return _train(cfg, data, **options, should_stop=should_stop, peers=Peers())
+        return _peer_train(Peers(), threads, cfg, data, options, should_stop)
+    return run_peers(
+        cfg.workers,
+        lambda peers: _peer_train(peers, threads, cfg, data, options, should_stop),
+        _peer_train,  # the workers (run_peers: no should_stop, their results unused)
+        (threads, cfg, data, options),
+    )
 
-    def lead(peers: Peers) -> TrainResult:
-        with torch_threads(threads):
-            return _train(cfg, data, **options, should_stop=should_stop, peers=peers)
 
-    return run_peers(cfg.workers, lead, _peer_train, (threads, cfg, data, options))
-
-
-def _peer_train(peers: Peers, threads: int, cfg: TrainConfig, data: Dataset, options) -> None:
-    """A worker process of a data-parallel run (:func:`run_peers`)."""
+def _peer_train(peers, threads, cfg, data, options, should_stop=None) -> TrainResult:
+    """One process's part of a run (the only one, the leader or a worker)."""
     with torch_threads(threads):
-        _train(cfg, data, **options, should_stop=None, peers=peers)
+        return _train(cfg, data, **options, should_stop=should_stop, peers=peers)
 
 
 def _share(cfg: TrainConfig, rank: int, world: int) -> TrainConfig:
@@ -406,10 +405,9 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
     # ``cfg`` is the run's (saved); ``work`` this process's share of the batch sizes.
     rank, world = peers.rank, peers.world
     work = _share(cfg, rank, world)
-    # --- seeding (one stream per process; the leader's is the single-process one)
+    # --- seeding (the leader's streams are a single process's; the others' below)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed if rank == 0 else [cfg.seed, rank])
-    lengths = np.random.default_rng([cfg.seed, 104729])  # shared by a group's processes
+    rng = np.random.default_rng(cfg.seed)
     device = torch.device(cfg.device)
     output = Path(output) if output is not None else None
 
@@ -460,14 +458,9 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
                 }
             )
         optimizer.load_state_dict(state.optimizer)
-        if rank == 0:
-            rng.bit_generator.state = state.numpy_rng
-            torch.set_rng_state(state.torch_rng)
-        else:  # only the leader's streams are saved: the others start anew from here
-            rng = np.random.default_rng([cfg.seed, rank, state.step])
-            torch.manual_seed(cfg.seed + 7919 * rank + state.step)
+        rng.bit_generator.state = state.numpy_rng
+        torch.set_rng_state(state.torch_rng)
         start_step = state.step
-        lengths = np.random.default_rng([cfg.seed, 104729, start_step])
         history = list(state.extra.get("history", []))
         good_streak = int(state.extra.get("good_streak", 0))
 
@@ -486,9 +479,15 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
     seeded = load_hard_words(cfg.hard_words, data) if cfg.hard_words else None
     if resume and rank == 0:
         hard = _HardBuffer.from_aux(work.hard_buffer_size, state.aux)
+    # Only the leader's streams are saved (a single process's are the leader's): the
+    # others start from (seed, rank), anew from the resumed step; walk lengths come from
+    # one stream shared by the group.
+    resumed_at = [start_step] if resume else []
+    lengths = np.random.default_rng([cfg.seed, 104729, *resumed_at])
+    if rank > 0:
+        rng = np.random.default_rng([cfg.seed, rank, *resumed_at])
+        torch.manual_seed(cfg.seed + 7919 * rank + start_step)
     if world > 1:
-        if rank > 0 and not resume:
-            torch.manual_seed(cfg.seed + 7919 * rank)
         peers.broadcast([*model.parameters(), *task_probe.parameters()])
 
     stop_requested = threading.Event()
