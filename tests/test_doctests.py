@@ -3,6 +3,7 @@
 import doctest
 import importlib
 import pkgutil
+import tempfile
 
 import pytest
 
@@ -18,7 +19,10 @@ def _modules():
 
 
 @pytest.mark.parametrize("name", sorted(_modules()))
-def test_doctests(name):
+def test_doctests(name, tmp_path, monkeypatch):
+    # The examples write to tempfile.mkdtemp(); point it at pytest's folder so a run
+    # leaves nothing behind in the system temp folder.
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     try:
         module = importlib.import_module(name)
     except ImportError as error:  # an optional extra that is not installed
