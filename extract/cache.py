@@ -22,14 +22,19 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["JsonCache", "atomic_write_bytes", "canonical_json", "content_key"]
+__all__ = [
+    "JsonCache", "atomic_path", "atomic_write_bytes", "canonical_json", "content_key",
+    "file_sha256",
+]  # fmt: skip
 
 
 def canonical_json(value: Any) -> str:
@@ -60,22 +65,57 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     Readers see either the old file or the complete new one, never a partial one. The
     file gets the usual ``0o644`` permissions (``mkstemp`` alone would leave ``0o600``).
     """
+    with atomic_path(path) as temporary, open(temporary, "wb") as file:
+        file.write(data)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write the new file to (for writers that take a
+    file name, e.g. ``safetensors``' ``save_file``, which streams instead of building the
+    bytes in memory): on a clean exit it is synced and renamed onto ``path`` (``0o644``),
+    on an error removed, so ``path`` is always the old file or the complete new one.
+
+    Examples:
+        >>> import tempfile
+        >>> target = Path(tempfile.mkdtemp()) / "x.txt"
+        >>> with atomic_path(target) as temporary:
+        ...     _ = temporary.write_text("new")
+        >>> target.read_text(), sorted(p.name for p in target.parent.iterdir())
+        ('new', ['x.txt'])
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(handle)
+    temporary = Path(name)
     try:
-        with os.fdopen(handle, "wb") as file:
-            file.write(data)
-            file.flush()
+        yield temporary
+        with open(temporary, "rb+") as file:
             os.fsync(file.fileno())
         os.chmod(temporary, 0o644)
         os.replace(temporary, path)
     except BaseException:
-        try:
-            os.unlink(temporary)
-        except FileNotFoundError:
-            pass
+        temporary.unlink(missing_ok=True)
         raise
+
+
+def file_sha256(path: str | os.PathLike[str], chunk: int = 1 << 24) -> str:
+    """SHA-256 hex digest of a file's bytes, read in chunks (a file of gigabytes is
+    hashed without being held in memory).
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "x"
+        >>> _ = path.write_bytes(b"abc")
+        >>> file_sha256(path) == hashlib.sha256(b"abc").hexdigest()
+        True
+    """
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        while block := file.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 class JsonCache:

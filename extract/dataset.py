@@ -25,8 +25,6 @@ spec hashes, seeds, commands, config, a sha256 of the tensor file).
 
 Examples:
     >>> from teamdfa.automata.dfa import DFA
-
-from .cache import atomic_write_bytes
     >>> dfa = DFA.from_dict({"find": {"Blue": "goal"}, "goal": {}},
     ...                     events=["Blue", "No event"], initial="find")
     >>> spec = TaskSpec("t0", dfa, commands=("find blue", "get the blue flag"),
@@ -52,7 +50,7 @@ from typing import Any, Protocol
 
 import numpy as np
 from teamdfa.automata.dfa import DFA
-from teamdfa.extract.cache import atomic_write_bytes
+from teamdfa.extract.cache import atomic_path, atomic_write_bytes, file_sha256
 
 __all__ = [
     "NO_EVENT",
@@ -217,6 +215,18 @@ class Dataset:
     manifest: dict[str, Any]
     command_tokens: np.ndarray | None = None
     command_token_mask: np.ndarray | None = None
+    source: tuple[str, str] | None = field(default=None, init=False, compare=False, repr=False)
+    """``(folder, sha256 of its tensor file)`` of a dataset read by :func:`load_dataset`.
+    Such a dataset pickles as that reference, and unpickling reads the folder again
+    (checking that the file is still the one read): a process started for
+    ``TrainConfig.workers`` gets a dataset of gigabytes without a copy through a pipe.
+    Not an init field, so a dataset derived with :func:`dataclasses.replace` has none
+    and pickles its arrays."""
+
+    def __reduce_ex__(self, protocol):
+        if self.source is not None:
+            return (_reload, self.source)
+        return super().__reduce_ex__(protocol)
 
     @property
     def n_events(self) -> int:
@@ -533,26 +543,39 @@ def _token_embeddings(embedder: Any, texts: Sequence[str], max_tokens: int):
             return module_embed_tokens(embedder, batch)
 
     raw = embed_tokens(list(texts))
-    if hasattr(raw, "vectors"):  # teamdfa.extract.embed.TokenEmbeddings
-        raw = [raw.vectors[i][raw.mask[i]] for i in range(len(texts))]
-    dim = int(np.asarray(raw[0]).shape[-1])
-    counts = [len(item) for item in raw]
+    if hasattr(raw, "vectors"):  # teamdfa.extract.embed.TokenEmbeddings: already padded
+        vectors = np.asarray(raw.vectors, dtype=np.float32)
+        present = np.asarray(raw.mask, dtype=bool)
+        counts = present.sum(axis=1)
+    else:  # a list of (n_tokens_i, dim) arrays
+        items = [np.asarray(item, dtype=np.float32) for item in raw]
+        counts = np.array([len(item) for item in items], dtype=np.int64)
+        vectors = np.zeros((len(items), max(counts, default=0), int(items[0].shape[-1])),
+                           dtype=np.float32)  # fmt: skip
+        present = np.arange(vectors.shape[1]) < counts[:, None]
+        for i, item in enumerate(items):
+            vectors[i, : len(item)] = item
     if max_tokens is None:
-        max_tokens = max(counts)
-    elif max(counts) > max_tokens:
+        max_tokens = int(counts.max())
+    elif counts.max() > max_tokens:
         longest = int(np.argmax(counts))
         raise DatasetError(
-            f"{sum(c > max_tokens for c in counts)} commands have more than max_tokens = "
+            f"{int((counts > max_tokens).sum())} commands have more than max_tokens = "
             f"{max_tokens} tokens, the longest {counts[longest]}: {texts[longest]!r} "
             "(raise the limit, or leave it unset to pad to the longest)"
         )
-    tokens = np.zeros((len(texts), max_tokens, dim), dtype=np.float32)
-    mask = np.zeros((len(texts), max_tokens), dtype=bool)
-    for i, item in enumerate(raw):
-        item = np.asarray(item, dtype=np.float32)
-        tokens[i, : len(item)] = item
-        mask[i, : len(item)] = True
-    return tokens, mask
+    if not np.array_equal(present, np.arange(present.shape[1]) < counts[:, None]):
+        raise DatasetError("token embeddings must put each command's real tokens first")
+    # Trim or pad the width to max_tokens (a view when it already fits: no copy of what
+    # is, for a large library, the biggest array of the build).
+    width = vectors.shape[1]
+    if width >= max_tokens:
+        tokens, mask = vectors[:, :max_tokens], present[:, :max_tokens]
+    else:
+        tokens = np.pad(vectors, ((0, 0), (0, max_tokens - width), (0, 0)))
+        mask = np.pad(present, ((0, 0), (0, max_tokens - width)))
+    tokens[~mask] = 0.0
+    return np.ascontiguousarray(tokens), np.ascontiguousarray(mask)
 
 
 # ------------------------------------------------------------------------------ disk
@@ -571,8 +594,9 @@ _ARRAYS = (
 
 def save_dataset(data: Dataset, directory: str | os.PathLike) -> Path:
     """Write ``dataset.safetensors`` + ``manifest.json`` into ``directory`` (atomically
-    per file); returns the directory."""
-    from safetensors.numpy import save
+    per file); returns the directory. The tensors are streamed to the file (a library of
+    1,000 procedural tasks holds 5 GB of token embeddings: no second copy in memory)."""
+    from safetensors.numpy import save_file
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -585,11 +609,11 @@ def save_dataset(data: Dataset, directory: str | os.PathLike) -> Path:
     if data.command_tokens is not None:
         tensors["command_tokens"] = data.command_tokens
         tensors["command_token_mask"] = data.command_token_mask.astype(np.uint8)
-    blob = save(tensors)
     manifest = dict(data.manifest)
-    manifest["tensor_sha256"] = hashlib.sha256(blob).hexdigest()
+    with atomic_path(directory / TENSOR_FILE) as temporary:
+        save_file(tensors, temporary)
+        manifest["tensor_sha256"] = file_sha256(temporary)
     manifest["counts"] = data.split_counts()
-    atomic_write_bytes(directory / TENSOR_FILE, blob)
     atomic_write_bytes(directory / MANIFEST_FILE, json.dumps(manifest, indent=2).encode())
     return directory
 
@@ -600,7 +624,7 @@ def load_dataset(directory: str | os.PathLike) -> Dataset:
     Raises :class:`DatasetError` naming the file for a missing, corrupted or
     inconsistent dataset.
     """
-    from safetensors.numpy import load
+    from safetensors import safe_open
 
     directory = Path(directory)
     manifest_path, tensor_path = directory / MANIFEST_FILE, directory / TENSOR_FILE
@@ -613,11 +637,17 @@ def load_dataset(directory: str | os.PathLike) -> Dataset:
         raise DatasetError(f"{manifest_path}: not valid JSON ({error})") from error
     if manifest.get("version") != MANIFEST_VERSION:
         raise DatasetError(f"{manifest_path}: unsupported version {manifest.get('version')!r}")
-    blob = tensor_path.read_bytes()
-    if hashlib.sha256(blob).hexdigest() != manifest.get("tensor_sha256"):
+    # Hashed in chunks, then read tensor by tensor with pread (safetensors >= 0.8; older
+    # ones map the file): memory for the arrays only, not the file's bytes as well.
+    if file_sha256(tensor_path) != manifest.get("tensor_sha256"):
         raise DatasetError(f"{tensor_path}: content does not match the manifest's sha256")
     try:
-        arrays = load(blob)
+        try:
+            opened = safe_open(str(tensor_path), framework="np", backend="pread")
+        except TypeError:  # no backend argument before safetensors 0.8
+            opened = safe_open(str(tensor_path), framework="np")
+        with opened as file:
+            arrays = {name: file.get_tensor(name) for name in file.keys()}
     except Exception as error:  # safetensors raises its own error type
         raise DatasetError(f"{tensor_path}: unreadable safetensors ({error})") from error
     missing = [n for n in (*_ARRAYS, "walk_table") if n not in arrays]
@@ -646,8 +676,17 @@ def load_dataset(directory: str | os.PathLike) -> Dataset:
             arrays["command_token_mask"].astype(bool) if "command_token_mask" in arrays else None
         ),
     )
+    object.__setattr__(data, "source", (str(directory.resolve()), manifest["tensor_sha256"]))
     if data.events.shape[1] != config.get("length", data.events.shape[1]):
         raise DatasetError(f"{tensor_path}: sequence length differs from the manifest's config")
+    return data
+
+
+def _reload(directory: str, sha256: str) -> Dataset:
+    """Unpickle a :attr:`Dataset.source` reference: the same dataset, read again."""
+    data = load_dataset(directory)
+    if data.source is None or data.source[1] != sha256:
+        raise DatasetError(f"{directory}: the dataset changed on disk since it was read")
     return data
 
 

@@ -33,6 +33,7 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
@@ -400,7 +401,9 @@ class CachedEmbedder:
         self.dim = embedder.dim
         self.hits = 0
         self.misses = 0
-        self._entries: dict[str, np.ndarray] | None = None
+        # Where each cached key lives (its shard); tensors are read on demand, so a
+        # cache of many gigabytes costs only the texts asked for.
+        self._where: dict[str, Path] | None = None
         self._tokens: dict[str, tuple[str, ...]] = {}
 
     # ------------------------------------------------------------------ public
@@ -408,9 +411,10 @@ class CachedEmbedder:
         """Sentence embeddings, ``(len(texts), dim)`` float32, from cache where possible."""
         texts = _check_texts(texts)
         keys = [self._key("sentence", t) for t in texts]
-        entries = self._load()
-        missing = {k: t for k, t in zip(keys, texts, strict=True) if k not in entries}
+        where = self._index()
+        missing = {k: t for k, t in zip(keys, texts, strict=True) if k not in where}
         self.hits += len(keys) - len(missing)
+        new: dict[str, np.ndarray] = {}
         if missing:
             vectors = np.asarray(self.embedder.embed(list(missing.values()), **kwargs))
             if vectors.shape != (len(missing), self.dim):
@@ -425,6 +429,7 @@ class CachedEmbedder:
             self._write_shard(new, {})
         if not keys:
             return np.zeros((0, self.dim), dtype=np.float32)
+        entries = self._read(keys, new)
         return np.stack([entries[k] for k in keys]).astype(np.float32, copy=False)
 
     def embed_tokens(self, texts: Sequence[str]) -> TokenEmbeddings:
@@ -433,38 +438,42 @@ class CachedEmbedder:
             raise EmbedError(f"embedder {self.name!r} has no token embeddings")
         texts = _check_texts(texts)
         keys = [self._key("tokens", t) for t in texts]
-        entries = self._load()
-        missing = {k: t for k, t in zip(keys, texts, strict=True) if k not in entries}
+        where = self._index()
+        missing = {k: t for k, t in zip(keys, texts, strict=True) if k not in where}
         self.hits += len(keys) - len(missing)
+        new: dict[str, np.ndarray] = {}
         if missing:
             result = self.embedder.embed_tokens(list(missing.values()))
             new = {k: a.astype(np.float32) for k, a in zip(missing, result.unpadded(), strict=True)}
             tokens = dict(zip(missing, result.tokens, strict=True))
             self.misses += len(new)
             self._write_shard(new, tokens)
+        entries = self._read(keys, new)
         return TokenEmbeddings.from_list(
             [entries[k] for k in keys], [self._tokens[k] for k in keys], self.dim
         )
 
     def __len__(self) -> int:
-        return len(self._load())
+        return len(self._index())
 
     def reload(self) -> None:
         """Forget the in-memory view and re-read all shards (e.g. written by others)."""
-        self._entries = None
+        self._where = None
         self._tokens = {}
 
     def compact(self) -> None:
         """Merge all shards into one (atomically, then delete the old ones)."""
-        entries = self._load()
+        where = self._index()
         old = sorted(self.cache_dir.glob("shard-*.safetensors"))
         if len(old) <= 1:
             return
+        entries = self._read(list(where), {})
         tokens = {k: v for k, v in self._tokens.items() if k in entries}
-        new_path = self._write_shard(dict(entries), tokens, remember=False)
+        new_path = self._write_shard(entries, tokens, remember=False)
         for path in old:
             if path != new_path:
                 path.unlink(missing_ok=True)
+        self._where = dict.fromkeys(entries, new_path)
         self._write_index()
 
     # ----------------------------------------------------------------- private
@@ -472,24 +481,42 @@ class CachedEmbedder:
         material = f"{kind}\0{self.name}\0{text}".encode()
         return hashlib.sha256(material).hexdigest()
 
-    def _load(self) -> dict[str, np.ndarray]:
-        if self._entries is not None:
-            return self._entries
+    def _index(self) -> dict[str, Path]:
+        """Key -> shard of every cached entry (shard headers only, no tensor data)."""
+        if self._where is not None:
+            return self._where
+        where: dict[str, Path] = {}
+        for path in sorted(self.cache_dir.glob("shard-*.safetensors")):
+            with self._open(path) as shard:
+                where.update(dict.fromkeys(shard.keys(), path))
+                tokens = json.loads((shard.metadata() or {}).get("tokens", "{}"))
+            self._tokens.update({k: tuple(v) for k, v in tokens.items()})
+        self._where = where
+        return where
+
+    def _read(self, keys: Sequence[str], new: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The entries of ``keys``: from ``new`` (just computed) or their shards, each
+        shard opened once."""
+        entries = {k: new[k] for k in keys if k in new}
+        by_shard: dict[Path, list[str]] = {}
+        for key in dict.fromkeys(keys):
+            if key not in entries:
+                by_shard.setdefault(self._index()[key], []).append(key)
+        for path, shard_keys in by_shard.items():
+            with self._open(path) as shard:
+                for key in shard_keys:
+                    entries[key] = shard.get_tensor(key)
+        return entries
+
+    @contextlib.contextmanager
+    def _open(self, path: Path):
         from safetensors import SafetensorError, safe_open
 
-        entries: dict[str, np.ndarray] = {}
-        for path in sorted(self.cache_dir.glob("shard-*.safetensors")):
-            try:
-                with safe_open(str(path), framework="np") as shard:
-                    metadata = shard.metadata() or {}
-                    for key in shard.keys():
-                        entries[key] = shard.get_tensor(key)
-                    tokens = json.loads(metadata.get("tokens", "{}"))
-            except (SafetensorError, OSError, json.JSONDecodeError) as error:
-                raise EmbedError(f"corrupt embedding cache shard {path}: {error}") from None
-            self._tokens.update({k: tuple(v) for k, v in tokens.items()})
-        self._entries = entries
-        return entries
+        try:
+            with safe_open(str(path), framework="np") as shard:
+                yield shard
+        except (SafetensorError, OSError, json.JSONDecodeError) as error:
+            raise EmbedError(f"corrupt embedding cache shard {path}: {error}") from None
 
     def _write_shard(
         self,
@@ -505,8 +532,7 @@ class CachedEmbedder:
         path = self.cache_dir / f"shard-{hashlib.sha256(data).hexdigest()[:32]}.safetensors"
         atomic_write_bytes(path, data)
         if remember:
-            assert self._entries is not None
-            self._entries.update(new)
+            self._index().update(dict.fromkeys(new, path))
             self._tokens.update(tokens)
             self._write_index()
         return path

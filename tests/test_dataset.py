@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import pickle
 
 import numpy as np
 import pytest
@@ -144,6 +145,48 @@ def test_token_embeddings_round_trip(tmp_path):
         build_dataset(
             TASKS, dataclasses.replace(cfg, max_tokens=longest - 1), embedder=HashingEmbedder(8)
         )
+
+
+def test_token_embeddings_from_arrays_or_padded_batches_agree():
+    """An embedder may return one array per command or a padded TokenEmbeddings batch
+    (used as is, no copy): the stored tokens are the same."""
+
+    class ListTokens(HashingEmbedder):
+        def embed_tokens(self, texts):
+            return super().embed_tokens(texts).unpadded()
+
+    cfg = DatasetConfig(sequences_per_task=5, length=4, heldout_per_task=2, token_embeddings=True)
+    padded = build_dataset(TASKS, cfg, embedder=HashingEmbedder(dim=8))
+    listed = build_dataset(TASKS, cfg, embedder=ListTokens(dim=8))
+    assert np.array_equal(padded.command_tokens, listed.command_tokens)
+    assert np.array_equal(padded.command_token_mask, listed.command_token_mask)
+
+    class Scattered(HashingEmbedder):
+        def embed_tokens(self, texts):
+            result = super().embed_tokens(texts)
+            return dataclasses.replace(result, mask=result.mask[:, ::-1].copy())
+
+    with pytest.raises(DatasetError, match="real tokens first"):
+        build_dataset(TASKS, cfg, embedder=Scattered(dim=8))
+
+
+def test_a_loaded_dataset_pickles_as_a_reference_to_its_folder(tmp_path, data):
+    save_dataset(data, tmp_path)
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]  # atomic writes
+    loaded = load_dataset(tmp_path)
+    blob = pickle.dumps(loaded)
+    assert len(blob) < 1000  # the folder and hash, not the arrays
+    again = pickle.loads(blob)
+    assert np.array_equal(again.events, loaded.events) and again.source == loaded.source
+    # a dataset derived in memory carries its arrays
+    derived = dataclasses.replace(loaded, events=loaded.events[:3])
+    assert derived.source is None
+    assert np.array_equal(pickle.loads(pickle.dumps(derived)).events, loaded.events[:3])
+    # a folder rewritten with other data since it was read is not silently swapped in
+    save_dataset(build_dataset(TASKS, dataclasses.replace(CONFIG, seed=4),
+                               embedder=HashingEmbedder(dim=16)), tmp_path)  # fmt: skip
+    with pytest.raises(DatasetError, match="changed on disk"):
+        pickle.loads(blob)
 
 
 def test_corruption_and_bad_input(tmp_path, data):

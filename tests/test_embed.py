@@ -163,6 +163,22 @@ def test_cache_compacts_and_reports_corruption(tmp_path):
         CachedEmbedder(inner, tmp_path).embed(["text 0"])
 
 
+def test_cache_reads_only_the_shards_it_is_asked_for(tmp_path):
+    inner = HashingEmbedder(8)
+    writer = CachedEmbedder(inner, tmp_path)
+    writer.embed(["first"])
+    before = set(tmp_path.glob("shard-*.safetensors"))
+    writer.embed(["second"])
+    (second_shard,) = set(tmp_path.glob("shard-*.safetensors")) - before
+    reader = CachedEmbedder(inner, tmp_path)
+    assert len(reader) == 2  # the index reads the shard headers only
+    second_shard.unlink()
+    assert np.array_equal(reader.embed(["first"]), inner.embed(["first"]))
+    assert reader.misses == 0
+    with pytest.raises(EmbedError, match="embedding cache shard"):
+        reader.embed(["second"])
+
+
 def test_cache_keys_separate_embedders(tmp_path):
     small, large = (
         CachedEmbedder(HashingEmbedder(4), tmp_path),
