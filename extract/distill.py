@@ -77,6 +77,7 @@ from .checkpoint import (
     save_training_state,
 )
 from .dataset import Dataset, DatasetError, random_walks
+from .distill_eval import predict, rows_per_pass
 from .model import Distiller, DistillerConfig
 from .peers import Peers, run_peers
 from .runtime import torch_threads
@@ -606,7 +607,7 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
 
             # --- validation and early stopping
             if step % cfg.eval_every == 0 or step == cfg.steps:
-                counts = _validate(model, val_batches, commands, tokens, token_mask)
+                counts = _validate(model, data, val_batches)
                 model.train()
                 *counts, cpu_s = peers.total(*counts, time.process_time() - started_cpu)
                 val_acc, val_long_acc = (
@@ -1271,10 +1272,16 @@ def _mine(
     device = commands.device
     command = torch.as_tensor(walks.command, device=device)
     projected = model.encode_command(commands[command], tokens, token_mask, rows=command)
-    inputs = model.one_hot(torch.as_tensor(walks.events, device=device))
-    inputs = inputs * torch.as_tensor(walks.keep, device=device).unsqueeze(-1)
-    logits, _ = model(inputs, None, _after_prefix(model, walks, projected), projected=projected)
-    wrong = (logits.argmax(-1).cpu().numpy() != walks.targets).any(1)
+    wrong = np.zeros(len(walks.task), dtype=bool)
+    chunk = rows_per_pass(model, walks.events.shape[1], len(wrong))  # bounded logits
+    for lo in range(0, len(wrong), chunk):
+        part = _Batch(*(field[lo : lo + chunk] for field in walks))
+        inputs = model.one_hot(torch.as_tensor(part.events, device=device))
+        inputs = inputs * torch.as_tensor(part.keep, device=device).unsqueeze(-1)
+        mb_projected = projected[lo : lo + chunk]
+        start = _after_prefix(model, part, mb_projected)
+        logits, _ = model(inputs, None, start, projected=mb_projected)
+        wrong[lo : lo + chunk] = (logits.argmax(-1).cpu().numpy() != part.targets).any(1)
     return _Batch(*(field[wrong] for field in walks))
 
 
@@ -1393,21 +1400,13 @@ def _validation_batches(cfg: TrainConfig, data: Dataset):
 
 
 @torch.no_grad()
-def _validate(model, batches, commands, tokens, token_mask) -> tuple[int, int, int, int]:
+def _validate(model, data: Dataset, batches) -> tuple[int, int, int, int]:
     """Right and validated sequences of the ``val`` and ``val_long`` batches."""
-    model.eval()
-    device = commands.device
     scores = {}
     for name, (events, targets, command) in batches.items():
         if len(events) == 0:
             continue
-        command = torch.as_tensor(command, dtype=torch.long, device=device)
-        logits, _ = model(
-            model.one_hot(torch.as_tensor(events, device=device)),
-            None,
-            projected=model.encode_command(commands[command], tokens, token_mask, rows=command),
-        )
-        correct = logits.argmax(-1).cpu().numpy() == targets
+        correct = predict(model, data, events, command) == targets
         scores[name] = (int(correct.all(1).sum()), len(events))
     return (*scores.get("val", (0, 0)), *scores.get("val_long", (0, 0)))
 

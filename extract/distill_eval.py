@@ -45,6 +45,13 @@ __all__ = ["EvalConfig", "EvalReport", "evaluate", "plot_rollouts", "predict", "
 _LOGIT_BUDGET = 1 << 26
 
 
+def rows_per_pass(model: Distiller, steps: int, batch_size: int = 1024) -> int:
+    """Rows of ``steps`` steps one forward pass may take within the logit budget (at
+    most ``batch_size``, at least 1)."""
+    per_row = max(1, steps * len(model.config.subtasks))
+    return max(1, min(batch_size, _LOGIT_BUDGET // per_row))
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """Settings of :func:`evaluate`."""
@@ -134,8 +141,7 @@ def predict(
     Returns:
         ``(N, T)`` int64 predicted sub-task classes.
     """
-    per_row = max(1, events.shape[1] * len(model.config.subtasks))
-    batch_size = max(1, min(batch_size, _LOGIT_BUDGET // per_row))
+    batch_size = rows_per_pass(model, events.shape[1], batch_size)
     model.eval()
     dtype = model.decoder.weight.dtype
     device = model.decoder.weight.device
@@ -151,12 +157,9 @@ def predict(
         mb_inputs = model.one_hot(torch.as_tensor(events[rows], device=device))
         if keep is not None:
             mb_inputs = mb_inputs * torch.as_tensor(keep[rows], device=device).unsqueeze(-1)
-        logits, _ = model(
-            mb_inputs,
-            commands[mb_command],
-            tokens=None if tokens is None else tokens[mb_command],
-            token_mask=None if mask is None else mask[mb_command],
-        )
+        # rows=: the token encoder runs once per distinct command of the chunk
+        projected = model.encode_command(commands[mb_command], tokens, mask, rows=mb_command)
+        logits, _ = model(mb_inputs, None, projected=projected)
         out[rows] = logits.argmax(-1).cpu().numpy()
     return out
 
