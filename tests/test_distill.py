@@ -583,6 +583,34 @@ def test_mining_keeps_exactly_the_walks_the_model_gets_wrong(data):
     assert sample.events.shape == (7, mined.events.shape[1])
 
 
+def test_a_small_logit_budget_changes_passes_not_answers(data, monkeypatch):
+    """Prediction, validation and mining split their walks into passes of bounded logits
+    (a 1,000-task library would otherwise ask for 10 GB at once): the same answers."""
+    from teamdfa.extract import distill_eval
+    from teamdfa.extract.distill import _command_table, _mine
+
+    half_trained = TrainConfig(**{**FAST.__dict__, "steps": 60})
+    model = train(half_trained, data, model_config=model_config_for(data, **SHAPE)).model
+    rows = data.indices("test")
+    cfg = TrainConfig(**{**FAST.__dict__, "mine_walks": 96, "event_drop_prob": 0.0})
+    tensors = (torch.as_tensor(data.command_embeddings), None, None)
+
+    def run():
+        predicted = distill_eval.predict(model, data, data.events[rows], data.command[rows])
+        mined = _mine(cfg, model, data, np.random.default_rng(0), 5, _command_table(data),
+                      tensors, length=30)  # fmt: skip
+        return predicted, mined
+
+    whole = run()
+    assert 0 < len(whole[1].task) < 96  # some walks right, some wrong
+    steps_x_classes = 30 * data.n_subtasks
+    monkeypatch.setattr(distill_eval, "_LOGIT_BUDGET", 7 * steps_x_classes)  # 7 rows a pass
+    assert distill_eval.rows_per_pass(model, 30) == 7
+    split = run()
+    assert np.array_equal(whole[0], split[0])
+    assert all(np.array_equal(a, b) for a, b in zip(whole[1], split[1], strict=True))
+
+
 def test_fine_tune_with_mining_from_the_cli(tmp_path, data, trained):
     """`--init` starts from a model's weights; mining runs and is logged in the history."""
     from teamdfa.extract.checkpoint import save_model
