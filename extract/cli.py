@@ -45,6 +45,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="pad token embeddings to this many (default: the longest command; a longer "
         "command is an error, never cut)",
     )  # fmt: skip
+    build.add_argument(
+        "--token-dtype", choices=["float32", "float16"], default=None,
+        help="storage of the token embeddings (float16: half the memory; default float32)",
+    )  # fmt: skip
     build.add_argument("--no-progress", action="store_true")
     build.add_argument("--json", action="store_true", help="machine-readable output")
     build.set_defaults(handler=_dataset_build, json=False)
@@ -171,6 +175,7 @@ def _dataset_build(args: argparse.Namespace) -> int:
         "heldout_per_task": args.heldout,
         "seed": args.seed,
         "max_tokens": args.max_tokens,
+        "token_dtype": args.token_dtype,
     }
     config = DatasetConfig(
         **{k: v for k, v in overrides.items() if v is not None}, token_embeddings=args.tokens

@@ -116,6 +116,11 @@ class DatasetConfig:
     command whole, so a model trained on a cut one would be checked on words it never
     saw (until 2026-12-24 commands were cut at 32 tokens: 3 of the built-in library's
     1,392 and 77% of the procedural ones)."""
+    token_dtype: str = "float32"
+    """Storage of the token embeddings: ``"float32"`` or ``"float16"`` (half the memory
+    and disk: 2.7 instead of 5.4 GB for the 1,000-task procedural library; the model
+    reads them in float32, and the rounding, ~5e-4 relative, is below the training
+    noise on commands)."""
 
 
 @dataclass(frozen=True)
@@ -194,8 +199,9 @@ class Dataset:
         command_task: ``(n_commands,)`` int32; ``command_heldout``: ``(n_commands,)`` bool.
         subtask_embeddings: ``(n_subtasks, dim)`` float32 (e_k by class).
         walk: every task's automaton over the global alphabet, for fresh walks.
-        command_tokens / command_token_mask: optional ``(n_commands, T, dim)`` float32 and
-            ``(n_commands, T)`` bool token embeddings.
+        command_tokens / command_token_mask: optional ``(n_commands, T, dim)`` float32 (or
+            float16, :attr:`DatasetConfig.token_dtype`) and ``(n_commands, T)`` bool token
+            embeddings.
     """
 
     events: np.ndarray
@@ -473,6 +479,7 @@ def build_dataset(
     tokens = mask = None
     if config.token_embeddings:
         tokens, mask = _token_embeddings(embedder, command_texts, config.max_tokens)
+        tokens = tokens.astype(config.token_dtype, copy=False)
 
     manifest = {
         "version": MANIFEST_VERSION,
@@ -518,6 +525,8 @@ def build_dataset(
 def _validate(specs: Sequence[TaskSpec], config: DatasetConfig) -> None:
     if config.length < 1 or config.sequences_per_task < 1:
         raise DatasetError("length and sequences_per_task must be positive")
+    if config.token_dtype not in ("float32", "float16"):
+        raise DatasetError(f"token_dtype must be 'float32' or 'float16', got {config.token_dtype!r}")
     if not 0 <= config.val_fraction + config.test_fraction < 1:
         raise DatasetError("val_fraction + test_fraction must lie in [0, 1)")
     seen: set[str] = set()

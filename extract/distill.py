@@ -771,7 +771,7 @@ def package_pretrained(
     first = [int(data.train_commands(t)[0]) for t in range(data.n_tasks)]
     arrays = {"embedding": np.ascontiguousarray(data.command_embeddings[first])}
     if data.command_tokens is not None:
-        arrays["tokens"] = np.ascontiguousarray(data.command_tokens[first])
+        arrays["tokens"] = np.ascontiguousarray(data.command_tokens[first], dtype=np.float32)
         arrays["token_mask"] = data.command_token_mask[first].astype(np.uint8)
     (destination / COMMANDS_FILE).write_bytes(save(arrays))
     record = dict(origin)

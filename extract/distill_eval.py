@@ -148,7 +148,9 @@ def predict(
     commands = torch.as_tensor(data.command_embeddings, dtype=dtype, device=device)
     tokens = mask = None
     if data.command_tokens is not None and model.config.command_encoder == "tokens":
-        tokens = torch.as_tensor(data.command_tokens, dtype=dtype, device=device)
+        # kept in their storage dtype (float16: no float32 copy of the whole table); the
+        # encoder converts the rows of each pass
+        tokens = torch.as_tensor(data.command_tokens, device=device)
         mask = torch.as_tensor(data.command_token_mask, device=device)
     out = np.empty(events.shape, dtype=np.int64)
     for start in range(0, len(events), batch_size):

@@ -171,6 +171,9 @@ class Distiller(nn.Module):
         # No slicing to the longest command: a Python int taken from the data would be
         # frozen into an exported (traced) graph; padding costs little at these lengths.
         steps = tokens.shape[1]
+        weight = self.token_projection.weight
+        if tokens.dtype != weight.dtype:  # stored as float16 (DatasetConfig.token_dtype)
+            tokens = tokens.to(weight.dtype)
         projected = torch.tanh(self.token_projection(tokens))
         packed = nn.utils.rnn.pack_padded_sequence(
             projected, lengths.cpu(), batch_first=True, enforce_sorted=False

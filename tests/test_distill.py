@@ -11,7 +11,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from teamdfa.automata.dfa import DFA
 from teamdfa.extract.checkpoint import load_model
-from teamdfa.extract.dataset import DatasetConfig, TaskSpec, build_dataset, save_dataset
+from teamdfa.extract.dataset import (
+    DatasetConfig,
+    DatasetError,
+    TaskSpec,
+    build_dataset,
+    load_dataset,
+    save_dataset,
+)
 from teamdfa.extract.distill import TrainConfig, model_config_for, train
 from teamdfa.extract.distill_eval import EvalConfig, evaluate, plot_rollouts, rollout
 from teamdfa.extract.embed import HashingEmbedder
@@ -280,6 +287,32 @@ def test_token_encoder_ignores_padding(padding):
     for i, t in enumerate(real):
         alone = model.encode_command(command[i : i + 1], t[None], torch.ones(1, len(t), dtype=bool))
         torch.testing.assert_close(batched[i : i + 1], alone, rtol=1e-12, atol=1e-12)
+
+
+def test_float16_token_storage_trains_and_predicts_like_float32(tmp_path):
+    """``DatasetConfig.token_dtype="float16"`` halves the token table; training, prediction
+    and the saved dataset read it, and a model decodes the same on either storage."""
+    from teamdfa.extract.distill_eval import predict
+
+    cfg = DatasetConfig(sequences_per_task=60, length=10, heldout_per_task=10, seed=1,
+                        token_embeddings=True)  # fmt: skip
+    full = build_dataset(TASKS, cfg, embedder=HashingEmbedder(dim=32))
+    half = build_dataset(TASKS, dataclasses.replace(cfg, token_dtype="float16"),
+                         embedder=HashingEmbedder(dim=32))  # fmt: skip
+    assert half.command_tokens.dtype == np.float16
+    assert half.command_tokens.nbytes * 2 == full.command_tokens.nbytes
+    save_dataset(half, tmp_path / "half")
+    assert load_dataset(tmp_path / "half").command_tokens.dtype == np.float16
+    fast = TrainConfig(**{**FAST.__dict__, "steps": 150})
+    model = train(fast, half, model_config=model_config_for(half, command_encoder="tokens",
+                                                            **SHAPE)).model  # fmt: skip
+    rows = full.indices("test")
+    on_half = predict(model, half, half.events[rows], half.command[rows])
+    on_full = predict(model, full, full.events[rows], full.command[rows])
+    assert (on_half == on_full).mean() >= 0.99
+    with pytest.raises(DatasetError, match="token_dtype"):
+        build_dataset(TASKS, dataclasses.replace(cfg, token_dtype="int8"),
+                      embedder=HashingEmbedder(dim=32))  # fmt: skip
 
 
 def test_gates_reproduce_the_gru_step():
