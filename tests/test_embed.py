@@ -76,7 +76,7 @@ def test_offline_flags_are_set(minilm):
     assert minilm.load_time_s > 0
 
 
-def test_loading_attempts_no_network():
+def test_loading_attempts_no_network(tmp_path):
     # A fresh interpreter, online flags cleared, a proxy that refuses connections, and an
     # audit hook that records every socket connect and name lookup.
     program = """
@@ -101,7 +101,7 @@ print(json.dumps({"calls": calls, "shape": list(vectors.shape), "hub": hub,
     env.update(
         HTTPS_PROXY="http://127.0.0.1:9",
         HTTP_PROXY="http://127.0.0.1:9",
-        HF_HOME=tempfile.mkdtemp(),
+        HF_HOME=str(tmp_path),
         OMP_NUM_THREADS="1",
     )
     done = subprocess.run(
