@@ -478,8 +478,9 @@ def build_dataset(
     vector_of = {text: vectors[i] for i, text in enumerate(texts)}
     tokens = mask = None
     if config.token_embeddings:
-        tokens, mask = _token_embeddings(embedder, command_texts, config.max_tokens)
-        tokens = tokens.astype(config.token_dtype, copy=False)
+        tokens, mask = _token_embeddings(
+            embedder, command_texts, config.max_tokens, config.token_dtype
+        )
 
     manifest = {
         "version": MANIFEST_VERSION,
@@ -526,7 +527,9 @@ def _validate(specs: Sequence[TaskSpec], config: DatasetConfig) -> None:
     if config.length < 1 or config.sequences_per_task < 1:
         raise DatasetError("length and sequences_per_task must be positive")
     if config.token_dtype not in ("float32", "float16"):
-        raise DatasetError(f"token_dtype must be 'float32' or 'float16', got {config.token_dtype!r}")
+        raise DatasetError(
+            f"token_dtype must be 'float32' or 'float16', got {config.token_dtype!r}"
+        )
     if not 0 <= config.val_fraction + config.test_fraction < 1:
         raise DatasetError("val_fraction + test_fraction must lie in [0, 1)")
     seen: set[str] = set()
@@ -538,7 +541,18 @@ def _validate(specs: Sequence[TaskSpec], config: DatasetConfig) -> None:
             raise DatasetError(f"task {spec.id!r} has no training commands")
 
 
-def _token_embeddings(embedder: Any, texts: Sequence[str], max_tokens: int):
+def _token_embeddings(
+    embedder: Any, texts: Sequence[str], max_tokens: int | None, dtype: str = "float32",
+    chunk: int = 1024,
+):  # fmt: skip
+    """``(tokens (n, max_tokens, dim) dtype, mask (n, max_tokens) bool)`` of ``texts``.
+
+    The embedder is asked ``chunk`` texts at a time; each chunk's padded batch is kept
+    (in ``dtype``) until the table's width is known, then copied into the table and
+    released, chunk by chunk, into pages the table touches only as it is written: about
+    the memory of the table itself, never a padded float32 copy of the whole library
+    beside it.
+    """
     embed_tokens = getattr(embedder, "embed_tokens", None)
     if embed_tokens is None:
         try:
@@ -551,19 +565,24 @@ def _token_embeddings(embedder: Any, texts: Sequence[str], max_tokens: int):
         def embed_tokens(batch):
             return module_embed_tokens(embedder, batch)
 
-    raw = embed_tokens(list(texts))
-    if hasattr(raw, "vectors"):  # teamdfa.extract.embed.TokenEmbeddings: already padded
-        vectors = np.asarray(raw.vectors, dtype=np.float32)
-        present = np.asarray(raw.mask, dtype=bool)
-        counts = present.sum(axis=1)
-    else:  # a list of (n_tokens_i, dim) arrays
-        items = [np.asarray(item, dtype=np.float32) for item in raw]
-        counts = np.array([len(item) for item in items], dtype=np.int64)
-        vectors = np.zeros((len(items), max(counts, default=0), int(items[0].shape[-1])),
-                           dtype=np.float32)  # fmt: skip
-        present = np.arange(vectors.shape[1]) < counts[:, None]
-        for i, item in enumerate(items):
-            vectors[i, : len(item)] = item
+    chunks: list[tuple[np.ndarray, np.ndarray]] = []  # (vectors in dtype, token counts)
+    for lo in range(0, len(texts), chunk):
+        raw = embed_tokens(list(texts[lo : lo + chunk]))
+        if hasattr(raw, "vectors"):  # teamdfa.extract.embed.TokenEmbeddings: padded
+            present = np.asarray(raw.mask, dtype=bool)
+            counts = present.sum(axis=1)
+            if not np.array_equal(present, np.arange(present.shape[1]) < counts[:, None]):
+                raise DatasetError("token embeddings must put each command's real tokens first")
+            chunks.append((np.asarray(raw.vectors).astype(dtype, copy=False), counts))
+        else:  # a list of (n_tokens_i, dim) arrays
+            items = [np.asarray(item, dtype=dtype) for item in raw]
+            counts = np.array([len(item) for item in items], dtype=np.int64)
+            vectors = np.zeros((len(items), counts.max(), items[0].shape[-1]), dtype=dtype)
+            for i, item in enumerate(items):
+                vectors[i, : len(item)] = item
+            chunks.append((vectors, counts))
+        del raw
+    counts = np.concatenate([c for _, c in chunks])
     if max_tokens is None:
         max_tokens = int(counts.max())
     elif counts.max() > max_tokens:
@@ -573,18 +592,15 @@ def _token_embeddings(embedder: Any, texts: Sequence[str], max_tokens: int):
             f"{max_tokens} tokens, the longest {counts[longest]}: {texts[longest]!r} "
             "(raise the limit, or leave it unset to pad to the longest)"
         )
-    if not np.array_equal(present, np.arange(present.shape[1]) < counts[:, None]):
-        raise DatasetError("token embeddings must put each command's real tokens first")
-    # Trim or pad the width to max_tokens (a view when it already fits: no copy of what
-    # is, for a large library, the biggest array of the build).
-    width = vectors.shape[1]
-    if width >= max_tokens:
-        tokens, mask = vectors[:, :max_tokens], present[:, :max_tokens]
-    else:
-        tokens = np.pad(vectors, ((0, 0), (0, max_tokens - width), (0, 0)))
-        mask = np.pad(present, ((0, 0), (0, max_tokens - width)))
-    tokens[~mask] = 0.0
-    return np.ascontiguousarray(tokens), np.ascontiguousarray(mask)
+    tokens = np.zeros((len(counts), max_tokens, chunks[0][0].shape[-1]), dtype=dtype)
+    row = 0
+    while chunks:
+        vectors, _ = chunks.pop(0)  # the table owns the rows now
+        width = min(vectors.shape[1], max_tokens)
+        tokens[row : row + len(vectors), :width] = vectors[:, :width]
+        row += len(vectors)
+        del vectors
+    return tokens, np.arange(max_tokens) < counts[:, None]
 
 
 # ------------------------------------------------------------------------------ disk

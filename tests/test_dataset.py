@@ -14,6 +14,7 @@ from teamdfa.extract.dataset import (
     DatasetConfig,
     DatasetError,
     TaskSpec,
+    _token_embeddings,
     build_dataset,
     build_walk_tables,
     load_dataset,
@@ -160,6 +161,12 @@ def test_token_embeddings_from_arrays_or_padded_batches_agree():
     listed = build_dataset(TASKS, cfg, embedder=ListTokens(dim=8))
     assert np.array_equal(padded.command_tokens, listed.command_tokens)
     assert np.array_equal(padded.command_token_mask, listed.command_token_mask)
+    # asked a few texts at a time (1,024 by default), the table is the same
+    texts = list(padded.command_texts)
+    for embedder in (HashingEmbedder(dim=8), ListTokens(dim=8)):
+        tokens, mask = _token_embeddings(embedder, texts, None, chunk=2)
+        assert np.array_equal(tokens, padded.command_tokens)
+        assert np.array_equal(mask, padded.command_token_mask)
 
     class Scattered(HashingEmbedder):
         def embed_tokens(self, texts):
