@@ -755,12 +755,12 @@ def package_pretrained(
     """Copy a trained model folder (weights, config, metrics) to ``destination`` and add
     ``commands.safetensors`` (each task's first training command, from the dataset) and
     ``ORIGIN.json`` (``origin`` plus the task ids, commands and the dataset's hash)."""
-    import hashlib
     import json
     import shutil
 
     from safetensors.numpy import save
 
+    from .cache import file_sha256
     from .dataset import TENSOR_FILE, load_dataset
 
     data = load_dataset(dataset_dir)
@@ -779,9 +779,7 @@ def package_pretrained(
         task_ids=list(data.task_ids),
         commands=[data.command_texts[c] for c in first],
         dataset=str(dataset_dir),
-        dataset_tensor_sha256=hashlib.sha256(
-            (Path(dataset_dir) / TENSOR_FILE).read_bytes()
-        ).hexdigest(),
+        dataset_tensor_sha256=file_sha256(Path(dataset_dir) / TENSOR_FILE),
         dataset_config=data.manifest.get("config"),
         embedder=data.manifest.get("embedder"),
     )

@@ -35,6 +35,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from teamdfa.extract.cache import file_sha256 as file_digest
+
 __all__ = ["Pipeline", "StageRecord", "content_hash", "file_digest", "tree_digest"]
 
 MANIFEST = "pipeline.json"
@@ -140,15 +142,6 @@ def content_hash(value: Any) -> str:
     """SHA-256 of a canonical JSON rendering of ``value``."""
     text = json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()
-
-
-def file_digest(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def tree_digest(folder: str | os.PathLike) -> str:
