@@ -32,6 +32,7 @@ __all__ = [
     "canonical",
     "complement",
     "coreachable",
+    "fatal_events",
     "isomorphic",
     "live_mask",
     "reachable",
@@ -309,3 +310,19 @@ def live_mask(d: DFA) -> np.ndarray:
         frontier = np.unique(preds)
         live[frontier] = True
     return live
+
+
+def fatal_events(d: DFA) -> np.ndarray:
+    """Boolean ``(n_states, n_events)``: event ``e`` in state ``q`` is *fatal* when ``q`` is
+    live and ``e`` leads to a dead state (no word accepts from there): the events a
+    controller in state ``q`` must keep from happening. A dead state has no fatal event
+    (nothing is left to protect).
+
+    Examples:
+        >>> from teamdfa.automata.dfa import DFA
+        >>> d = DFA.from_table([[1, 2], [1, 1], [2, 2]], ["a", "b"], accepting=[1])
+        >>> fatal_events(d).tolist()
+        [[False, True], [False, False], [False, False]]
+    """
+    live = live_mask(d)
+    return live[:, None] & ~live[d.table]

@@ -10,6 +10,7 @@ from teamdfa.automata.ops import (
     canonical,
     complement,
     coreachable,
+    fatal_events,
     isomorphic,
     reachable,
     relabel,
@@ -138,3 +139,21 @@ def test_restrict_rename_relabel_errors():
     assert rename_events(d, str.upper).events == ("A", "B")
     assert relabel(d, {"q": "carry"}).labels == ("p", "carry")
     assert relabel(d, lambda label: f"do {label}").labels == ("do p", "do q")
+
+
+@SETTINGS
+@given(dfas(max_states=5))
+def test_fatal_events_are_the_steps_from_a_live_state_to_a_dead_one(d):
+    """``fatal_events(d)[q, e]`` iff some word is accepted from ``q`` and none is from
+    ``q``'s ``e``-successor (brute force: a shortest accepted word from a state of an
+    ``n``-state DFA has fewer than ``n`` letters)."""
+
+    def live(q: int) -> bool:
+        return any(reference_accepts(d, w, q) for w in all_words(d.events, d.n_states - 1))
+
+    fatal = fatal_events(d)
+    assert fatal.shape == (d.n_states, len(d.events))
+    for q in range(d.n_states):
+        for e, event in enumerate(d.events):
+            successor = int(d.table[q, e])
+            assert fatal[q, e] == (live(q) and not live(successor)), (q, event)
