@@ -1,8 +1,8 @@
 """Geometry of the barrier constraints of the safety filter (plain numpy, no solver).
 
-The pairwise barrier of robots ``i`` and ``j`` is ``h_ij = ||p_i - p_j||^2 - D^2`` and the
-barrier of robot ``i`` and a wall segment is ``h = dist(p_i, segment)^2 - r^2``. Both are convex
-in the positions, so their tangent at ``p`` is a lower bound: ``h(p + u dt) >= h(p) + dt grad(h)
+The pairwise barrier of robots ``i`` and ``j`` is ``h_ij = ||p_i - p_j||^2 - D^2``, the barrier
+of robot ``i`` and a wall segment is ``h = dist(p_i, segment)^2 - r^2`` and that of robot ``i``
+and a keep-out disc ``(c, R)`` is ``h = ||p_i - c||^2 - R^2``. All are convex in the positions, so their tangent at ``p`` is a lower bound: ``h(p + u dt) >= h(p) + dt grad(h)
 . u``. The constraint ``-grad(h) . u <= gamma h`` therefore gives ``h(p + u dt) >= (1 - gamma
 dt) h(p)``: with ``gamma dt <= 1`` the discrete-time step can never leave the safe set. This
 module computes gradients, barrier values, which constraints can bind at all, and the exact
@@ -16,6 +16,7 @@ import functools
 import numpy as np
 
 __all__ = [
+    "check_keep_out",
     "check_walls",
     "max_binding_distance",
     "next_step_violations",
@@ -48,6 +49,38 @@ def check_walls(walls: object) -> np.ndarray:
     if not np.all(np.isfinite(array)):
         bad = int(np.flatnonzero(~np.isfinite(array).all(axis=(1, 2)))[0])
         raise ValueError(f"wall {bad} has a non-finite endpoint: {array[bad].tolist()}")
+    return array
+
+
+def check_keep_out(keep_out: object, n_robots: int) -> np.ndarray | None:
+    """Return ``keep_out`` as ``(n_robots, K, 3)`` discs ``(cx, cy, radius)`` per robot.
+
+    Rows with radius ``<= 0`` or NaN are padding: they come back as ``(0, 0, 0)`` whatever
+    their centre, so every used row has radius ``> 0``. ``None`` when no row is used. Raises
+    ``ValueError`` naming the problem; the caller wraps it in its own error class.
+    """
+    try:
+        array = np.array(keep_out, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"keep_out must be a float array of shape ({n_robots}, K, 3), got {keep_out!r:.80}"
+        ) from None
+    if array.ndim != 3 or array.shape[0] != n_robots or array.shape[2] != 3:
+        raise ValueError(
+            f"keep_out must have shape ({n_robots}, K, 3) (discs (cx, cy, radius) per robot), "
+            f"got {array.shape}"
+        )
+    used = array[..., 2] > 0
+    bad = used & ~np.isfinite(array).all(axis=2)
+    if bad.any():
+        robot, row = (int(index[0]) for index in np.nonzero(bad))
+        raise ValueError(
+            f"keep_out[{robot}, {row}] is a disc with a non-finite centre or radius: "
+            f"{array[robot, row].tolist()}"
+        )
+    if not used.any():
+        return None
+    array[~used] = 0.0
     return array
 
 
@@ -107,13 +140,16 @@ def next_step_violations(
     distance2: np.ndarray,
     walls: np.ndarray | None,
     wall_distance: float,
+    keep_out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Robots whose step ``p + u dt`` breaks or worsens a safety distance, ``(n_robots,)`` bool.
 
-    A pair (or robot and wall) is at fault when after the step it is closer than its safety
-    distance *and* closer than it is now: a pair that starts too close may stay or separate.
-    All pairs ``(upper_i, upper_j)`` are checked (``offsets = p_i - p_j`` and ``distance2`` of
-    the current step are passed in), so this does not rely on the neighbour pruning.
+    A pair (or robot and wall, or robot and keep-out disc) is at fault when after the step it
+    is closer than its safety distance *and* closer than it is now: a pair that starts too
+    close may stay or separate. All pairs ``(upper_i, upper_j)`` are checked (``offsets = p_i
+    - p_j`` and ``distance2`` of the current step are passed in), and all walls and discs, so
+    this does not rely on the neighbour pruning or the slots. ``keep_out`` is ``(n_robots, K,
+    3)`` as :func:`check_keep_out` returns it (the true radii; padding rows have radius 0).
     """
     bad = np.zeros(positions.shape[0], dtype=bool)
     if upper_i.size:
@@ -128,6 +164,13 @@ def next_step_violations(
         _, before2 = segment_geometry(positions, walls)
         _, after2 = segment_geometry(positions + u * dt, walls)
         faulty = (after2 < wall_distance**2) & (after2 < before2 - 1e-12)
+        bad |= faulty.any(axis=1)
+    if keep_out is not None:
+        before = positions[:, None, :] - keep_out[..., :2]
+        after = before + dt * u[:, None, :]
+        before2 = np.einsum("rkc,rkc->rk", before, before)
+        after2 = np.einsum("rkc,rkc->rk", after, after)
+        faulty = (after2 < keep_out[..., 2] ** 2) & (after2 < before2 - 1e-12)
         bad |= faulty.any(axis=1)
     return bad
 

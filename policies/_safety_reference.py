@@ -1,8 +1,9 @@
 """Reference safety filter: the same barrier QP written in cvxpy with Parameters (DPP).
 
 Slow and plain on purpose: every pair (or, decentralized, every ordered pair with half the
-budget) and every robot-wall pair gets a row, nothing is pruned or slotted. The problem is
-built once per wall count and re-solved with new parameter values, the way cvxpy's DPP guide
+budget), every robot-wall pair and every robot's used keep-out disc gets a row (walls and discs
+with the whole budget in both modes), nothing is pruned or slotted. The problem is built once
+per wall count and disc row count and re-solved with new parameter values, the way cvxpy's DPP guide
 recommends, so it doubles as the "cvxpy with parameters" peer in ``bench/safety.py``.
 """
 
@@ -15,7 +16,7 @@ try:
 except ImportError as error:  # pragma: no cover - optional extra
     raise ImportError("the cvxpy reference needs cvxpy: pip install 'teamdfa[sim]'") from error
 
-from ._safety_geometry import check_walls, segment_geometry
+from ._safety_geometry import check_keep_out, check_walls, segment_geometry
 from .safety import SafetyConfig
 
 __all__ = ["CvxpySafetyFilter"]
@@ -37,7 +38,7 @@ class CvxpySafetyFilter:
         self.solver = solver
         self.status = "unsolved"
         """cvxpy status of the latest solve."""
-        self._problems: dict[int, tuple] = {}
+        self._problems: dict[tuple[int, int], tuple] = {}
         if config.mode == "centralized":
             self._first, self._second = np.triu_indices(n_robots, 1)
         else:
@@ -45,14 +46,23 @@ class CvxpySafetyFilter:
             self._first, self._second = first, second
 
     def filter(
-        self, positions: np.ndarray, u_nom: np.ndarray, walls: np.ndarray | None = None
+        self,
+        positions: np.ndarray,
+        u_nom: np.ndarray,
+        walls: np.ndarray | None = None,
+        keep_out: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Filtered commands ``(n_robots, 2)``; a failed solve returns zeros (stop all)."""
+        """Filtered commands ``(n_robots, 2)``; a failed solve returns zeros (stop all).
+
+        ``walls`` and ``keep_out`` as in :meth:`teamdfa.policies.safety.SafetyFilter.solve`.
+        """
         cfg = self.config
         positions = np.asarray(positions, dtype=float)
         walls = None if walls is None else check_walls(walls)
+        keep_out = None if keep_out is None else check_keep_out(keep_out, self.n_robots)
         n_walls = 0 if walls is None else walls.shape[0]
-        problem, u, parameters = self._problem(n_walls)
+        n_discs = 0 if keep_out is None else keep_out.shape[1]
+        problem, u, parameters = self._problem(n_walls, n_discs)
         offsets = positions[self._first] - positions[self._second]
         share = 1.0 if cfg.mode == "centralized" else 0.5
         parameters["u_nom"].value = np.asarray(u_nom, dtype=float)
@@ -66,6 +76,13 @@ class CvxpySafetyFilter:
             parameters["wall_budget"].value = self._budget(
                 distance2.ravel(), cfg.effective_wall_distance
             )
+        if n_discs:
+            # Padding rows (radius 0) become the inert row 0 . u <= 0.
+            used = (keep_out[..., 2] > 0).ravel()
+            disc_offsets = (positions[:, None, :] - keep_out[..., :2]).reshape(-1, 2)
+            budget = self._budget((disc_offsets**2).sum(axis=1), keep_out[..., 2].ravel())
+            parameters["disc_gradient"].value = np.where(used[:, None], -2.0 * disc_offsets, 0.0)
+            parameters["disc_budget"].value = np.where(used, budget, 0.0)
         try:
             problem.solve(solver=self.solver, warm_start=True)
         except cp.error.SolverError:
@@ -76,15 +93,15 @@ class CvxpySafetyFilter:
             return np.zeros((self.n_robots, 2))
         return np.array(u.value)
 
-    def _budget(self, distance2: np.ndarray, distance: float) -> np.ndarray:
+    def _budget(self, distance2: np.ndarray, distance: float | np.ndarray) -> np.ndarray:
         inflated = distance + self.config.margin
         return self.config.gamma * np.maximum(
             distance2 - inflated**2, np.minimum(distance2 - distance**2, 0.0)
         )
 
-    def _problem(self, n_walls: int) -> tuple:
-        if n_walls in self._problems:
-            return self._problems[n_walls]
+    def _problem(self, n_walls: int, n_discs: int) -> tuple:
+        if (n_walls, n_discs) in self._problems:
+            return self._problems[n_walls, n_discs]
         n, cfg = self.n_robots, self.config
         u = cp.Variable((n, 2))
         parameters = {
@@ -110,10 +127,18 @@ class CvxpySafetyFilter:
                 cp.sum(cp.multiply(parameters["wall_gradient"], u[robots]), axis=1)
                 <= parameters["wall_budget"]
             )
+        if n_discs:
+            robots = np.repeat(np.arange(n), n_discs)
+            parameters["disc_gradient"] = cp.Parameter((n * n_discs, 2))
+            parameters["disc_budget"] = cp.Parameter(n * n_discs)
+            constraints.append(
+                cp.sum(cp.multiply(parameters["disc_gradient"], u[robots]), axis=1)
+                <= parameters["disc_budget"]
+            )
         if cfg.v_max is not None:
             constraints += [u <= cfg.v_max, u >= -cfg.v_max]
         problem = cp.Problem(cp.Minimize(cp.sum_squares(u - parameters["u_nom"])), constraints)
         if not problem.is_dpp():  # pragma: no cover - guards the formulation
             raise RuntimeError("the reference safety QP is not DPP: it would be re-canonicalized")
-        self._problems[n_walls] = (problem, u, parameters)
-        return self._problems[n_walls]
+        self._problems[n_walls, n_discs] = (problem, u, parameters)
+        return self._problems[n_walls, n_discs]

@@ -1,20 +1,24 @@
 """Control-barrier-function safety filter for single-integrator robot teams (OSQP, exact 2-D).
 
 Each step the filter returns the command closest to the nominal one that keeps every pair of
-robots at least ``safe_distance`` apart and every robot ``wall_distance`` from every wall:
+robots at least ``safe_distance`` apart, every robot ``wall_distance`` from every wall, and
+every robot outside each of its own keep-out discs:
 
     min_u  sum_i ||u_i - u_nom,i||^2
     s.t.   -2 (p_i - p_j) . (u_i - u_j) <= gamma h_ij,   h_ij = ||p_i - p_j||^2 - D^2
            -2 (p_i - c_iw) . u_i        <= gamma h_iw,   h_iw = ||p_i - c_iw||^2 - r^2
+           -2 (p_i - c_ik) . u_i        <= gamma h_ik,   h_ik = ||p_i - c_ik||^2 - R_ik^2
            |u_i|_inf <= v_max
 
-with ``c_iw`` the point of wall segment ``w`` closest to robot ``i``. This is the barrier
+with ``c_iw`` the point of wall segment ``w`` closest to robot ``i``, and ``(c_ik, R_ik)`` the
+centre and radius of robot ``i``'s keep-out disc ``k`` (``keep_out[i, k]``; a disc constrains
+only the robots whose rows list it). This is the barrier
 certificate of Wang, Ames and Egerstedt, "Safety barrier certificates for collisions-free
 multirobot systems", IEEE T-RO 2017, in the form the Robotarium uses (Wilson et al. 2020). The
 barriers are convex, so the same inequality is a *discrete-time* barrier: a step ``p += u dt``
 with ``gamma dt <= 1`` gives ``h(p + u dt) >= (1 - gamma dt) h(p) >= 0`` (see
-``_safety_geometry``). ``D`` and ``r`` are the configured distances plus a small ``margin`` that
-absorbs the solver tolerance.
+``_safety_geometry``). ``D``, ``r`` and ``R_ik`` are the configured distances and the disc radii
+plus a small ``margin`` that absorbs the solver tolerance.
 
 Solving (centralized): the OSQP problem is set up once and each step only its matrix entries,
 bounds and linear term are updated, warm-started, and the status checked.
@@ -29,27 +33,32 @@ bounds and linear term are updated, warm-started, and the status checked.
 * ``mode="decentralized"``: each robot solves for its own 2 velocities with its
   ``max_neighbors`` nearest bindable neighbours, taking half of each pair's budget
   (``-2 d_ij . u_i <= gamma h_ij / 2``), as in the Robotarium's decentralized certificate; the
-  two halves add up to the centralized constraint, so safety is kept. The ``n`` small QPs are
-  independent, and each has 2 variables, so each is solved *exactly* without a solver: the
-  optimum is the nominal command, its projection onto one constraint line, or a crossing of
-  two lines, whichever is closest among the feasible ones
+  two halves add up to the centralized constraint, so safety is kept. Walls and keep-out discs
+  are static, so their rows keep the whole budget. The ``n`` small QPs are independent, and
+  each has 2 variables, so each is solved *exactly* without a solver: the optimum is the
+  nominal command, its projection onto one constraint line, or a crossing of two lines,
+  whichever is closest among the feasible ones
   (:func:`~teamdfa.policies._safety_geometry.project_onto_halfplanes`), vectorised over the
   team. An empty polygon is an exact infeasibility verdict for that robot. (As one
   block-diagonal OSQP problem the slowest robot set the iteration count for all: at 50 robots
   the median step took 160 ADMM iterations, and some steps with feasible QPs hit the
   iteration limit and stopped the team.)
 
-The centralized per-robot wall slot rows join the pattern the first time walls are given (one
-rebuild) and stay: without walls they would be inert rows that still cost every ADMM iteration
-and refactorisation.
+Walls and keep-out discs are obstacles of one robot each: per robot, its ``max_walls`` nearest
+bindable walls and ``max_keep_out`` nearest bindable discs get obstacle slot rows (pruned like
+the pairs). The centralized wall slots join the pattern the first time walls are given, the
+disc slots the first time discs are (one rebuild each), and both stay: without obstacles they
+would be inert rows that still cost every ADMM iteration and refactorisation.
 
 Fallback: a solve that is not ``solved``, or a command that would bring a pair (or a robot and
-a wall) below its distance and closer than now (checked on *all* pairs, after every solve), is
-replaced by a safe stop and reported in the result's ``status``; no exception is raised for a
-bad state, only for malformed input (:class:`SafetyError`). ``fallback="stop_all"`` stops every
-robot (positions unchanged, always safe); ``"stop_component"`` stops the robots of each group
-of interacting robots that contains a violated constraint and keeps the others' commands when
-they pass the check (otherwise all stop).
+a wall, or a robot and one of its discs) below its distance and closer than now (checked on
+*all* pairs, walls and discs, after every solve), is replaced by a safe stop and reported in
+the result's ``status``; no exception is raised for a bad state (a robot inside one of its
+discs must move outward, or is stopped), only for malformed input (:class:`SafetyError`).
+``fallback="stop_all"`` stops every robot (positions unchanged, always safe);
+``"stop_component"`` stops the robots of each group of interacting robots that contains a
+violated constraint and keeps the others' commands when they pass the check (otherwise all
+stop).
 """
 
 from __future__ import annotations
@@ -62,6 +71,7 @@ from typing import Literal
 import numpy as np
 
 from ._safety_geometry import (
+    check_keep_out,
     check_walls,
     max_binding_distance,
     next_step_violations,
@@ -117,6 +127,8 @@ class SafetyConfig:
     """Decentralized mode: pair slots per robot (nearest bindable neighbours first)."""
     max_walls: int = 4
     """Wall slots per robot (nearest bindable walls first)."""
+    max_keep_out: int = 4
+    """Keep-out disc slots per robot (nearest bindable discs first, by distance to the rim)."""
     skin: float = 0.1
     """Centralized mode: extra radius of the neighbour list, so its pattern (and the OSQP
     factorisation structure) survives many steps; ``inf`` = all pairs, never rebuilt. Every
@@ -157,7 +169,8 @@ class SafetyConfig:
                 f"SafetyConfig.gamma * dt must be <= 1 for discrete-time safety, got "
                 f"{self.gamma} * {self.dt} = {self.gamma * self.dt}"
             )
-        for name, low in (("max_neighbors", 1), ("max_walls", 0), ("max_iter", 1)):
+        limits = (("max_neighbors", 1), ("max_walls", 0), ("max_keep_out", 0), ("max_iter", 1))
+        for name, low in limits:
             value = getattr(self, name)
             if not isinstance(value, int) or value < low:
                 raise SafetyError(f"SafetyConfig.{name} must be an integer >= {low}, got {value!r}")
@@ -217,7 +230,8 @@ class SafetyResult:
     stopped: np.ndarray
     """``(n_robots,)`` bool: robots whose command the fallback set to zero."""
     n_constraints: int
-    """Barrier rows with finite bounds in this solve (pairs or pair slots, plus walls)."""
+    """Barrier rows with finite bounds in this solve (pairs or pair slots, plus walls and
+    keep-out discs)."""
     n_active: int
     """Barrier and box rows active at the returned command."""
     iterations: int
@@ -227,8 +241,8 @@ class SafetyResult:
     solver_time_s: float
     """Wall time spent in OSQP's update and solve (decentralized: in the exact solve)."""
     rebuilt: bool
-    """Whether this call had to set the OSQP problem up (first call, walls given for the first
-    time, or neighbour list outgrown in centralized mode)."""
+    """Whether this call had to set the OSQP problem up (first call, walls or keep-out discs
+    given for the first time, or neighbour list outgrown in centralized mode)."""
     n_dropped: int
     """Decentralized mode: bindable pairs that found no slot (``max_neighbors`` too small)."""
 
@@ -276,11 +290,14 @@ class SafetyFilter:
         self._box_upper = np.full(n_box, cfg.v_max or 0.0)
         self._box_values = np.ones(n_box)
         self._slots = min(cfg.max_neighbors, self.n_robots - 1)
-        # Wall slot rows join the pattern the first time walls are given (and then stay):
-        # without walls they would be inert rows that still cost every ADMM iteration.
-        self._wall_slot_count = 0
-        self._no_wall_values = np.zeros(0)
-        self._no_wall_upper = np.zeros(0)
+        # Wall (disc) slot rows join the pattern the first time walls (discs) are given, and
+        # then stay: without obstacles they would be inert rows that still cost every ADMM
+        # iteration. Per robot its wall slots come first, then its disc slots.
+        self._wall_width = 0
+        self._disc_width = 0
+        self._obstacle_slot_count = 0
+        self._no_obstacle_values = np.zeros(0)
+        self._no_obstacle_upper = np.zeros(0)
         self._box_robots = np.repeat(np.arange(self.n_robots), 2)[:n_box]
         self._qp: FixedPatternQP | None = None
         self._infeasible_robots = np.zeros(self.n_robots, dtype=bool)
@@ -293,16 +310,25 @@ class SafetyFilter:
 
     # ------------------------------------------------------------------ public API
     def filter(
-        self, positions: np.ndarray, u_nom: np.ndarray, walls: np.ndarray | None = None
+        self,
+        positions: np.ndarray,
+        u_nom: np.ndarray,
+        walls: np.ndarray | None = None,
+        keep_out: np.ndarray | None = None,
     ) -> np.ndarray:
         """Safe commands ``(n_robots, 2)`` for ``positions (n_robots, 2)`` and ``u_nom``.
 
-        ``walls``: optional ``(n_walls, 2, 2)`` segment endpoints. See :meth:`solve`.
+        ``walls``: optional ``(n_walls, 2, 2)`` segment endpoints; ``keep_out``: optional
+        ``(n_robots, K, 3)`` discs per robot. See :meth:`solve`.
         """
-        return self.solve(positions, u_nom, walls).u
+        return self.solve(positions, u_nom, walls, keep_out).u
 
     def solve(
-        self, positions: np.ndarray, u_nom: np.ndarray, walls: np.ndarray | None = None
+        self,
+        positions: np.ndarray,
+        u_nom: np.ndarray,
+        walls: np.ndarray | None = None,
+        keep_out: np.ndarray | None = None,
     ) -> SafetyResult:
         """Filter ``u_nom`` and return the command with its statistics.
 
@@ -310,27 +336,41 @@ class SafetyFilter:
             positions: ``(n_robots, 2)`` robot centres.
             u_nom: ``(n_robots, 2)`` nominal velocity commands.
             walls: optional ``(n_walls, 2, 2)`` wall segments (the count may change per call).
+            keep_out: optional ``(n_robots, K, 3)`` keep-out discs: row ``keep_out[i, k] = (cx,
+                cy, radius)`` is a disc that robot ``i``'s centre must stay outside of (it
+                constrains no other robot). Rows with radius ``<= 0`` or NaN are unused
+                padding, so robots may have different disc counts; ``K`` may change per call.
+                The barrier is ``||p_i - c||^2 - (radius + margin)^2`` with the walls' margin
+                band. A robot already inside a disc is made to move outward, or is stopped by
+                the fallback when it cannot.
 
         Returns:
             A :class:`SafetyResult`; never raises for an unsafe or infeasible state.
 
         Raises:
-            SafetyError: for malformed input (shape, non-finite values).
+            SafetyError: for malformed input (shape, non-finite values; for ``keep_out`` a
+                wrong shape, or a used disc with a non-finite centre or radius).
         """
         start = time.perf_counter()
-        positions, u_nom, walls = self._check_input(positions, u_nom, walls)
+        positions, u_nom, walls, keep_out = self._check_input(positions, u_nom, walls, keep_out)
         pairs = self._pair_geometry(positions)
         wall_slots = self._wall_geometry(positions, walls)
+        disc_slots = self._disc_geometry(positions, keep_out)
         rows: _Rows | None = None
         solver_status, iterations, solver_time, rebuilt, n_dropped = "skipped", 0, 0.0, False, 0
-        if not (pairs.bindable.any() or (wall_slots is not None and wall_slots.valid.any())):
+        if not (
+            pairs.bindable.any()
+            or (wall_slots is not None and wall_slots.valid.any())
+            or (disc_slots is not None and disc_slots.valid.any())
+        ):
             # Every barrier row is redundant: the QP is separable and its solution is the clip.
             u, solved = self._clip(u_nom), True
         else:
             if self.config.mode == "centralized":
-                rows, rebuilt = self._centralized_rows(pairs, wall_slots)
+                rows, rebuilt = self._centralized_rows(pairs, wall_slots, disc_slots)
             else:
-                rows, n_dropped = self._decentralized_rows(positions, pairs, wall_slots)
+                obstacles = _join_slots((wall_slots, disc_slots))
+                rows, n_dropped = self._decentralized_rows(positions, pairs, obstacles)
             nominal = self._clip(u_nom)
             if rows.satisfied_by(nominal):
                 # The box-clipped nominal command minimises the objective over the box and
@@ -351,7 +391,7 @@ class SafetyFilter:
         status = "unconstrained" if solver_status == "skipped" else "solved"
         if not solved:
             status = "fallback_infeasible" if "infeasible" in solver_status else "fallback_solver"
-        elif self._unsafe(positions, u, pairs, walls).any():
+        elif self._unsafe(positions, u, pairs, walls, keep_out).any():
             status, solved = "fallback_unsafe", False
         if solved:
             stopped = np.zeros(self.n_robots, dtype=bool)
@@ -360,7 +400,9 @@ class SafetyFilter:
                 n_active += int(np.count_nonzero(np.abs(u) >= self.config.v_max - _ROW_TOLERANCE))
         else:
             infeasible = status == "fallback_infeasible"
-            u, stopped = self._fallback(positions, u, pairs, walls, rows, u_nom, infeasible)
+            u, stopped = self._fallback(
+                positions, u, pairs, walls, keep_out, rows, u_nom, infeasible
+            )
             n_active = 0
         result = SafetyResult(
             u=u,
@@ -381,8 +423,8 @@ class SafetyFilter:
 
     # ------------------------------------------------------------------ helpers
     def _check_input(
-        self, positions: object, u_nom: object, walls: object
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        self, positions: object, u_nom: object, walls: object, keep_out: object
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
         arrays = []
         for name, value in (("positions", positions), ("u_nom", u_nom)):
             array = np.asarray(value, dtype=float)
@@ -402,7 +444,12 @@ class SafetyFilter:
                 raise SafetyError(str(error)) from None
             if walls.shape[0] == 0:
                 walls = None
-        return arrays[0], arrays[1], walls
+        if keep_out is not None:
+            try:
+                keep_out = check_keep_out(keep_out, self.n_robots)
+            except ValueError as error:
+                raise SafetyError(str(error)) from None
+        return arrays[0], arrays[1], walls, keep_out
 
     def _pair_geometry(self, positions: np.ndarray) -> _Pairs:
         cfg = self.config
@@ -434,54 +481,62 @@ class SafetyFilter:
             distance2 - inflated * inflated, np.minimum(h_true, 0)
         )
 
-    def _wall_geometry(self, positions: np.ndarray, walls: np.ndarray | None) -> _WallSlots | None:
+    def _wall_geometry(
+        self, positions: np.ndarray, walls: np.ndarray | None
+    ) -> _ObstacleSlots | None:
         """Per robot the ``max_walls`` nearest bindable walls, as fixed slots ``(n, W)``."""
-        n, slots = self.n_robots, self.config.max_walls
-        if walls is None or slots == 0:
+        if walls is None or self.config.max_walls == 0:
             return None
-        offsets = np.zeros((n, slots, 2))
-        budget = np.zeros((n, slots))
-        valid = np.zeros((n, slots), dtype=bool)
-        wall_offsets, distance2 = segment_geometry(positions, walls)
-        wall_budget = self._budget(
-            distance2, self._wall_distance, self.config.effective_wall_distance
-        )
-        bindable = ~pair_redundant(
-            wall_budget, 2.0 * np.abs(wall_offsets).sum(axis=2), self.config.v_max
-        )
-        if bindable.any():
-            keyed = np.where(bindable, distance2, np.inf)
-            take = min(slots, walls.shape[0])
-            order = np.argsort(keyed, axis=1, kind="stable")[:, :take]
-            robots = np.arange(n)[:, None]
-            offsets[:, :take] = wall_offsets[robots, order]
-            budget[:, :take] = wall_budget[robots, order]
-            valid[:, :take] = bindable[robots, order]
-        return _WallSlots(offsets=offsets, budget=budget, valid=valid)
+        offsets, distance2 = segment_geometry(positions, walls)
+        budget = self._budget(distance2, self._wall_distance, self.config.effective_wall_distance)
+        bindable = ~pair_redundant(budget, 2.0 * np.abs(offsets).sum(axis=2), self.config.v_max)
+        return _nearest_slots(offsets, budget, bindable, distance2, self.config.max_walls)
 
-    def _wall_values(self, wall_slots: _WallSlots | None) -> tuple[np.ndarray, np.ndarray]:
-        """Entries and upper bounds of the wall slot rows (unused slots: zero, infinite)."""
-        if wall_slots is None:
-            return self._no_wall_values, self._no_wall_upper
-        upper = np.where(wall_slots.valid, wall_slots.budget, OSQP_INFINITY)
-        return (-2.0 * wall_slots.offsets).ravel(), upper.ravel()
+    def _disc_geometry(
+        self, positions: np.ndarray, keep_out: np.ndarray | None
+    ) -> _ObstacleSlots | None:
+        """Per robot the ``max_keep_out`` nearest bindable discs (by distance to the rim)."""
+        if keep_out is None or self.config.max_keep_out == 0:
+            return None
+        offsets = positions[:, None, :] - keep_out[..., :2]
+        distance2 = np.einsum("rkc,rkc->rk", offsets, offsets)
+        radius = keep_out[..., 2]
+        budget = self._budget(distance2, radius + self.config.margin, radius)
+        bindable = (radius > 0) & ~pair_redundant(
+            budget, 2.0 * np.abs(offsets).sum(axis=2), self.config.v_max
+        )
+        rim = np.sqrt(distance2) - radius
+        return _nearest_slots(offsets, budget, bindable, rim, self.config.max_keep_out)
+
+    def _obstacle_values(self, obstacles: _ObstacleSlots | None) -> tuple[np.ndarray, np.ndarray]:
+        """Entries and upper bounds of the obstacle slot rows (unused slots: zero, infinite)."""
+        if obstacles is None:
+            return self._no_obstacle_values, self._no_obstacle_upper
+        upper = np.where(obstacles.valid, obstacles.budget, OSQP_INFINITY)
+        return (-2.0 * obstacles.offsets).ravel(), upper.ravel()
 
     # ---- centralized
-    def _centralized_rows(self, pairs: _Pairs, wall_slots: _WallSlots | None) -> tuple:
+    def _centralized_rows(
+        self,
+        pairs: _Pairs,
+        wall_slots: _ObstacleSlots | None,
+        disc_slots: _ObstacleSlots | None,
+    ) -> tuple:
         bindable = pairs.bindable
         rebuilt = False
         if (
             self._qp is None
-            or self._walls_missing(wall_slots)
+            or self._obstacles_missing(wall_slots, disc_slots)
             or (self._pattern_row[bindable] < 0).any()
         ):
-            self._build_centralized(pairs, wall_slots is not None)
+            self._build_centralized(pairs, wall_slots is not None, disc_slots is not None)
             rebuilt = True
         selected = self._pattern_pairs
         gradient = 2.0 * pairs.offsets.take(selected, axis=0)
         used = bindable.take(selected)
         pair_upper = np.where(used, pairs.budget.take(selected), OSQP_INFINITY)
-        wall_values, wall_upper = self._wall_values(wall_slots)
+        obstacles = self._pattern_slots(wall_slots, disc_slots)
+        obstacle_values, obstacle_upper = self._obstacle_values(obstacles)
         rows = _Rows(
             centralized=True,
             first=self._upper_i.take(selected),
@@ -489,22 +544,38 @@ class SafetyFilter:
             pair_offsets=pairs.offsets.take(selected, axis=0),
             pair_upper=pair_upper,
             pair_used=used,
-            walls=wall_slots,
+            obstacles=obstacles,
             gamma=self.config.gamma,
             values=np.concatenate(
                 [
                     np.concatenate([-gradient, gradient], axis=1).ravel(),
-                    wall_values,
+                    obstacle_values,
                     self._box_values,
                 ]
             ),
-            upper=np.concatenate([pair_upper, wall_upper, self._box_upper]),
-            wall_slot_count=self._wall_slot_count,
+            upper=np.concatenate([pair_upper, obstacle_upper, self._box_upper]),
+            obstacle_slot_count=self._obstacle_slot_count,
             box_robots=self._box_robots,
         )
         return rows, rebuilt
 
-    def _build_centralized(self, pairs: _Pairs, with_walls: bool) -> None:
+    def _pattern_slots(
+        self, wall_slots: _ObstacleSlots | None, disc_slots: _ObstacleSlots | None
+    ) -> _ObstacleSlots | None:
+        """This call's obstacle slots in the pattern's layout, ``None`` when it has none.
+
+        A family the pattern holds but this call lacks (walls given before, not now) fills its
+        slots with unused rows.
+        """
+        if wall_slots is None and disc_slots is None:
+            return None
+        if wall_slots is None and self._wall_width:
+            wall_slots = _ObstacleSlots.unused(self.n_robots, self._wall_width)
+        if disc_slots is None and self._disc_width:
+            disc_slots = _ObstacleSlots.unused(self.n_robots, self._disc_width)
+        return _join_slots((wall_slots, disc_slots))
+
+    def _build_centralized(self, pairs: _Pairs, with_walls: bool, with_discs: bool) -> None:
         cfg = self.config
         radius = cfg.binding_distance + cfg.skin
         in_list = pairs.bindable | (pairs.distance2 <= radius * radius)
@@ -514,8 +585,9 @@ class SafetyFilter:
         pair_rows = np.repeat(np.arange(n_pairs), 4)
         pair_cols = np.stack([2 * i, 2 * i + 1, 2 * j, 2 * j + 1], axis=1).ravel()
         previous = None if self._qp is None else self._qp.last_solution()
-        old_rows, old_walls = self._pattern_row.copy(), self._wall_slot_count
-        self._setup_qp(n_pairs, pair_rows, pair_cols, with_walls)
+        old_rows = self._pattern_row.copy()
+        old_walls, old_discs = self._wall_width, self._disc_width
+        self._setup_qp(n_pairs, pair_rows, pair_cols, with_walls, with_discs)
         self._pattern_pairs = selected
         self._pattern_row[:] = -1
         self._pattern_row[selected] = np.arange(n_pairs)
@@ -530,15 +602,24 @@ class SafetyFilter:
         carried = np.zeros(self._qp.n_rows)
         kept = old_rows[selected]
         carried[:n_pairs][kept >= 0] = y[kept[kept >= 0]]
-        old_pairs = len(y) - old_walls - len(self._box_values)
-        if old_walls == self._wall_slot_count:
-            carried[n_pairs : n_pairs + old_walls] = y[old_pairs : old_pairs + old_walls]
-        carried[len(carried) - len(self._box_values) :] = y[old_pairs + old_walls :]
+        # Obstacle duals per robot (wall slots, then disc slots): a family that was in the
+        # old pattern keeps its duals, one that just joined starts at zero.
+        n, walls, width = self.n_robots, self._wall_width, self._wall_width + self._disc_width
+        old_width = old_walls + old_discs
+        old_pairs = len(y) - n * old_width - len(self._box_values)
+        old_obstacles = y[old_pairs : old_pairs + n * old_width].reshape(n, old_width)
+        obstacles = np.zeros((n, width))
+        if old_walls == walls:
+            obstacles[:, :walls] = old_obstacles[:, :old_walls]
+        if old_discs == self._disc_width:
+            obstacles[:, walls:] = old_obstacles[:, old_walls:]
+        carried[n_pairs : n_pairs + n * width] = obstacles.ravel()
+        carried[len(carried) - len(self._box_values) :] = y[old_pairs + n * old_width :]
         self._qp.warm_start(x, carried)
 
     # ---- decentralized
     def _decentralized_rows(
-        self, positions: np.ndarray, pairs: _Pairs, wall_slots: _WallSlots | None
+        self, positions: np.ndarray, pairs: _Pairs, obstacles: _ObstacleSlots | None
     ) -> tuple:
         n = self.n_robots
         partners, valid, n_dropped = self._neighbour_slots(pairs)
@@ -553,11 +634,11 @@ class SafetyFilter:
             pair_offsets=offsets,
             pair_upper=pair_upper,
             pair_used=valid,
-            walls=wall_slots,
+            obstacles=obstacles,
             gamma=self.config.gamma,
             values=np.zeros(0),  # no OSQP problem: solved exactly per robot
             upper=pair_upper.ravel(),
-            wall_slot_count=0 if wall_slots is None else wall_slots.valid.size,
+            obstacle_slot_count=0 if obstacles is None else obstacles.valid.size,
             box_robots=self._box_robots,
         )
         return rows, n_dropped
@@ -575,12 +656,12 @@ class SafetyFilter:
         normals = [-2.0 * rows.pair_offsets[:, :width]]
         bounds = [rows.pair_upper[:, :width]]
         valid = [used[:, :width]]
-        if rows.walls is not None:
-            walls = rows.walls
-            width = _used_width(walls.valid)
-            normals.append(-2.0 * walls.offsets[:, :width])
-            bounds.append(walls.budget[:, :width])
-            valid.append(walls.valid[:, :width])
+        if rows.obstacles is not None:
+            obstacles = rows.obstacles
+            width = _used_width(obstacles.valid)
+            normals.append(-2.0 * obstacles.offsets[:, :width])
+            bounds.append(obstacles.budget[:, :width])
+            valid.append(obstacles.valid[:, :width])
         if self.config.v_max is not None:
             normals.append(np.broadcast_to(_BOX_NORMALS, (n, 4, 2)))
             bounds.append(np.full((n, 4), float(self.config.v_max)))
@@ -616,28 +697,43 @@ class SafetyFilter:
         return partners, valid, n_dropped
 
     # ---- shared pieces
-    def _walls_missing(self, wall_slots: _WallSlots | None) -> bool:
-        """Whether walls are given but the pattern has no wall slot rows yet."""
-        return wall_slots is not None and self._wall_slot_count == 0
+    def _obstacles_missing(
+        self, wall_slots: _ObstacleSlots | None, disc_slots: _ObstacleSlots | None
+    ) -> bool:
+        """Whether walls (discs) are given but the pattern has no wall (disc) slot rows yet."""
+        return (wall_slots is not None and self._wall_width == 0) or (
+            disc_slots is not None and self._disc_width == 0
+        )
 
     def _setup_qp(
-        self, n_pair_rows: int, pair_rows: np.ndarray, pair_cols: np.ndarray, with_walls: bool
+        self,
+        n_pair_rows: int,
+        pair_rows: np.ndarray,
+        pair_cols: np.ndarray,
+        with_walls: bool,
+        with_discs: bool,
     ) -> None:
-        """Set the OSQP problem up: pair rows, then wall slots (if any), then the velocity box."""
+        """Set the OSQP problem up: pair rows, then obstacle slots (if any), then the box.
+
+        Wall (disc) slots join when ``with_walls`` (``with_discs``) and stay once joined.
+        """
         n = self.n_robots
-        with_walls = with_walls or self._wall_slot_count > 0
-        wall_slots = self.config.max_walls if with_walls else 0
-        self._wall_slot_count = n * wall_slots
-        self._no_wall_values = np.zeros(2 * self._wall_slot_count)
-        self._no_wall_upper = np.full(self._wall_slot_count, OSQP_INFINITY)
-        wall_rows = n_pair_rows + np.repeat(np.arange(n * wall_slots), 2)
-        wall_cols = (2 * np.repeat(np.arange(n), wall_slots)[:, None] + np.arange(2)).ravel()
+        if with_walls:
+            self._wall_width = self.config.max_walls
+        if with_discs:
+            self._disc_width = self.config.max_keep_out
+        width = self._wall_width + self._disc_width
+        self._obstacle_slot_count = n * width
+        self._no_obstacle_values = np.zeros(2 * self._obstacle_slot_count)
+        self._no_obstacle_upper = np.full(self._obstacle_slot_count, OSQP_INFINITY)
+        obstacle_rows = n_pair_rows + np.repeat(np.arange(n * width), 2)
+        obstacle_cols = (2 * np.repeat(np.arange(n), width)[:, None] + np.arange(2)).ravel()
         n_box = len(self._box_values)
-        box_first = n_pair_rows + n * wall_slots
+        box_first = n_pair_rows + n * width
         pattern = (
             2 * n,
-            np.concatenate([pair_rows, wall_rows, box_first + np.arange(n_box)]),
-            np.concatenate([pair_cols, wall_cols, np.arange(n_box)]),
+            np.concatenate([pair_rows, obstacle_rows, box_first + np.arange(n_box)]),
+            np.concatenate([pair_cols, obstacle_cols, np.arange(n_box)]),
             box_first + n_box,
         )
         if self._qp is None:
@@ -652,7 +748,12 @@ class SafetyFilter:
         return u.copy() if v_max is None else np.minimum(np.maximum(u, -v_max), v_max)
 
     def _unsafe(
-        self, positions: np.ndarray, u: np.ndarray, pairs: _Pairs, walls: np.ndarray | None
+        self,
+        positions: np.ndarray,
+        u: np.ndarray,
+        pairs: _Pairs,
+        walls: np.ndarray | None,
+        keep_out: np.ndarray | None,
     ) -> np.ndarray:
         cfg = self.config
         return next_step_violations(
@@ -666,6 +767,7 @@ class SafetyFilter:
             pairs.distance2,
             walls,
             cfg.effective_wall_distance,
+            keep_out,
         )
 
     def _fallback(
@@ -674,6 +776,7 @@ class SafetyFilter:
         u: np.ndarray,
         pairs: _Pairs,
         walls: np.ndarray | None,
+        keep_out: np.ndarray | None,
         rows: _Rows | None,
         u_nom: np.ndarray,
         infeasible: bool,
@@ -688,13 +791,13 @@ class SafetyFilter:
             culprits = self._infeasible_robots.copy() if infeasible else np.zeros(n, dtype=bool)
             clipped = np.where(culprits[:, None], 0.0, self._clip(u))
             culprits |= rows.violating_robots(clipped) | self._unsafe(
-                positions, clipped, pairs, walls
+                positions, clipped, pairs, walls, keep_out
             )
             if not culprits.any():
                 return stop_all
             stopped = _components_touching(n, rows.interaction_edges(), culprits)
             kept = np.where(stopped[:, None], 0.0, u)
-            if self._unsafe(positions, kept, pairs, walls).any():
+            if self._unsafe(positions, kept, pairs, walls, keep_out).any():
                 return stop_all
             return kept, stopped
         if not self._box_values.size:
@@ -706,7 +809,7 @@ class SafetyFilter:
         else:
             clipped = self._clip(u) if np.all(np.isfinite(u)) else np.zeros((n, 2))
             culprits = rows.violating_robots(clipped) | self._unsafe(
-                positions, clipped, pairs, walls
+                positions, clipped, pairs, walls, keep_out
             )
         if not culprits.any():
             return stop_all
@@ -723,7 +826,7 @@ class SafetyFilter:
             return stop_all
         kept = outcome.x.reshape(n, 2).copy()
         kept[stopped] = 0.0
-        if self._unsafe(positions, kept, pairs, walls).any():
+        if self._unsafe(positions, kept, pairs, walls, keep_out).any():
             return stop_all
         return kept, stopped
 
@@ -732,7 +835,7 @@ def cvxpy_reference(n_robots: int, config: SafetyConfig | None = None, **options
     """The same QP written in cvxpy with Parameters (DPP): a slow, plain reference.
 
     Builds ``teamdfa.policies._safety_reference.CvxpySafetyFilter`` (needs ``cvxpy``); every
-    pair and every wall gets a row, nothing is pruned. ``options`` go to its constructor
+    pair, every wall and every used keep-out disc gets a row, nothing is pruned. ``options`` go to its constructor
     (``n_walls``, ``solver``).
     """
     from ._safety_reference import CvxpySafetyFilter
@@ -752,12 +855,18 @@ class _Pairs:
 
 
 @dataclass(frozen=True)
-class _WallSlots:
-    """Wall rows per robot: ``offsets (n, W, 2)`` = p - closest point, ``budget``, ``valid``."""
+class _ObstacleSlots:
+    """Obstacle rows per robot (walls, keep-out discs): ``offsets (n, W, 2)`` = p - closest
+    obstacle point (a wall's nearest point, a disc's centre), ``budget``, ``valid``."""
 
     offsets: np.ndarray
     budget: np.ndarray
     valid: np.ndarray
+
+    @classmethod
+    def unused(cls, n: int, width: int) -> _ObstacleSlots:
+        """``width`` slots per robot, none of them used."""
+        return cls(np.zeros((n, width, 2)), np.zeros((n, width)), np.zeros((n, width), bool))
 
 
 @dataclass(frozen=True)
@@ -775,35 +884,37 @@ class _Rows:
     pair_offsets: np.ndarray  # S + (2,), p_first - p_second
     pair_upper: np.ndarray  # S
     pair_used: np.ndarray  # S, bool
-    walls: _WallSlots | None
+    obstacles: _ObstacleSlots | None
     gamma: float
     values: np.ndarray  # centralized: entries of A in pattern order (decentralized: empty)
     upper: np.ndarray  # all row upper bounds
-    wall_slot_count: int  # wall rows in the pattern (n * max_walls), used or not
+    obstacle_slot_count: int  # obstacle rows in the pattern (n * slot width), used or not
     box_robots: np.ndarray  # robot of each velocity-box row
 
     @property
     def n_finite(self) -> int:
-        walls = 0 if self.walls is None else np.count_nonzero(self.walls.valid)
-        return int(np.count_nonzero(self.pair_used) + walls)
+        obstacles = 0 if self.obstacles is None else np.count_nonzero(self.obstacles.valid)
+        return int(np.count_nonzero(self.pair_used) + obstacles)
 
     def slacks(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Upper bound minus left-hand side of used pair rows and wall rows (< 0: violated)."""
+        """Upper bound minus left-hand side of used pair and obstacle rows (< 0: violated)."""
         relative = u[self.first] - u[self.second] if self.centralized else u[self.first]
         pair_lhs = -2.0 * np.einsum("...k,...k->...", self.pair_offsets, relative)
         pair_slack = np.where(self.pair_used, self.pair_upper - pair_lhs, np.inf)
-        if self.walls is None:
+        if self.obstacles is None:
             return pair_slack, np.zeros((0, 0))
-        wall_lhs = -2.0 * np.einsum("rsk,rk->rs", self.walls.offsets, u)
-        wall_slack = np.where(self.walls.valid, self.walls.budget - wall_lhs, np.inf)
-        return pair_slack, wall_slack
+        obstacle_lhs = -2.0 * np.einsum("rsk,rk->rs", self.obstacles.offsets, u)
+        obstacle_slack = np.where(
+            self.obstacles.valid, self.obstacles.budget - obstacle_lhs, np.inf
+        )
+        return pair_slack, obstacle_slack
 
     def violating_robots(self, u: np.ndarray) -> np.ndarray:
         """``(n,)`` bool: robots in a row that ``u`` violates by more than the tolerance."""
-        pair_slack, wall_slack = self.slacks(u)
+        pair_slack, obstacle_slack = self.slacks(u)
         bad = np.zeros(u.shape[0], dtype=bool)
-        if wall_slack.size:
-            bad |= (wall_slack < -_ROW_TOLERANCE).any(axis=1)
+        if obstacle_slack.size:
+            bad |= (obstacle_slack < -_ROW_TOLERANCE).any(axis=1)
         violated = pair_slack < -_ROW_TOLERANCE
         bad[self.first[violated]] = True
         bad[self.second[violated]] = True
@@ -811,40 +922,70 @@ class _Rows:
 
     def satisfied_by(self, u: np.ndarray) -> bool:
         """Whether ``u`` meets every used row exactly (no tolerance)."""
-        pair_slack, wall_slack = self.slacks(u)
-        return bool((pair_slack >= 0).all() and (wall_slack >= 0).all())
+        pair_slack, obstacle_slack = self.slacks(u)
+        return bool((pair_slack >= 0).all() and (obstacle_slack >= 0).all())
 
     def active_count(self, u: np.ndarray) -> int:
-        pair_slack, wall_slack = self.slacks(u)
+        pair_slack, obstacle_slack = self.slacks(u)
         return int(
             np.count_nonzero(pair_slack <= _ROW_TOLERANCE)
-            + np.count_nonzero(wall_slack <= _ROW_TOLERANCE)
+            + np.count_nonzero(obstacle_slack <= _ROW_TOLERANCE)
         )
 
     def robots_of_rows(self, selected: np.ndarray) -> np.ndarray:
-        """``(n,)`` bool: robots touched by the selected rows (pair, wall, box order)."""
-        n_pairs, n_walls = self.pair_used.size, self.wall_slot_count
+        """``(n,)`` bool: robots touched by the selected rows (pair, obstacle, box order)."""
+        n_pairs, n_obstacles = self.pair_used.size, self.obstacle_slot_count
         bad = np.zeros(self.box_robots.size // 2, dtype=bool)
         pair_rows = selected[:n_pairs].reshape(self.pair_used.shape)
         bad[self.first[pair_rows]] = True
         bad[self.second[pair_rows]] = True
-        if n_walls:
-            bad |= selected[n_pairs : n_pairs + n_walls].reshape(bad.size, -1).any(axis=1)
-        bad[self.box_robots[selected[n_pairs + n_walls :]]] = True
+        if n_obstacles:
+            obstacle_rows = selected[n_pairs : n_pairs + n_obstacles]
+            bad |= obstacle_rows.reshape(bad.size, -1).any(axis=1)
+        bad[self.box_robots[selected[n_pairs + n_obstacles :]]] = True
         return bad
 
     def without_robots(self, stopped: np.ndarray) -> np.ndarray:
         """Upper bounds with every barrier row of the ``stopped`` robots made infinite."""
         upper = self.upper.copy()
-        n_pairs = self.pair_used.size
+        n_pairs, n_obstacles = self.pair_used.size, self.obstacle_slot_count
         pair_rows = (stopped[self.first] | stopped[self.second]).ravel()
         upper[:n_pairs][pair_rows] = OSQP_INFINITY
-        wall_rows = np.repeat(stopped, self.wall_slot_count // stopped.size)
-        upper[n_pairs : n_pairs + self.wall_slot_count][wall_rows] = OSQP_INFINITY
+        obstacle_rows = np.repeat(stopped, n_obstacles // stopped.size)
+        upper[n_pairs : n_pairs + n_obstacles][obstacle_rows] = OSQP_INFINITY
         return upper
 
     def interaction_edges(self) -> tuple[np.ndarray, np.ndarray]:
         return self.first[self.pair_used], self.second[self.pair_used]
+
+
+def _nearest_slots(
+    offsets: np.ndarray, budget: np.ndarray, bindable: np.ndarray, key: np.ndarray, slots: int
+) -> _ObstacleSlots:
+    """Per robot its ``slots`` bindable obstacles of smallest ``key`` (arrays ``(n, m)``)."""
+    n, m = key.shape
+    chosen = _ObstacleSlots.unused(n, slots)
+    if bindable.any():
+        keyed = np.where(bindable, key, np.inf)
+        take = min(slots, m)
+        order = np.argsort(keyed, axis=1, kind="stable")[:, :take]
+        robots = np.arange(n)[:, None]
+        chosen.offsets[:, :take] = offsets[robots, order]
+        chosen.budget[:, :take] = budget[robots, order]
+        chosen.valid[:, :take] = bindable[robots, order]
+    return chosen
+
+
+def _join_slots(parts: tuple[_ObstacleSlots | None, ...]) -> _ObstacleSlots | None:
+    """The given slot families side by side per robot (``None`` when none is given)."""
+    given = [part for part in parts if part is not None]
+    if len(given) <= 1:
+        return given[0] if given else None
+    return _ObstacleSlots(
+        offsets=np.concatenate([part.offsets for part in given], axis=1),
+        budget=np.concatenate([part.budget for part in given], axis=1),
+        valid=np.concatenate([part.valid for part in given], axis=1),
+    )
 
 
 def _used_width(used: np.ndarray) -> int:

@@ -368,3 +368,228 @@ def test_config_is_frozen_and_json_friendly():
     with pytest.raises(dataclasses.FrozenInstanceError):
         config.gamma = 1.0  # type: ignore[misc]
     assert SafetyConfig(**json.loads(json.dumps(dataclasses.asdict(config)))) == config
+
+
+# ---------------------------------------------------------------------- keep-out discs
+def _disc_gaps(positions: np.ndarray, keep_out: np.ndarray) -> np.ndarray:
+    """``(n, K)`` distance from each robot to the rim of each of its discs (+inf: unused row)."""
+    distance = np.linalg.norm(positions[:, None, :] - keep_out[..., :2], axis=2)
+    used = np.nan_to_num(keep_out[..., 2], nan=0.0) > 0
+    return np.where(used, distance - keep_out[..., 2], np.inf)
+
+
+def _discs_near(positions: np.ndarray, rng: np.random.Generator, k: int) -> np.ndarray:
+    """``k`` discs per robot, each just outside it (gap 0 to 0.2), padded rows mixed in."""
+    n = len(positions)
+    angle = rng.uniform(0, 2 * np.pi, (n, k))
+    radius = rng.uniform(0.05, 0.4, (n, k))
+    reach = radius + rng.uniform(0.0, 0.2, (n, k))
+    centres = positions[:, None, :] + reach[..., None] * np.stack(
+        [np.cos(angle), np.sin(angle)], axis=2
+    )
+    padding = rng.random((n, k)) < 0.2
+    radius = np.where(padding, rng.choice([0.0, -1.0, np.nan], (n, k)), radius)
+    return np.concatenate([centres, radius[..., None]], axis=2)
+
+
+@settings(max_examples=16, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    scene=dense_scenes(min_robots=1, max_robots=6),
+    n_discs=st.integers(1, 6),
+    mode=st.sampled_from(MODES),
+    fallback=st.sampled_from(["stop_all", "stop_component"]),
+)
+def test_no_robot_ever_enters_its_keep_out_discs(scene, n_discs, mode, fallback):
+    positions, seed = scene
+    rng = np.random.default_rng(seed)
+    n = len(positions)
+    keep_out = _discs_near(positions, rng, n_discs)
+    # A disc of robot 0 that robot 1 starts outside of too, shared by both.
+    if n > 1 and _disc_gaps(positions[1:2], keep_out[:1, :1])[0, 0] > 0:
+        keep_out = np.concatenate([keep_out, keep_out[:1, :1].repeat(n, axis=0)], axis=1)
+        keep_out[2:, -1, 2] = np.nan
+    assert (_disc_gaps(positions, keep_out) >= 0).all()
+    config = dataclasses.replace(CONFIG, mode=mode, fallback=fallback)
+    safety = SafetyFilter(n, config)
+    # Every robot heads for the centre of one of its discs (at twice the speed limit).
+    targets = keep_out[np.arange(n), rng.integers(0, keep_out.shape[1], n), :2]
+    for step in range(40):
+        u_nom = 2 * config.v_max * (targets - positions + rng.normal(0, 0.1, (n, 2)))
+        # K changes from call to call: extra padding rows on every other step.
+        padded = np.concatenate([keep_out, np.zeros((n, step % 2, 3))], axis=1)
+        result = safety.solve(positions, u_nom, keep_out=padded)
+        positions = positions + result.u * config.dt
+        assert _disc_gaps(positions, keep_out).min() >= -1e-6, (step, result.status)
+        assert _min_pair_distance(positions) >= 2 * RADIUS - 1e-6, (step, result.status)
+
+
+@settings(max_examples=20, deadline=None)
+@given(n=st.integers(1, 8), seed=st.integers(0, 2**31 - 1), mode=st.sampled_from(MODES))
+def test_nominal_command_that_respects_the_discs_is_returned_unchanged(n, seed, mode):
+    rng = np.random.default_rng(seed)
+    positions = np.stack([np.arange(n) * 3.0, rng.uniform(-1, 1, n)], axis=1)
+    heading = rng.uniform(0, 2 * np.pi, n)
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)
+    radius = rng.uniform(0.1, 0.4, n)
+    # A bindable disc right behind each robot (it drives within 60 degrees of straight away
+    # from it), and a far one ahead.
+    behind = positions - (radius + 0.05)[:, None] * direction
+    ahead = positions + (radius + 1.0)[:, None] * direction
+    keep_out = np.stack(
+        [np.column_stack([behind, radius]), np.column_stack([ahead, radius])], axis=1
+    )
+    turn = heading + rng.uniform(-np.pi / 3, np.pi / 3, n)
+    u_nom = (
+        rng.uniform(0.05, 1.0, (n, 1))
+        * CONFIG.v_max
+        * np.column_stack([np.cos(turn), np.sin(turn)])
+    )
+    safety = SafetyFilter(n, dataclasses.replace(CONFIG, mode=mode))
+    result = safety.solve(positions, u_nom, keep_out=keep_out)
+    np.testing.assert_array_equal(result.u, u_nom)
+    assert result.status == "unconstrained" and not result.fell_back
+    assert result.n_constraints >= n  # the discs behind can bind: their rows were checked
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    scene=dense_scenes(max_robots=7, spread=0.8),
+    n_discs=st.integers(1, 4),
+    mode=st.sampled_from(MODES),
+    with_walls=st.booleans(),
+)
+def test_osqp_agrees_with_cvxpy_reference_with_keep_out_discs(scene, n_discs, mode, with_walls):
+    positions, seed = scene
+    rng = np.random.default_rng(seed)
+    n = len(positions)
+    config = dataclasses.replace(
+        CONFIG, mode=mode, eps_abs=1e-7, eps_rel=1e-7, max_neighbors=11, max_keep_out=n_discs
+    )
+    walls = _box_walls(0.9) if with_walls else None
+    keep_out = _discs_near(positions, rng, n_discs)
+    # Straight at the first disc, so its row binds whenever it is a used one.
+    u_nom = 2 * config.v_max * (keep_out[:, 0, :2] - positions) + rng.normal(0, 0.2, (n, 2))
+    result = SafetyFilter(n, config).solve(positions, u_nom, walls, keep_out)
+    reference = cvxpy_reference(n, config)
+    expected = reference.filter(positions, u_nom, walls, keep_out)
+    assert reference.status == "optimal"
+    assert result.status in ("solved", "unconstrained") and result.n_dropped == 0
+    np.testing.assert_allclose(result.u, expected, atol=1e-3)
+
+
+def test_disc_rows_join_the_pattern_once_and_agree_with_cvxpy_along_a_trajectory():
+    """Discs join with one rebuild, K may change, walls join later; the answer stays exact."""
+    config = dataclasses.replace(CONFIG, eps_abs=1e-7, eps_rel=1e-7)
+    positions = np.array([[0.0, 0.0], [0.25, 0.0], [-0.6, 0.3]])
+    u_nom = np.array([[0.5, 0.1], [-0.5, 0.0], [0.5, 0.2]])
+    discs = np.array([[[0.5, 0.05, 0.2]], [[0.0, -0.4, 0.25]], [[-0.2, 0.5, 0.15]]])
+    walls = np.array([[[-2.0, 0.45], [2.0, 0.45]]])
+    safety = SafetyFilter(3, config)
+    reference = cvxpy_reference(3, config)
+    assert safety.solve(positions, u_nom).status == "solved"
+    base_rows = safety._qp.n_rows
+    calls = [
+        (None, discs, True),  # discs first appear: their slots join
+        (None, np.concatenate([discs, np.full((3, 2, 3), np.nan)], axis=1), False),
+        (None, None, False),  # slots stay without discs
+        (walls, discs, True),  # walls join after the discs
+        (walls, discs * [1, 1, 0], False),  # all rows padding: no discs
+    ]
+    for walls_now, keep_out, rebuilt in calls:
+        result = safety.solve(positions, u_nom, walls_now, keep_out)
+        assert result.rebuilt == rebuilt and result.status == "solved"
+        expected = reference.filter(positions, u_nom, walls_now, keep_out)
+        np.testing.assert_allclose(result.u, expected, atol=1e-3)
+    assert safety._qp.n_rows - base_rows == 3 * (config.max_keep_out + config.max_walls)
+    for _ in range(30):
+        u = safety.filter(positions, u_nom, walls, discs)
+        np.testing.assert_allclose(u, reference.filter(positions, u_nom, walls, discs), atol=1e-3)
+        positions = positions + u * config.dt
+    assert (_disc_gaps(positions, discs) >= 0).all()
+    assert _disc_gaps(positions, discs)[0, 0] < 0.01  # robot 0 pressed against its disc
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_disc_of_one_robot_does_not_constrain_another(mode):
+    # Robot 0 drives at a disc and stops at its rim; robot 1 drives straight through it.
+    config = dataclasses.replace(CONFIG, mode=mode, eps_abs=1e-7, eps_rel=1e-7)
+    disc = [1.5, 1.0, 0.5]
+    keep_out = np.array([[disc], [[0.0, 0.0, np.nan]]])
+    positions = np.array([[0.0, 1.0], [1.5, -0.5]])
+    u_nom = np.array([[0.5, 0.0], [0.0, 0.5]])
+    safety = SafetyFilter(2, config)
+    closest = np.inf
+    for _ in range(120):
+        result = safety.solve(positions, u_nom, keep_out=keep_out)
+        assert not result.fell_back
+        np.testing.assert_allclose(result.u[1], u_nom[1], atol=1e-5)
+        positions = positions + result.u * config.dt
+        closest = min(closest, float(np.linalg.norm(positions[1] - disc[:2])))
+    assert closest < 0.05 and positions[1, 1] > 2.0  # robot 1 crossed the disc's centre
+    gap = np.linalg.norm(positions[0] - disc[:2]) - disc[2]
+    assert 0 <= gap < 0.01  # robot 0 stopped at the rim
+
+
+@pytest.mark.parametrize(
+    ("keep_out", "match"),
+    [
+        (np.zeros((2, 3)), r"keep_out must have shape \(2, K, 3\)"),
+        (np.zeros((3, 1, 3)), r"keep_out must have shape \(2, K, 3\).*\(3, 1, 3\)"),
+        (np.zeros((2, 1, 2)), r"keep_out must have shape \(2, K, 3\)"),
+        ([[[np.nan, 0.0, 0.3]], [[0.0, 0.0, 0.0]]], r"keep_out\[0, 0\].*non-finite"),
+        ([[[0.0, 0.0, 0.0]], [[1.0, np.inf, 0.3]]], r"keep_out\[1, 0\].*non-finite"),
+        ([[[0.0, 0.0, np.inf]], [[0.0, 0.0, 0.0]]], r"keep_out\[0, 0\].*non-finite"),
+        ([[[0.0, 0.0, 0.3]], [[0.0, 0.0]]], "keep_out must be a float array"),
+    ],
+)
+def test_malformed_keep_out_names_keep_out(keep_out, match):
+    safety = SafetyFilter(2, CONFIG)
+    with pytest.raises(SafetyError, match=match) as caught:
+        safety.solve(np.zeros((2, 2)), np.zeros((2, 2)), keep_out=keep_out)
+    assert "\n" not in str(caught.value)
+
+
+def test_padding_rows_may_have_any_centre():
+    keep_out = np.array([[[np.nan, np.inf, 0.0], [np.nan, np.nan, np.nan], [5.0, 5.0, -1.0]]])
+    result = SafetyFilter(1, CONFIG).solve(np.zeros((1, 2)), np.ones((1, 2)), keep_out=keep_out)
+    assert result.status == "unconstrained" and result.n_constraints == 0
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("fallback", ["stop_all", "stop_component"])
+def test_robot_inside_a_disc_moves_out_or_stops_without_raising(mode, fallback):
+    config = dataclasses.replace(CONFIG, mode=mode, fallback=fallback)
+    positions = np.array([[0.0, 0.0], [2.0, 0.0]])
+    u_nom = np.array([[0.5, 0.0], [0.0, 0.5]])
+    # Just inside (0.29 from the centre of a 0.3 disc): pushed out at the barrier's rate.
+    shallow = np.array([[[0.29, 0.0, 0.3]], [[0.0, 0.0, 0.0]]])
+    result = SafetyFilter(2, config).solve(positions, u_nom, keep_out=shallow)
+    assert result.status == "solved"
+    after = positions + result.u * config.dt
+    assert _disc_gaps(after, shallow)[0, 0] > _disc_gaps(positions, shallow)[0, 0]
+    # Deep inside, or on the centre: leaving at that rate is beyond v_max, so a stop.
+    for centre in ([0.1, 0.0], [0.0, 0.0]):
+        deep = np.array([[[*centre, 0.3]], [[0.0, 0.0, 0.0]]])
+        result = SafetyFilter(2, config).solve(positions, u_nom, keep_out=deep)
+        assert result.status == "fallback_infeasible" and result.stopped[0]
+        np.testing.assert_array_equal(result.u[0], 0.0)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_next_step_check_catches_a_disc_the_slots_left_out(mode):
+    # No disc slots (max_keep_out=0): only the post-solve check sees the disc.
+    config = dataclasses.replace(CONFIG, mode=mode, max_keep_out=0, fallback="stop_component")
+    positions = np.array([[0.0, 0.0], [0.0, 3.0]])
+    u_nom = np.array([[0.5, 0.0], [0.5, 0.0]])
+    keep_out = np.array([[[0.32, 0.0, 0.3]], [[0.0, 0.0, 0.0]]])
+    result = SafetyFilter(2, config).solve(positions, u_nom, keep_out=keep_out)
+    assert result.status == "fallback_unsafe"
+    np.testing.assert_array_equal(result.u, 0.0)  # no QP rows at all: everyone stops
+    # With a pair row in play the stop is per component: robot 1 and its partner keep going.
+    positions = np.array([[0.0, 0.0], [0.0, 3.0], [0.0, 3.25]])
+    u_nom = np.array([[0.5, 0.0], [0.5, 0.0], [0.5, 0.0]])
+    keep_out = np.concatenate([keep_out, np.zeros((1, 1, 3))])
+    result = SafetyFilter(3, config).solve(positions, u_nom, keep_out=keep_out)
+    assert result.status == "fallback_unsafe"
+    np.testing.assert_array_equal(result.stopped, [True, False, False])
+    np.testing.assert_allclose(result.u[1:], u_nom[1:], atol=1e-4)
