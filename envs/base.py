@@ -469,6 +469,23 @@ class Scenario:
         """
         return np.zeros(0, dtype=np.int64)
 
+    def keep_out(self, fatal: np.ndarray) -> np.ndarray:
+        """Discs each robot must stay out of so that its own motion fires no fatal event.
+
+        Args:
+            fatal: ``(n_envs, n_agents, n_events)`` bool, the events each robot must keep
+                from happening (e.g. from its copy of the task automaton:
+                :func:`teamdfa.automata.fatal_events`).
+
+        Returns:
+            ``(n_envs, n_agents, K, 3)`` discs ``(centre x, centre y, radius)``, radius 0
+            in unused rows, computed from what the robots observe (never from hidden
+            state): the regions where robot ``r`` could fire a fatal event. For
+            :meth:`teamdfa.policies.safety.SafetyFilter.solve`'s ``keep_out``. This base
+            scenario knows no such region (``K = 0``).
+        """
+        return np.zeros((self.n_envs, self.n_agents, 0, 3))
+
     @staticmethod
     def _deepest(words: Sequence[Sequence[Sequence[str]]]) -> list[tuple[int, Sequence[str]]]:
         """Per copy, ``(robot, word)`` of the robot that has seen the most events."""

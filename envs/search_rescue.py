@@ -411,6 +411,25 @@ class SearchRescue(Scenario):
         self._restaged(ids)
         return self.obs.copy()
 
+    def keep_out(self, fatal):
+        """Discs per robot (see :meth:`Scenario.keep_out`): a scout for which ``Target i
+        found`` is fatal stays out of the target's sensing disc, widened by
+        ``report_radius`` around its report while the target is hidden (the event fires on
+        every entry, found or not); a carrier for which ``Target i lifted`` is fatal stays
+        beyond ``attach_radius`` of the found target. ``(n_envs, n_agents, 2 T, 3)``."""
+        cfg = self.config
+        T = cfg.n_targets
+        scout = self.is_scout[None, :, None]
+        discs = np.zeros((self.n_envs, self.n_agents, 2 * T, 3))
+        found = self.found[..., None]
+        discs[:, :, :T, :2] = np.where(found, self.target_pos, self.report_pos)[:, None]
+        sensed = np.where(self.found, cfg.sensing_radius, cfg.sensing_radius + cfg.report_radius)
+        discs[:, :, :T, 2] = np.where(fatal[..., :T] & scout, sensed[:, None], 0.0)
+        graspable = (self.found & ~self.rescued)[:, None, :] & ~scout
+        discs[:, :, T:, :2] = self.target_pos[:, None]
+        discs[:, :, T:, 2] = np.where(fatal[..., T : 2 * T] & graspable, cfg.attach_radius, 0.0)
+        return discs
+
     def stage_events(self, env_ids, words) -> np.ndarray:
         """Replay the events of each copy's robot that has seen the most on its targets
         (see :meth:`Scenario.stage_events`): ``"Target i found"`` finds target i,

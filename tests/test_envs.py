@@ -7,7 +7,7 @@ import itertools
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 from teamdfa.envs import (
@@ -541,6 +541,56 @@ def test_search_rescue_reports_are_observed_and_a_scout_there_finds_the_target()
     assert result.events[:, 0, core.event_index("Target 1 found")][~core.found[:, 0]].size == 0
     with pytest.raises(EnvConfigError, match="report_radius"):
         make_scenario("search_rescue", report_radius=-0.1)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10**6), st.floats(0.0, 2 * np.pi), st.booleans())
+def test_search_rescue_keep_out_discs_bound_where_a_fatal_event_can_fire(seed, angle, found):
+    """A scout whose ``Target 2 found`` is fatal gets a disc around report 2 (widened by
+    ``report_radius`` while the target is hidden, its sensing disc once found): just
+    outside it the event cannot fire; carriers and other events get no disc."""
+    core = make_scenario("search_rescue", n_envs=1, seed=seed)
+    cfg, T = core.config, core.config.n_targets
+    found_2 = core.event_index("Target 2 found")
+    fatal = np.zeros((1, core.n_agents, len(core.event_names)), dtype=bool)
+    assert core.keep_out(fatal)[..., 2].max() == 0.0
+    fatal[:, :, found_2] = True
+    if found:
+        core.found[0, 1] = True
+    discs = core.keep_out(fatal)
+    assert discs.shape == (1, core.n_agents, 2 * T, 3)
+    used = discs[..., 2] > 0
+    assert used[0, core.is_scout].all(axis=0).tolist() == [False, True, False, False]
+    assert not used[0, ~core.is_scout].any()
+    centre, radius = discs[0, 0, 1, :2], discs[0, 0, 1, 2]
+    if found:
+        np.testing.assert_allclose(centre, core.target_pos[0, 1])
+        assert radius == cfg.sensing_radius
+    else:
+        np.testing.assert_allclose(centre, core.report_pos[0, 1])
+        assert radius == cfg.sensing_radius + cfg.report_radius
+    start = core.pos.copy()
+    start[0, 0] = centre + (radius + 0.01) * np.array([np.cos(angle), np.sin(angle)])
+    r = cfg.robot_radius
+    assume(np.all((start[0, 0] > r) & (start[0, 0] < np.array([cfg.width, cfg.height]) - r)))
+    assume(np.linalg.norm(start[0, 1:] - start[0, 0], axis=-1).min() > 2 * r)  # no push
+    core.physics.set_state(np.arange(1), start)
+    core._in_sense[:] = False  # the scout moved there: entering range would fire
+    result = core.step(np.zeros((1, core.n_agents, 2)), autoreset=False)
+    assert not result.events[0, 0, found_2]
+
+
+def test_search_rescue_keep_out_keeps_carriers_off_a_found_target_whose_lift_is_fatal():
+    core = make_scenario("search_rescue", n_envs=2, seed=0)
+    lifted_1 = core.event_index("Target 1 lifted")
+    fatal = np.zeros((2, core.n_agents, len(core.event_names)), dtype=bool)
+    fatal[..., lifted_1] = True
+    core.found[1, 0] = True  # copy 0: target 1 still hidden, nothing to grasp
+    radius = core.keep_out(fatal)[..., 2]
+    carriers = ~core.is_scout
+    assert not radius[0].any() and not radius[1, core.is_scout].any()
+    assert (radius[1, carriers, 2] == core.config.attach_radius).all()
+    assert not radius[1][:, [0, 1, 3]].any()
 
 
 # ------------------------------------------------------------------ rewards
