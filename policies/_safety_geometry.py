@@ -170,7 +170,10 @@ def next_step_violations(
         after = before + dt * u[:, None, :]
         before2 = np.einsum("rkc,rkc->rk", before, before)
         after2 = np.einsum("rkc,rkc->rk", after, after)
-        faulty = (after2 < keep_out[..., 2] ** 2) & (after2 < before2 - 1e-12)
+        # Inside a disc its row is "do not approach" (budget 0), met by OSQP only to its
+        # tolerance: a squared distance 1e-6 below the current one is solver noise, not an
+        # approach (it moves a robot 0.5 m from the centre by 1e-6 m).
+        faulty = (after2 < keep_out[..., 2] ** 2) & (after2 < before2 - 1e-6)
         bad |= faulty.any(axis=1)
     return bad
 

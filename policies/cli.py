@@ -81,6 +81,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="event sharing of the GRU copies instead of the checkpoint's own: or, own, "
         "relay, relay-flood (e.g. an or-trained policy run with relay)",
     )
+    evaluate.add_argument(
+        "--shield",
+        action="store_true",
+        help="keep each robot out of the regions where it could fire an event its copy of "
+        "the task automaton says is fatal (enforced by the safety filter)",
+    )
     evaluate.set_defaults(handler=_eval)
 
     rollout = subparsers.add_parser("rollout", help="run a policy from a natural-language command")
@@ -91,6 +97,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rollout.add_argument("--steps", type=int, default=400)
     rollout.add_argument("--seed", type=int, default=0)
     rollout.add_argument("--no-filter", action="store_true", help="disable the safety filter")
+    rollout.add_argument(
+        "--shield", action="store_true", help="add the task shield (see `teamdfa eval --shield`)"
+    )
     rollout.set_defaults(handler=_rollout)
 
 
@@ -206,7 +215,7 @@ def _eval(args: argparse.Namespace) -> int:
     scenario = scenarios.pop()
     output = Path(args.output or Path(checkpoints[0]) / "eval")
     labels = _labels(checkpoints, loaded)
-    kwargs = {"seed": args.seed}
+    kwargs = {"seed": args.seed, "shield": args.shield}
     if args.episodes is not None:
         kwargs["episodes"] = args.episodes
     reports, markdowns = {}, []
@@ -256,6 +265,7 @@ def _rollout(args: argparse.Namespace) -> int:
         max_steps=args.steps,
         seed=args.seed,
         safety=not args.no_filter,
+        shield=args.shield,
     )
     changes = stats.subtask_changes()
     data = {

@@ -104,6 +104,9 @@ class EvalRow:
     search-and-rescue's ordering constraints); None where no team-level spec applies."""
     aggregate: str = "or"
     """How the GRU copies shared events (``MAPPOConfig.aggregate``: or, relay, ...)."""
+    shield: bool = False
+    """Whether each robot's copy of the task automaton kept it out of the regions where it
+    could fire a fatal event (:class:`teamdfa.policies.rollout.TaskShield`)."""
 
 
 def evaluate_tasks(
@@ -119,12 +122,14 @@ def evaluate_tasks(
     env_overrides: dict | None = None,
     seed: int = 0,
     setting: str = "",
+    shield: bool = False,
 ) -> list[EvalRow]:
     """One :class:`EvalRow` per task: ``episodes`` episodes of the loaded checkpoint.
 
     Each episode draws a command of ``split`` for its task (multi-room: each robot the
     command of the room it starts in); the canonical command for a compiled GRU, which is
-    exact on the canonical embeddings only.
+    exact on the canonical embeddings only. ``shield``: the :class:`TaskShield` too, where
+    the filter is on and the task has a team automaton (the row's ``shield`` says).
     """
     cfg = loaded.config
     library = load_library()
@@ -150,6 +155,8 @@ def evaluate_tasks(
                 embeddings[b, r] = table[rng.integers(len(table))]
         reasoner = loaded.reasoner(env.event_names, event_drop=event_drop, seed=seed)
         safety_config = safety_config_for(env) if safety else None
+        spec = team_spec(task, cfg.scenario)
+        shielded = shield and safety and spec is not None
         stats = run_team(
             loaded.policy,
             reasoner,
@@ -159,7 +166,8 @@ def evaluate_tasks(
             seed=seed,
             conditioning=cfg.conditioning_input,
             safety=safety_config,
-            spec=team_spec(task, cfg.scenario),
+            spec=spec,
+            shield=shielded,
         )
         recovery = None
         if "Flag lost" in env.event_names and stats.event_counts is not None:
@@ -183,6 +191,7 @@ def evaluate_tasks(
                 event_drop=event_drop,
                 setting=setting,
                 aggregate=cfg.aggregate,
+                shield=shielded,
             )
         )
     return rows
@@ -391,46 +400,77 @@ def _robot_tasks(env, task_id: str, library) -> list[list[str]]:
 
 
 # ------------------------------------------------------------------ family reports
-def retrieve_flag_report(loaded, *, episodes: int = 20, seed: int = 0) -> dict[str, list[EvalRow]]:
+def retrieve_flag_report(
+    loaded, *, episodes: int = 20, seed: int = 0, shield: bool = False
+) -> dict[str, list[EvalRow]]:
     """Retrieve-the-flag tables (see the module docstring)."""
     tasks = list(loaded.task_ids)
     report = {
-        "success": evaluate_tasks(loaded, tasks, episodes=episodes, seed=seed),
-        "event_drop": evaluate_tasks(loaded, tasks, episodes=episodes, event_drop=0.2, seed=seed),
+        "success": evaluate_tasks(loaded, tasks, episodes=episodes, seed=seed, shield=shield),
+        "event_drop": evaluate_tasks(
+            loaded, tasks, episodes=episodes, event_drop=0.2, seed=seed, shield=shield
+        ),
         "flag_lost": evaluate_tasks(
             loaded,
             tasks,
             episodes=episodes,
             seed=seed,
+            shield=shield,
             env_overrides={"flag_lost_prob": 0.02},
             setting="flag_lost_prob=0.02",
         ),
-        "no_filter": evaluate_tasks(loaded, tasks, episodes=episodes, safety=False, seed=seed),
+        "no_filter": evaluate_tasks(
+            loaded, tasks, episodes=episodes, safety=False, seed=seed, shield=shield
+        ),
     }
     if loaded.config.distiller is not None:  # a compiled GRU knows the canonical commands only
         report["held_out"] = evaluate_tasks(
-            loaded, tasks, episodes=episodes, split="held_out", seed=seed
+            loaded, tasks, episodes=episodes, split="held_out", seed=seed, shield=shield
         )
     scaling = []
     for n in (3, 6, 9, 12):
         scaling += evaluate_tasks(
-            loaded, tasks[:1], episodes=episodes, n_robots=n, seed=seed, setting=f"N={n}"
+            loaded,
+            tasks[:1],
+            episodes=episodes,
+            n_robots=n,
+            seed=seed,
+            shield=shield,
+            setting=f"N={n}",
         )
     report["scaling"] = scaling
     return report
 
 
-def search_rescue_report(loaded, *, episodes: int = 20, seed: int = 0) -> dict[str, list[EvalRow]]:
+def search_rescue_report(
+    loaded, *, episodes: int = 20, seed: int = 0, shield: bool = False
+) -> dict[str, list[EvalRow]]:
     """Paper Tables I and II for the search-and-rescue families."""
     families = [f"sar/{f}" for f in ("either", "1-first", "2-first", "mutex")]
     return {
-        "table1_800": evaluate_tasks(loaded, families, episodes=episodes, max_steps=800, seed=seed),
-        "table1_250": evaluate_tasks(loaded, families, episodes=episodes, max_steps=250, seed=seed),
+        "table1_800": evaluate_tasks(
+            loaded, families, episodes=episodes, max_steps=800, seed=seed, shield=shield
+        ),
+        "table1_250": evaluate_tasks(
+            loaded, families, episodes=episodes, max_steps=250, seed=seed, shield=shield
+        ),
         "table2_held_out": evaluate_tasks(
-            loaded, families, episodes=episodes, max_steps=250, split="held_out", seed=seed
+            loaded,
+            families,
+            episodes=episodes,
+            max_steps=250,
+            split="held_out",
+            seed=seed,
+            shield=shield,
         ),
         "table2_event_drop": evaluate_tasks(
-            loaded, families, episodes=episodes, max_steps=250, event_drop=0.2, seed=seed
+            loaded,
+            families,
+            episodes=episodes,
+            max_steps=250,
+            event_drop=0.2,
+            seed=seed,
+            shield=shield,
         ),
         # The ceiling of each budget in this geometry: a scripted team on the true state.
         "oracle": [
@@ -441,7 +481,9 @@ def search_rescue_report(loaded, *, episodes: int = 20, seed: int = 0) -> dict[s
     }
 
 
-def multi_room_report(loaded, *, episodes: int = 500, seed: int = 0) -> dict[str, list[EvalRow]]:
+def multi_room_report(
+    loaded, *, episodes: int = 500, seed: int = 0, shield: bool = False
+) -> dict[str, list[EvalRow]]:
     """Success in each of the six initial configurations of the multi-room scenario."""
     rows = []
     for start in MULTI_ROOM_STARTS:
@@ -450,6 +492,7 @@ def multi_room_report(loaded, *, episodes: int = 500, seed: int = 0) -> dict[str
             ["multi-room"],
             episodes=episodes,
             seed=seed,
+            shield=shield,
             env_overrides={"start": start},
             setting=start,
         )
@@ -499,6 +542,7 @@ def write_report(report: dict[str, list[EvalRow]], directory: str | Path, name: 
         "contacts_per_1000",
         "inference_ms_per_robot",
         "safety",
+        "shield",
         "event_drop",
     ]
     parts = [f"# {name}\n"]

@@ -59,6 +59,7 @@ __all__ = [
     "RelayAggregator",
     "RolloutError",
     "SubtaskMap",
+    "TaskShield",
     "TeamReasoner",
     "deployment_overrides",
     "env_subtask_weights",
@@ -291,6 +292,8 @@ class TeamReasoner:
         self.levels = cfg.state_levels
         self.state: torch.Tensor | None = None
         self.projected: torch.Tensor | None = None
+        self.heard: np.ndarray | None = None
+        """``(B, N, n_env_events)`` the aggregated events of the last :meth:`step`."""
 
     @torch.no_grad()
     def project(self, embeddings: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -355,6 +358,7 @@ class TeamReasoner:
         """
         assert self.state is not None and self.projected is not None, "call reset first"
         heard = self.aggregate(np.asarray(events, dtype=bool), np.asarray(adjacency, dtype=bool))
+        self.heard = heard
         B, N = heard.shape[:2]
         bits = np.zeros((B, N, self.n_model_events), dtype=bool)
         bits[..., self._model_columns] = heard[..., self._env_columns]
@@ -724,6 +728,7 @@ def run_team(
     trace: bool = False,
     record: bool = False,
     spec=None,
+    shield: bool = False,
 ) -> EpisodeStats:
     """Run one episode in every copy of ``env`` with the policy, GRU copies and safety filter.
 
@@ -746,8 +751,15 @@ def run_team(
             alphabet's order, as the GRU copies do), and an episode succeeds only when the
             scenario's task is done *and* the automaton accepts (search-and-rescue's
             scenario cannot tell a rescue in the wrong order from the right one).
+        shield: also keep each robot out of the regions where it could fire an event its
+            copy of ``spec`` says is fatal (a :class:`TaskShield`, enforced by the safety
+            filter: needs ``safety`` and ``spec``). Without GRU copies (``reasoner``
+            None) the copies hear the OR over neighbours.
     """
     B, N = env.n_envs, env.n_agents
+    if shield and (safety is None or spec is None):
+        raise RolloutError("the task shield needs the safety filter and the task's automaton")
+    task_shield = TaskShield(spec, env.event_names, B, N) if shield else None
     obs = env.reset(seed=seed)
     if record:
         from teamdfa.envs.render import render_scenario
@@ -792,6 +804,7 @@ def run_team(
         velocity = action / norm * env.config.max_speed
         if filters is not None:
             start = time.perf_counter()
+            discs = None if task_shield is None else env.keep_out(task_shield.fatal())
             for b in np.flatnonzero(~done):
                 open_gates = env.gate_open[b] if len(env.gates) else np.zeros(0, bool)
                 segs = walls if walls is not None else None
@@ -802,7 +815,8 @@ def run_team(
                 # move with their current velocity, and a command acts one step later.
                 # The filter therefore certifies the command at the predicted positions.
                 predicted = env.pos[b] + env.vel[b] * env.config.dt
-                velocity[b] = filters[b].filter(predicted, velocity[b], segs)
+                keep_out = None if discs is None else discs[b]
+                velocity[b] = filters[b].filter(predicted, velocity[b], segs, keep_out=keep_out)
             filter_s += time.perf_counter() - start
         result = env.step(velocity / env.config.max_speed, autoreset=False)
         alive = ~done
@@ -822,6 +836,11 @@ def run_team(
         if reasoner is not None:
             reasoner.step(result.events, result.adjacency)
         inference_s += time.perf_counter() - start
+        if task_shield is not None:
+            heard = reasoner.heard if reasoner is not None else None
+            if heard is None:
+                heard = or_aggregate(result.events, result.adjacency)
+            task_shield.step(heard, alive)
         obs, adjacency = result.obs, result.adjacency
         if record and alive[0]:
             positions.append(env.pos[0].copy())
@@ -851,11 +870,10 @@ def run_team(
 
 
 class _SpecTracker:
-    """The team's task automaton, one state per copy, stepped on the events fired."""
+    """The task automaton, one state per copy (``shape (B,)``) or per copy and robot
+    (``(B, N)``), stepped on the events fired (or heard)."""
 
-    def __init__(self, spec, env_event_names, n_envs: int) -> None:
-        from teamdfa.automata.ops import live_mask
-
+    def __init__(self, spec, env_event_names, shape: int | tuple[int, ...]) -> None:
         self.table = np.asarray(spec.table)
         self.accepting = spec.accepting_mask()
         self.live = live_mask(spec)
@@ -865,18 +883,49 @@ class _SpecTracker:
             if name in spec.events and name != "No event"
         ]
         self.columns = [(e, c) for e, c in sorted(mapped)]  # the alphabet's order
-        self.state = np.full(n_envs, spec.initial, dtype=np.int64)
+        self.state = np.full(shape, spec.initial, dtype=np.int64)
 
     def step(self, fired: np.ndarray, alive: np.ndarray) -> np.ndarray:
-        """``fired (B, n_env_events)`` bool -> ``(B,)`` bool: accepting after the step."""
+        """``fired (*shape, n_env_events)`` bool, ``alive`` broadcastable to ``shape`` ->
+        ``shape`` bool: accepting after the step."""
         for event, column in self.columns:
-            hit = fired[:, column] & alive
+            hit = fired[..., column] & alive
             if hit.any():
                 self.state[hit] = self.table[self.state[hit], event]
         return self.accepting[self.state]
 
     def violated(self) -> np.ndarray:
         return ~self.live[self.state]
+
+
+class TaskShield:
+    """Each robot's copy of the task automaton, to keep it from firing a fatal event.
+
+    The automaton (the spec the GRU was verified against) steps on the same aggregated
+    events as the robot's GRU copy; :meth:`fatal` gives, per robot, the environment events
+    that would take its copy from a live state to a dead one
+    (:func:`teamdfa.automata.fatal_events`), and the scenario turns those into discs the
+    robot must stay out of (:meth:`teamdfa.envs.base.Scenario.keep_out`), which the QP
+    safety filter enforces as barriers (its ``keep_out``). Decentralized like the GRU: a
+    robot that has not yet heard an event keeps the older, often stricter, discs.
+    """
+
+    def __init__(self, spec, env_event_names: Sequence[str], n_envs: int, n_robots: int) -> None:
+        from teamdfa.automata import fatal_events
+
+        self.tracker = _SpecTracker(spec, env_event_names, (n_envs, n_robots))
+        fatal = fatal_events(spec)
+        self._fatal = np.zeros((spec.n_states, len(env_event_names)), dtype=bool)
+        for event, column in self.tracker.columns:
+            self._fatal[:, column] = fatal[:, event]
+
+    def fatal(self) -> np.ndarray:
+        """``(B, N, n_env_events)`` bool: the events each robot must keep from happening."""
+        return self._fatal[self.tracker.state]
+
+    def step(self, heard: np.ndarray, alive: np.ndarray) -> None:
+        """Step every robot's copy on ``heard (B, N, n_env_events)`` (copies ``alive (B,)``)."""
+        self.tracker.step(np.asarray(heard, dtype=bool), alive[:, None])
 
 
 def rollout_command(
@@ -891,6 +940,7 @@ def rollout_command(
     embedder=None,
     env_overrides: dict | None = None,
     record: bool = False,
+    shield: bool = False,
 ) -> EpisodeStats:
     """Run a trained policy checkpoint on a natural-language command.
 
@@ -901,7 +951,8 @@ def rollout_command(
     initial sub-task only through the scenario's task library entry that lists this
     command, else the scenario defaults. ``env_overrides`` adds scenario settings (e.g.
     ``{"flag_lost_prob": 0.005}`` for random disruptions); ``record`` keeps copy 0's
-    trajectory, events and frames (see :func:`run_team`).
+    trajectory, events and frames (see :func:`run_team`); ``shield`` adds the
+    :class:`TaskShield` of the command's library task (an error where it has none).
     """
     extra_overrides = dict(env_overrides or {})
     from .mappo import load_policy
@@ -925,6 +976,9 @@ def rollout_command(
     embeddings = np.broadcast_to(vector, (n_episodes, env.n_agents, vector.shape[-1]))
     reasoner = loaded.reasoner(env.event_names)
     safety_config = safety_config_for(env) if safety else None
+    spec = team_spec(task, cfg.scenario)
+    if shield and spec is None:
+        raise RolloutError(f"no task automaton for the shield: {command!r} is not a library task")
     return run_team(
         loaded.policy,
         reasoner,
@@ -936,7 +990,8 @@ def rollout_command(
         safety=safety_config,
         trace=True,
         record=record,
-        spec=team_spec(task, cfg.scenario),
+        spec=spec,
+        shield=shield,
     )
 
 

@@ -54,7 +54,8 @@ Fallback: a solve that is not ``solved``, or a command that would bring a pair (
 a wall, or a robot and one of its discs) below its distance and closer than now (checked on
 *all* pairs, walls and discs, after every solve), is replaced by a safe stop and reported in
 the result's ``status``; no exception is raised for a bad state (a robot inside one of its
-discs must move outward, or is stopped), only for malformed input (:class:`SafetyError`).
+discs may only keep from approaching its centre), only for malformed input
+(:class:`SafetyError`).
 ``fallback="stop_all"`` stops every robot (positions unchanged, always safe);
 ``"stop_component"`` stops the robots of each group of interacting robots that contains a
 violated constraint and keeps the others' commands when they pass the check (otherwise all
@@ -341,8 +342,8 @@ class SafetyFilter:
                 constrains no other robot). Rows with radius ``<= 0`` or NaN are unused
                 padding, so robots may have different disc counts; ``K`` may change per call.
                 The barrier is ``||p_i - c||^2 - (radius + margin)^2`` with the walls' margin
-                band. A robot already inside a disc is made to move outward, or is stopped by
-                the fallback when it cannot.
+                band. A robot already inside a disc may not approach its centre (any
+                command that does not is allowed: the row is always feasible).
 
         Returns:
             A :class:`SafetyResult`; never raises for an unsafe or infeasible state.
@@ -501,7 +502,11 @@ class SafetyFilter:
         offsets = positions[:, None, :] - keep_out[..., :2]
         distance2 = np.einsum("rkc,rkc->rk", offsets, offsets)
         radius = keep_out[..., 2]
-        budget = self._budget(distance2, radius + self.config.margin, radius)
+        # Inside a disc the row asks only that the robot not approach its centre (budget 0,
+        # always feasible), not that it leave at the barrier's rate: a disc marks where an
+        # event *may* fire, often conservatively, and a robot that starts in one (or whose
+        # disc appears around it) must be free to drive out, not be stopped with its team.
+        budget = np.maximum(self._budget(distance2, radius + self.config.margin, radius), 0.0)
         bindable = (radius > 0) & ~pair_redundant(
             budget, 2.0 * np.abs(offsets).sum(axis=2), self.config.v_max
         )

@@ -243,6 +243,11 @@ def test_cli_eval_compares_methods_side_by_side(tmp_path, capsys):
     assert main([*argv, "--json"]) == 0
     rows = json.loads((report / "r" / "multi_room.json").read_text())["configurations"]
     assert {r["aggregate"] for r in rows} == {"relay"}
+    # Multi-room has no team automaton (each robot follows its room's task): no shield.
+    argv = ["eval", runs[0], "--shield", "--episodes", "1", "-o", str(report / "s"), "--json"]
+    assert main(argv) == 0
+    rows = json.loads((report / "s" / "multi_room.json").read_text())["configurations"]
+    assert {r["shield"] for r in rows} == {False}
 
 
 def test_the_shipped_multi_room_policy_loads_and_solves_room_four():
@@ -320,3 +325,23 @@ def test_training_only_augmentations_are_left_out_of_evaluation():
     task = load_library()["multi-room/from-room-4"]
     evaluation = _task_env(cfg, task, episodes=4, max_steps=50)
     assert not evaluation.gate_open.any()
+
+
+def test_the_task_shield_keeps_the_shipped_policy_from_breaking_the_mutex():
+    """The shipped search-and-rescue policy breaks sar/mutex (a scout finds target 2 before
+    target 1 is rescued) in these episodes; behind the task shield it does not, and more
+    episodes succeed."""
+    from importlib.resources import files
+
+    from teamdfa.policies.evaluate import evaluate_tasks
+
+    loaded = load_policy(str(files("teamdfa.policies") / "pretrained" / "search-rescue"))
+    rows = {
+        shield: evaluate_tasks(
+            loaded, ["sar/mutex"], episodes=10, max_steps=800, seed=1, shield=shield
+        )[0]
+        for shield in (False, True)
+    }
+    assert rows[False].violated > 0 and not rows[False].shield
+    assert rows[True].violated == 0.0 and rows[True].shield
+    assert rows[True].success > rows[False].success and rows[True].contacts_per_1000 == 0.0

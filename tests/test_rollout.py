@@ -21,6 +21,7 @@ from teamdfa.policies.rollout import (
     env_subtask_weights,
     or_aggregate,
     run_team,
+    safety_config_for,
     scenario_roles,
     task_env_overrides,
 )
@@ -304,3 +305,29 @@ def test_success_needs_the_task_automaton_to_accept_the_teams_events(order):
         outcome[family] = (stats.success.all(), stats.violated.any())
     assert outcome["either"] == (True, False)
     assert outcome["1-first"] == ((True, False) if order == (0, 1) else (False, True))
+
+
+@pytest.mark.parametrize(
+    ("family", "order", "parallel"), [("1-first", (1, 0), False), ("mutex", (0, 1), True)]
+)
+def test_the_task_shield_keeps_a_team_from_breaking_its_task(family, order, parallel):
+    """A scripted team that rescues target 2 first (1-first), or whose scouts search both
+    targets at once (mutex), breaks the task; behind the task shield its robots are kept
+    out of the regions where the fatal event would fire, and nothing breaks. The shield
+    without the filter, or without an automaton, is an error."""
+    env = make_batched("search_rescue", n_envs=3, seed=4, layout_seed=1, max_steps=400)
+    spec = LIBRARY[f"sar/{family}"].dfa
+    runs = {}
+    for shield in (False, True):
+        runs[shield] = run_team(
+            OracleRescue(env, order, parallel_scouts=parallel), None, env, np.zeros((3, 4, 1)),
+            max_steps=400, seed=4, conditioning="none", safety=safety_config_for(env),
+            spec=spec, shield=shield,
+        )  # fmt: skip
+    assert runs[False].violated.all()
+    assert not runs[True].violated.any() and runs[True].collisions.sum() == 0
+    with pytest.raises(RolloutError, match="shield"):
+        run_team(
+            OracleRescue(env, order), None, env, np.zeros((3, 4, 1)), max_steps=1,
+            conditioning="none", spec=spec, shield=True,
+        )  # fmt: skip

@@ -557,22 +557,28 @@ def test_padding_rows_may_have_any_centre():
 
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("fallback", ["stop_all", "stop_component"])
-def test_robot_inside_a_disc_moves_out_or_stops_without_raising(mode, fallback):
+def test_robot_inside_a_disc_may_leave_but_not_approach_its_centre(mode, fallback):
+    """Inside a disc the row is ``-2 (p - c) . u <= 0``: always feasible, no stop; a command
+    straight at the centre loses its inward part, one leading out passes unchanged."""
     config = dataclasses.replace(CONFIG, mode=mode, fallback=fallback)
     positions = np.array([[0.0, 0.0], [2.0, 0.0]])
-    u_nom = np.array([[0.5, 0.0], [0.0, 0.5]])
-    # Just inside (0.29 from the centre of a 0.3 disc): pushed out at the barrier's rate.
-    shallow = np.array([[[0.29, 0.0, 0.3]], [[0.0, 0.0, 0.0]]])
-    result = SafetyFilter(2, config).solve(positions, u_nom, keep_out=shallow)
-    assert result.status == "solved"
-    after = positions + result.u * config.dt
-    assert _disc_gaps(after, shallow)[0, 0] > _disc_gaps(positions, shallow)[0, 0]
-    # Deep inside, or on the centre: leaving at that rate is beyond v_max, so a stop.
-    for centre in ([0.1, 0.0], [0.0, 0.0]):
-        deep = np.array([[[*centre, 0.3]], [[0.0, 0.0, 0.0]]])
-        result = SafetyFilter(2, config).solve(positions, u_nom, keep_out=deep)
-        assert result.status == "fallback_infeasible" and result.stopped[0]
-        np.testing.assert_array_equal(result.u[0], 0.0)
+    for centre in ([0.29, 0.0], [0.1, 0.0], [0.1, 0.05]):
+        disc = np.array([[[*centre, 0.3]], [[0.0, 0.0, 0.0]]])
+        inward = np.array([[0.5, 0.0], [0.0, 0.5]])  # robot 0 drives at the centre
+        result = SafetyFilter(2, config).solve(positions, inward, keep_out=disc)
+        assert result.status == "solved" and not result.stopped.any()
+        after = positions + result.u * config.dt
+        assert _disc_gaps(after, disc)[0, 0] >= _disc_gaps(positions, disc)[0, 0] - 1e-5
+        np.testing.assert_allclose(result.u[1], inward[1], atol=1e-4)
+        outward = np.array([[-0.5, 0.0], [0.0, 0.5]])
+        result = SafetyFilter(2, config).solve(positions, outward, keep_out=disc)
+        np.testing.assert_allclose(result.u, outward, atol=1e-4)
+    # On the centre itself every direction leads out.
+    disc = np.array([[[0.0, 0.0, 0.3]], [[0.0, 0.0, 0.0]]])
+    result = SafetyFilter(2, config).solve(
+        positions, np.array([[0.5, 0.0], [0.0, 0.5]]), keep_out=disc
+    )
+    assert result.status in ("solved", "unconstrained") and not result.stopped.any()
 
 
 @pytest.mark.parametrize("mode", MODES)
