@@ -486,6 +486,20 @@ class Scenario:
         """
         return np.zeros((self.n_envs, self.n_agents, 0, 3))
 
+    def _landmark_discs(
+        self, fatal: np.ndarray, centres: np.ndarray, radius: np.ndarray | float
+    ) -> np.ndarray:
+        """Keep-out discs for events that fire within ``radius`` of a landmark.
+
+        ``fatal (n_envs, n_agents, K)`` for the K events, ``centres`` broadcastable to
+        ``(n_envs, n_agents, K, 2)``, ``radius`` to ``(K,)`` -> ``(n_envs, n_agents, K, 3)``
+        with radius 0 where the event is not fatal for the robot.
+        """
+        discs = np.zeros((*fatal.shape, 3))
+        discs[..., :2] = centres
+        discs[..., 2] = np.where(fatal, radius, 0.0)
+        return discs
+
     @staticmethod
     def _deepest(words: Sequence[Sequence[Sequence[str]]]) -> list[tuple[int, Sequence[str]]]:
         """Per copy, ``(robot, word)`` of the robot that has seen the most events."""

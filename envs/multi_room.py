@@ -283,6 +283,19 @@ class MultiRoom(Scenario):
         np.logical_and(in_goal, ~self._in_goal, out=self.events[..., n])
         self._in_goal = in_goal
 
+    def keep_out(self, fatal):
+        """Discs per robot (see :meth:`Scenario.keep_out`): ``switch_radius`` around each
+        switch whose event is fatal for the robot, ``goal_radius`` around its own goal.
+        ``(n_envs, n_agents, n_rooms, 3)``."""
+        cfg = self.config
+        n = cfg.n_rooms - 1
+        shape = (self.n_envs, self.n_agents, n, 2)
+        centres = np.concatenate(
+            [np.broadcast_to(self.switch_pos[:, None], shape), self.goal_pos[:, :, None]], axis=2
+        )
+        radius = np.array([cfg.switch_radius] * n + [cfg.goal_radius])
+        return self._landmark_discs(fatal[..., : n + 1], centres, radius)
+
     def stage_events(self, env_ids, words) -> np.ndarray:
         """Replay every robot's events on the gates (see :meth:`Scenario.stage_events`): a
         ``"<Colour> switch"`` event any robot has seen opens that switch's passage; robots

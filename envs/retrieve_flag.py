@@ -250,6 +250,25 @@ class RetrieveFlag(Scenario):
         self._restaged(ids)
         return self.obs.copy()
 
+    def keep_out(self, fatal):
+        """Discs per robot (see :meth:`Scenario.keep_out`): ``pick_radius`` around each
+        flag whose colour event is fatal for the robot (wherever the flag is now),
+        ``switch_radius`` around the switch, ``goal_radius`` around the robot's own goal.
+        ``(n_envs, n_agents, n_flags + 2, 3)``; ``"Flag lost"`` is no robot's doing."""
+        cfg = self.config
+        F = len(cfg.flags)
+        columns = [*range(F), self.event_index("Switch"), self.event_index("Goal")]
+        centres = np.concatenate(
+            [
+                np.broadcast_to(self.flag_positions()[:, None], (self.n_envs, self.n_agents, F, 2)),
+                np.broadcast_to(self.switch_pos[:, None, None], (self.n_envs, self.n_agents, 1, 2)),
+                self.goal_pos[:, :, None],
+            ],
+            axis=2,
+        )
+        radius = np.array([cfg.pick_radius] * F + [cfg.switch_radius, cfg.goal_radius])
+        return self._landmark_discs(fatal[..., columns], centres, radius)
+
     def stage_events(self, env_ids, words) -> np.ndarray:
         """Replay the events of each copy's robot that has seen the most on its flags
         (see :meth:`Scenario.stage_events`): a task flag's event makes that robot carry

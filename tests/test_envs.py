@@ -580,6 +580,45 @@ def test_search_rescue_keep_out_discs_bound_where_a_fatal_event_can_fire(seed, a
     assert not result.events[0, 0, found_2]
 
 
+@pytest.mark.parametrize("name", SCENARIOS)
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10**6), angle=st.floats(0.0, 2 * np.pi), pick=st.integers(0, 99))
+def test_keep_out_discs_bound_where_each_fatal_event_can_fire(name, seed, angle, pick):
+    """For every event a robot's own motion fires: marked fatal for robot 0 alone, it
+    yields one disc for robot 0, and robot 0 placed just outside it does not fire it."""
+    core = make_scenario(name, n_envs=1, seed=seed)
+    n_events = len(core.event_names)
+    assert core.keep_out(np.zeros((1, core.n_agents, n_events), dtype=bool))[..., 2].max() == 0
+    discs_of = {}
+    for event in range(n_events):
+        fatal = np.zeros((1, core.n_agents, n_events), dtype=bool)
+        fatal[0, 0, event] = True
+        discs = core.keep_out(fatal)
+        assert not (discs[0, 1:, :, 2] > 0).any()  # robot 0's discs only
+        used = np.flatnonzero(discs[0, 0, :, 2] > 0)
+        if used.size:
+            assert used.size == 1
+            discs_of[event] = discs[0, 0, used[0]]
+    controllable = sorted(discs_of)
+    assume(controllable)
+    event = controllable[pick % len(controllable)]
+    cx, cy, radius = discs_of[event]
+    start = core.pos.copy()
+    start[0, 0] = (cx, cy) + (radius + 0.02) * np.array([np.cos(angle), np.sin(angle)])
+    r, (width, height) = core.config.robot_radius + core.config.wall_radius, core.arena
+    assume(np.all((start[0, 0] > r + 0.02) & (start[0, 0] < np.array([width, height]) - r - 0.02)))
+    assume(np.linalg.norm(start[0, 1:] - start[0, 0], axis=-1).min() > 2.5 * r)
+    segments = np.concatenate([core.walls, core.gates]).reshape(-1, 2, 2)
+    a, b = segments[:, 0], segments[:, 1]
+    along = np.clip(
+        np.einsum("sc,sc->s", start[0, 0] - a, b - a) / np.einsum("sc,sc->s", b - a, b - a), 0, 1
+    )
+    assume(np.linalg.norm(a + along[:, None] * (b - a) - start[0, 0], axis=1).min() > r + 0.02)
+    core.physics.set_state(np.arange(1), start)  # not pushed by a wall or a teammate
+    result = core.step(np.zeros((1, core.n_agents, 2)), autoreset=False)
+    assert not result.events[0, 0, event], core.event_names[event]
+
+
 def test_search_rescue_keep_out_keeps_carriers_off_a_found_target_whose_lift_is_fatal():
     core = make_scenario("search_rescue", n_envs=2, seed=0)
     lifted_1 = core.event_index("Target 1 lifted")

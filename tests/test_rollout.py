@@ -331,3 +331,27 @@ def test_the_task_shield_keeps_a_team_from_breaking_its_task(family, order, para
             OracleRescue(env, order), None, env, np.zeros((3, 4, 1)), max_steps=1,
             conditioning="none", spec=spec, shield=True,
         )  # fmt: skip
+
+
+def test_the_task_shield_enforces_a_users_own_mutex_in_retrieve_the_flag():
+    """A spec of the user's own ("never touch the red flag") on a team driving straight at
+    the red flag: without the shield someone touches it, behind it no one does."""
+    from teamdfa.automata.dfa import DFA
+
+    never_red = DFA.from_table([[1, 0], [1, 1]], ["Red", "Green"], accepting=[0])
+    env = make_batched("retrieve_flag", n_envs=2, seed=0, n_robots=3, max_steps=120)
+    red = env.event_index("Red")
+
+    class AtRed:  # every robot drives at the red flag
+        def act(self, obs, cond, adjacency, deterministic=True):
+            target = env.flag_positions()[:, None, red] - env.pos
+            return torch.as_tensor(np.clip(4.0 * target, -1.0, 1.0), dtype=torch.float32)
+
+    counts = {}
+    for shield in (False, True):
+        stats = run_team(
+            AtRed(), None, env, np.zeros((2, 3, 1)), max_steps=120, conditioning="none",
+            safety=safety_config_for(env), spec=never_red, shield=shield,
+        )  # fmt: skip
+        counts[shield] = stats.event_counts[:, red]
+    assert (counts[False] > 0).all() and (counts[True] == 0).all()
