@@ -119,22 +119,15 @@ class CvxpySafetyFilter:
                 cp.sum(cp.multiply(parameters["pair_gradient"], moved), axis=1)
                 <= parameters["pair_budget"]
             )
-        if n_walls:
-            robots = np.repeat(np.arange(n), n_walls)
-            parameters["wall_gradient"] = cp.Parameter((n * n_walls, 2))
-            parameters["wall_budget"] = cp.Parameter(n * n_walls)
-            constraints.append(
-                cp.sum(cp.multiply(parameters["wall_gradient"], u[robots]), axis=1)
-                <= parameters["wall_budget"]
-            )
-        if n_discs:
-            robots = np.repeat(np.arange(n), n_discs)
-            parameters["disc_gradient"] = cp.Parameter((n * n_discs, 2))
-            parameters["disc_budget"] = cp.Parameter(n * n_discs)
-            constraints.append(
-                cp.sum(cp.multiply(parameters["disc_gradient"], u[robots]), axis=1)
-                <= parameters["disc_budget"]
-            )
+        for kind, count in (("wall", n_walls), ("disc", n_discs)):  # obstacle rows per robot
+            if count:
+                robots = np.repeat(np.arange(n), count)
+                parameters[f"{kind}_gradient"] = cp.Parameter((n * count, 2))
+                parameters[f"{kind}_budget"] = cp.Parameter(n * count)
+                constraints.append(
+                    cp.sum(cp.multiply(parameters[f"{kind}_gradient"], u[robots]), axis=1)
+                    <= parameters[f"{kind}_budget"]
+                )
         if cfg.v_max is not None:
             constraints += [u <= cfg.v_max, u >= -cfg.v_max]
         problem = cp.Problem(cp.Minimize(cp.sum_squares(u - parameters["u_nom"])), constraints)
