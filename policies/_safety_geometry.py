@@ -2,7 +2,8 @@
 
 The pairwise barrier of robots ``i`` and ``j`` is ``h_ij = ||p_i - p_j||^2 - D^2``, the barrier
 of robot ``i`` and a wall segment is ``h = dist(p_i, segment)^2 - r^2`` and that of robot ``i``
-and a keep-out disc ``(c, R)`` is ``h = ||p_i - c||^2 - R^2``. All are convex in the positions, so their tangent at ``p`` is a lower bound: ``h(p + u dt) >= h(p) + dt grad(h)
+and a keep-out disc ``(c, R)`` is ``h = ||p_i - c||^2 - R^2``. All are convex in the
+positions, so their tangent at ``p`` is a lower bound: ``h(p + u dt) >= h(p) + dt grad(h)
 . u``. The constraint ``-grad(h) . u <= gamma h`` therefore gives ``h(p + u dt) >= (1 - gamma
 dt) h(p)``: with ``gamma dt <= 1`` the discrete-time step can never leave the safe set. This
 module computes gradients, barrier values, which constraints can bind at all, and the exact

@@ -840,8 +840,8 @@ def cvxpy_reference(n_robots: int, config: SafetyConfig | None = None, **options
     """The same QP written in cvxpy with Parameters (DPP): a slow, plain reference.
 
     Builds ``teamdfa.policies._safety_reference.CvxpySafetyFilter`` (needs ``cvxpy``); every
-    pair, every wall and every used keep-out disc gets a row, nothing is pruned. ``options`` go to its constructor
-    (``n_walls``, ``solver``).
+    pair, every wall and every used keep-out disc gets a row, nothing is pruned. ``options``
+    go to its constructor (``n_walls``, ``solver``).
     """
     from ._safety_reference import CvxpySafetyFilter
 
