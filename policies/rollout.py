@@ -17,6 +17,8 @@ Pieces:
   per task and robot role (e.g. ``"Bring flag to switch"`` -> ``"go to switch"``);
 * :func:`task_env_overrides`: the scenario settings a library task needs
   (``task_flags`` for retrieve-the-flag);
+* :class:`TaskShield`: each robot's copy of the task automaton, whose fatal events become
+  keep-out discs the safety filter enforces (``run_team(..., shield=True)``);
 * :func:`run_team` / :func:`rollout_command`: closed-loop episodes with the policy, the
   GRU copies and the QP safety filter, from a natural-language command.
 
@@ -48,7 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from teamdfa.automata import live_mask
+from teamdfa.automata import fatal_events, live_mask
 from teamdfa.automata.library import Task
 from teamdfa.extract.model import round_to_grid
 
@@ -911,8 +913,6 @@ class TaskShield:
     """
 
     def __init__(self, spec, env_event_names: Sequence[str], n_envs: int, n_robots: int) -> None:
-        from teamdfa.automata import fatal_events
-
         self.tracker = _SpecTracker(spec, env_event_names, (n_envs, n_robots))
         fatal = fatal_events(spec)
         self._fatal = np.zeros((spec.n_states, len(env_event_names)), dtype=bool)
