@@ -492,8 +492,9 @@ class Scenario:
         """Keep-out discs for events that fire within ``radius`` of a landmark.
 
         ``fatal (n_envs, n_agents, K)`` for the K events, ``centres`` broadcastable to
-        ``(n_envs, n_agents, K, 2)``, ``radius`` to ``(K,)`` -> ``(n_envs, n_agents, K, 3)``
-        with radius 0 where the event is not fatal for the robot.
+        ``(n_envs, n_agents, K, 2)``, ``radius`` to ``fatal``'s shape (per event ``(K,)``,
+        or per copy and event ``(n_envs, 1, K)``) -> ``(n_envs, n_agents, K, 3)`` with
+        radius 0 where the event is not fatal for the robot.
         """
         discs = np.zeros((*fatal.shape, 3))
         discs[..., :2] = centres

@@ -420,15 +420,14 @@ class SearchRescue(Scenario):
         cfg = self.config
         T = cfg.n_targets
         scout = self.is_scout[None, :, None]
-        discs = np.zeros((self.n_envs, self.n_agents, 2 * T, 3))
-        found = self.found[..., None]
-        discs[:, :, :T, :2] = np.where(found, self.target_pos, self.report_pos)[:, None]
+        seen = np.where(self.found[..., None], self.target_pos, self.report_pos)[:, None]
         sensed = np.where(self.found, cfg.sensing_radius, cfg.sensing_radius + cfg.report_radius)
-        discs[:, :, :T, 2] = np.where(fatal[..., :T] & scout, sensed[:, None], 0.0)
         graspable = (self.found & ~self.rescued)[:, None, :] & ~scout
-        discs[:, :, T:, :2] = self.target_pos[:, None]
-        discs[:, :, T:, 2] = np.where(fatal[..., T : 2 * T] & graspable, cfg.attach_radius, 0.0)
-        return discs
+        finding = self._landmark_discs(fatal[..., :T] & scout, seen, sensed[:, None])
+        lifting = self._landmark_discs(
+            fatal[..., T : 2 * T] & graspable, self.target_pos[:, None], cfg.attach_radius
+        )
+        return np.concatenate([finding, lifting], axis=2)
 
     def stage_events(self, env_ids, words) -> np.ndarray:
         """Replay the events of each copy's robot that has seen the most on its targets
