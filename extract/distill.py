@@ -682,15 +682,16 @@ class PretrainedCommand:
         task_id: the library task.
         text: the command (the task's first training command).
         embedding: ``(embed_dim,)`` float32 pooled MiniLM embedding.
-        tokens: ``(n_tokens, embed_dim)`` float32 token embeddings (``"tokens"`` encoder).
-        token_mask: ``(n_tokens,)`` bool, all True.
+        tokens: ``(n_tokens, embed_dim)`` float32 token embeddings (``"tokens"`` encoder;
+            None when the model was packaged from a dataset without them).
+        token_mask: ``(n_tokens,)`` bool, all True (None with ``tokens``).
     """
 
     task_id: str
     text: str
     embedding: np.ndarray
-    tokens: np.ndarray
-    token_mask: np.ndarray
+    tokens: np.ndarray | None
+    token_mask: np.ndarray | None
 
 
 def pretrained_path(name: str = "distiller") -> Path:
@@ -734,14 +735,14 @@ def pretrained_commands(
     arrays = load((path / COMMANDS_FILE).read_bytes())
     out = {}
     for i, (task_id, text) in enumerate(zip(origin["task_ids"], origin["commands"], strict=True)):
-        mask = arrays["token_mask"][i].astype(bool)
+        tokens = mask = None
+        if "token_mask" in arrays:
+            mask = arrays["token_mask"][i].astype(bool)
+            tokens, mask = arrays["tokens"][i][mask], mask[mask]
         out[task_id] = PretrainedCommand(
-            task_id=task_id,
-            text=text,
-            embedding=arrays["embedding"][i],
-            tokens=arrays["tokens"][i][mask],
-            token_mask=mask[mask],
-        )
+            task_id=task_id, text=text, embedding=arrays["embedding"][i], tokens=tokens,
+            token_mask=mask,
+        )  # fmt: skip
     return out
 
 
@@ -760,8 +761,7 @@ def package_pretrained(
 
     from safetensors.numpy import save
 
-    from .cache import file_sha256
-    from .dataset import TENSOR_FILE, load_dataset
+    from .dataset import load_dataset
 
     data = load_dataset(dataset_dir)
     model_dir, destination = Path(model_dir), Path(destination)
@@ -779,7 +779,7 @@ def package_pretrained(
         task_ids=list(data.task_ids),
         commands=[data.command_texts[c] for c in first],
         dataset=str(dataset_dir),
-        dataset_tensor_sha256=file_sha256(Path(dataset_dir) / TENSOR_FILE),
+        dataset_tensor_sha256=data.source[1],  # the file hash load_dataset checked
         dataset_config=data.manifest.get("config"),
         embedder=data.manifest.get("embedder"),
     )

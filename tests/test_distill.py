@@ -990,3 +990,36 @@ def test_training_restores_the_thread_count_even_when_it_fails_to_start(data):
         assert torch.get_num_threads() == 3
     finally:
         torch.set_num_threads(before)
+
+
+def test_package_pretrained_records_the_datasets_hash_and_each_tasks_first_command(tmp_path, data):
+    """A packaged model folder: weights copied, ORIGIN.json with the dataset file's sha256
+    (the one load_dataset checked), and each task's first training command read back by
+    pretrained_commands; a corrupted dataset is refused."""
+    from teamdfa.extract.cache import file_sha256
+    from teamdfa.extract.checkpoint import write_metrics
+    from teamdfa.extract.dataset import TENSOR_FILE, DatasetError
+    from teamdfa.extract.distill import package_pretrained, pretrained_commands
+
+    folder = save_dataset(data, tmp_path / "ds")
+    cfg = TrainConfig(**{**FAST.__dict__, "steps": 10, "checkpoint_every": 10})
+    train(cfg, data, model_config=model_config_for(data, **SHAPE), output=tmp_path / "m")
+    write_metrics(tmp_path / "m", {"steps": 10})  # as `teamdfa distill` writes beside it
+    out = package_pretrained(tmp_path / "m", folder, tmp_path / "pkg", origin={"command": "x"})
+    origin = json.loads((out / "ORIGIN.json").read_text())
+    assert origin["command"] == "x" and origin["task_ids"] == list(data.task_ids)
+    assert origin["dataset_tensor_sha256"] == file_sha256(folder / TENSOR_FILE)
+    commands = pretrained_commands(path=out)
+    for t, task_id in enumerate(data.task_ids):
+        first = int(data.train_commands(t)[0])
+        assert commands[task_id].text == data.command_texts[first]
+        np.testing.assert_array_equal(commands[task_id].embedding, data.command_embeddings[first])
+        assert commands[task_id].tokens is None  # this dataset has no token embeddings
+    assert (out / "weights.safetensors").read_bytes() == (
+        tmp_path / "m" / "weights.safetensors"
+    ).read_bytes()
+    blob = bytearray((folder / TENSOR_FILE).read_bytes())
+    blob[-1] ^= 0xFF
+    (folder / TENSOR_FILE).write_bytes(bytes(blob))
+    with pytest.raises(DatasetError, match="sha256"):
+        package_pretrained(tmp_path / "m", folder, tmp_path / "pkg2", origin={})
