@@ -16,10 +16,13 @@ Events: ``"Target i found"`` (a scout entering sensing range of target i),
 ``"Target i lifted"`` (a carrier that becomes part of a lift of target i),
 ``"Target i rescued"`` (every robot within sensing range of target i when it is
 rescued), ``"No event"``. Sub-tasks: ``"find target i"``, ``"lift target i"``,
-``"carry target i to bay"``, ``"avoid target i"``. Shaped rewards: finding is rewarded
-for nearing the report (what the scouts observe), lifting and carrying for nearing the
-true target and its bay (observed once found); avoiding costs for nearing the target
-within ``AVOID_MARGIN`` of its sensing disc (a scout that must not find it yet).
+``"carry target i to bay"``, ``"avoid target i"``, ``"watch bay i"``. Shaped rewards:
+finding is rewarded for nearing the report (what the scouts observe), lifting and carrying
+for nearing the true target and its bay (observed once found); avoiding costs for nearing
+the target within ``AVOID_MARGIN`` of its sensing disc (a scout that must not find it
+yet); watching for nearing bay i until within :meth:`SearchRescue.watch_radius` of it,
+from where a robot sees the target's rescue itself (a waiting scout that hears of it only
+from a teammate in range may never hear).
 
 Examples:
     >>> import numpy as np
@@ -95,10 +98,19 @@ class SearchRescueConfig(ArenaConfig):
     moves (a scout starting on target 2 made a ``mutex`` episode fail at step 0 in about
     one episode in ten); 0: anywhere."""
 
+    carry_frame: str = "robot"
+    """Where a carrier in a lift observes each bay: ``"robot"``, relative to itself like
+    every other landmark; ``"load"``, relative to the target it carries (``bay - target``),
+    the displacement that puts the load on the bay. In the robot frame a carrier steering
+    itself onto the bay parks its load up to ``hold_radius`` short of it when both
+    carriers grasped it from the same side."""
+
     def validate(self) -> None:
         """Raise :class:`EnvConfigError` naming the first invalid field."""
         super().validate()
         _check_int(self, "n_targets", minimum=1)
+        if self.carry_frame not in ("robot", "load"):
+            raise EnvConfigError(f"carry_frame must be 'robot' or 'load', got {self.carry_frame!r}")
         if self.scout_clearance is not None:
             _check_positive(self, "scout_clearance", allow_zero=True)
         _check_int(self, "carriers_to_lift", minimum=1)
@@ -165,7 +177,15 @@ class SearchRescue(Scenario):
             *(f"lift target {i}" for i in T),
             *(f"carry target {i} to bay" for i in T),
             *(f"avoid target {i}" for i in T),
+            *(f"watch bay {i}" for i in T),
         )
+
+    @property
+    def watch_radius(self) -> float:
+        """Metres: a robot this close to a bay is within ``sensing_radius`` of any target
+        rescued there (``sensing_radius - bay_radius``, less 0.05 m of margin)."""
+        cfg = self.config
+        return max(cfg.sensing_radius - cfg.bay_radius - 0.05, 0.0)
 
     def _observation_fields(self):
         T = self.config.n_targets
@@ -202,7 +222,7 @@ class SearchRescue(Scenario):
         self._in_sense = np.zeros((E, N, T), dtype=bool)
         self._lifting = np.zeros((E, N, T), dtype=bool)
         self._entered = np.zeros((E, N, T), dtype=bool)
-        self._no_bonus = np.zeros((E, N, T), dtype=bool)  # the avoid sub-tasks' reach bonus
+        self._no_bonus = np.zeros((E, N, T), dtype=bool)  # avoid and watch: no reach bonus
         self.points = np.zeros((E, 3 * T, 2))
         self._low = np.full(2, cfg.robot_radius)
         # Per-copy status rows, [found, lifted, rescued] (adjacent observation fields).
@@ -461,6 +481,8 @@ class SearchRescue(Scenario):
         return ids[moved]
 
     def _observe(self):
+        if self.config.carry_frame == "load":
+            self._observe_load_frame()
         # These fields change in few steps: rewrite their (slow, per-robot) fields only then.
         key = b"".join(a.tobytes() for a in (self.found, self.lifted, self.rescued, self.attached))
         if key == self._observed_status:
@@ -472,6 +494,18 @@ class SearchRescue(Scenario):
         start = layout["found"].start  # found, lifted, rescued are adjacent fields
         obs[..., start : start + 3 * self.config.n_targets] = self._status_rows()[:, None, :]
         obs[..., layout["attached"]] = self.attached
+
+    def _observe_load_frame(self):
+        # After _sense wrote every bay relative to the robot: a carrier in a lift of target
+        # t sees bay t relative to the target instead (the load frame).
+        carrying = self.attached & self.lifted[:, None, :]
+        if not carrying.any():
+            return
+        T = self.config.n_targets
+        bays = self.obs[..., self.observation_layout["bays"]].reshape(*carrying.shape, 2)
+        load = (self.bay_pos - self.target_pos)[:, None].astype(np.float32)
+        bays = np.where(carrying[..., None], load, bays)
+        self.obs[..., self.observation_layout["bays"]] = bays.reshape(*carrying.shape[:2], 2 * T)
 
     def _status_rows(self):
         """``(n_envs, 3 n_targets)`` bool: found, lifted, rescued."""
@@ -490,13 +524,17 @@ class SearchRescue(Scenario):
         # "avoid target i": the depth inside a band around the target's sensing disc, so
         # that nearing it costs and leaving it pays, and the far field is flat.
         depth = np.maximum(self.config.sensing_radius + AVOID_MARGIN - to_target, 0.0)
-        return np.concatenate([to_report, to_target, to_target + to_bay, depth], axis=-1)
+        # "watch bay i": the way still to go into the disc from which a rescue is seen.
+        watch = np.maximum(self.point_dist[..., T : 2 * T] - self.watch_radius, 0.0)
+        return np.concatenate([to_report, to_target, to_target + to_bay, depth, watch], axis=-1)
 
     def _reached(self):
         T = self.config.n_targets
         # Entering the sensing disc ends an avoid sub-task with no bonus (the violation
         # is the task automaton's to punish).
-        return np.concatenate([self._entered, self.events[..., T : 3 * T], self._no_bonus], axis=-1)
+        # Watching has no end either: no bonus.
+        bonus = [self._entered, self.events[..., T : 3 * T], self._no_bonus, self._no_bonus]
+        return np.concatenate(bonus, axis=-1)
 
     def _progress(self):
         # found + (lifted or rescued) + rescued; a rescued target is never lifted.

@@ -439,7 +439,11 @@ def env_subtask_weights(
     the next target turns up, so the carriers hear its ``found`` event and are near it
     (with no reward they idled anywhere, often out of range of every scout). A scout's
     sub-task that leaves out a target the ``team_label`` still searches for (the mutex:
-    finding it now breaks the task) adds ``"avoid target i"`` at :data:`AVOID_WEIGHT`.
+    finding it now breaks the task) adds ``"avoid target i"`` at :data:`AVOID_WEIGHT`. A
+    scout's ``"Hold position"`` while the ``team_label`` lifts or carries target i is
+    rewarded for watching bay i (``"watch bay i"``), where it sees the rescue itself: in
+    the mutex the scouts may search again only once they know target 1 is rescued, and
+    idle scouts far from the bay never heard so (10 of 100 ``mutex`` episodes, 2026-12-24).
     ``"Task complete"`` in the navigation scenarios keeps the ``"go to goal"`` reward: a
     robot that heard a teammate's ``Goal`` event must still reach its own goal.
     """
@@ -493,6 +497,10 @@ def env_subtask_weights(
         if text == "Wait for a found target":
             return add(*(f"find target {i}" for i in sorted(searched))) if searched else weights
         if text == "Hold position":
+            moved = re.findall(r"(?:Lift|Carry) target (\d+)", str(team_label or ""))
+            watched = [f"watch bay {i}" for i in sorted(set(moved)) if f"watch bay {i}" in index]
+            if watched:
+                add(*watched)
             return _avoid(weights, index, sorted(searched))
         if text == "Constraint violated":
             return weights

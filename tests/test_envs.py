@@ -525,6 +525,98 @@ def test_search_rescue_avoid_reward_costs_only_near_the_target():
     assert far == 0.0 and nearing < 0.0 < leaving
 
 
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 50), angle=st.floats(-np.pi, np.pi))
+def test_search_rescue_load_frame_shows_carriers_the_bay_from_their_load(seed, angle):
+    """``carry_frame="load"``: a carrier in a lift observes its target's bay at ``bay -
+    target`` (the other robots, and the other bays, stay robot-relative), and carriers
+    that only follow that vector deliver the load, from whichever side both grasped it."""
+    core = make_scenario("search_rescue", n_envs=1, seed=seed, carry_frame="load")
+    core.stage_targets([0], [[TARGET_LIFTED, TARGET_HIDDEN]])
+    target = core.target_pos[0, 0]
+    side = np.array([np.cos(angle), np.sin(angle)])
+    across = np.array([-side[1], side[0]])
+    pos = core.pos.copy()
+    pos[0, 2] = target + 0.15 * side + 0.11 * across  # both carriers on one side of the load
+    pos[0, 3] = target + 0.15 * side - 0.11 * across
+    low, high = core.config.robot_radius, core.config.width - core.config.robot_radius
+    assume(((pos[0, 2:] > low) & (pos[0, 2:] < high)).all())
+    core.physics.set_state(np.array([0]), pos)
+    core.step(np.zeros((1, core.n_agents, 2)), autoreset=False)
+    assume(core.lifted[0, 0])
+    bays = core.observation_layout["bays"]
+    for _ in range(300):
+        rel = core.obs[0, :, bays].reshape(core.n_agents, 2, 2)
+        lifting = core.attached[0, :, 0] & core.lifted[0, 0]
+        expected = core.bay_pos[0][None] - core.pos[0][:, None]
+        expected[lifting, 0] = core.bay_pos[0, 0] - core.target_pos[0, 0]
+        np.testing.assert_allclose(rel, expected, atol=1e-5)
+        actions = np.zeros((1, core.n_agents, 2))
+        for i in (2, 3):
+            actions[0, i] = rel[i, 0] / max(np.linalg.norm(rel[i, 0]), 0.05)
+        core.step(actions, autoreset=False)
+        if core.rescued[0, 0]:
+            break
+    assert core.rescued[0, 0]
+
+
+def test_search_rescue_carry_frame_is_validated():
+    with pytest.raises(EnvConfigError, match="carry_frame"):
+        make_scenario("search_rescue", carry_frame="world")
+
+
+@settings(max_examples=12, deadline=None)
+@given(angle=st.floats(0.0, 2 * np.pi), fraction=st.floats(0.0, 1.0), seed=st.integers(0, 50))
+def test_search_rescue_a_scout_watching_the_bay_sees_the_rescue(angle, fraction, seed):
+    """A scout anywhere within ``watch_radius`` of a bay fires that target's ``rescued``
+    event itself when the carriers deliver it (real pymunk steps, scripted carriers)."""
+    core = make_scenario("search_rescue", n_envs=1, seed=seed)
+    core.stage_targets([0], [[TARGET_LIFTED, TARGET_HIDDEN]])
+    bay = core.bay_pos[0, 0]
+    spot = bay + fraction * core.watch_radius * np.array([np.cos(angle), np.sin(angle)])
+    assume((np.abs(spot - core.config.width / 2) < core.config.width / 2 - 0.15).all())
+    pos = core.pos.copy()
+    pos[0, 0] = spot
+    pos[0, 1] = np.where(bay < core.config.width / 2, 5.7, 0.3)  # the other scout far away
+    gaps = np.linalg.norm(pos[0, 2:] - spot, axis=1)
+    assume((gaps > 0.25).all())
+    core.physics.set_state(np.array([0]), pos)
+    rescued = core.event_index("Target 1 rescued")
+    for _ in range(400):
+        actions = np.zeros((1, core.n_agents, 2))
+        for i in (2, 3):
+            actions[0, i] = _toward(bay - core.target_pos[0, 0])
+        result = core.step(actions, autoreset=False)
+        if core.rescued[0, 0]:
+            break
+    assume(core.rescued[0, 0])  # the scripted carry can jam against the scout or a wall
+    assert np.linalg.norm(core.pos[0, 0] - bay) < core.config.sensing_radius
+    assert result.events[0, 0, rescued]
+
+
+def test_search_rescue_watch_reward_leads_into_the_watch_disc_and_is_flat_inside():
+    core = make_scenario("search_rescue", n_envs=1, seed=5)
+    column = core.subtasks.index("watch bay 1")
+    bay = core.bay_pos[0, 0]
+    away = np.array([1.0, 0.0]) if bay[0] < core.config.width / 2 else np.array([-1.0, 0.0])
+    rewards = []
+    for start in (core.watch_radius + 0.8, core.watch_radius - 0.2):
+        pos = core.pos.copy()
+        pos[0, 0] = bay + start * away
+        core.physics.set_state(np.array([0]), pos)
+        core.step(np.zeros((1, core.n_agents, 2)), autoreset=False)  # settle the potential
+        actions = np.zeros((1, core.n_agents, 2))
+        actions[0, 0] = -0.5 * away  # toward the bay
+        total = 0.0
+        for _ in range(3):
+            core.step(actions, autoreset=False)
+            total += float(core.subtask_rewards()[0, 0, column])
+        rewards.append(total)
+    outside, inside = rewards
+    assert outside > 0.0 and inside == 0.0
+    assert core.watch_radius + core.config.bay_radius < core.config.sensing_radius
+
+
 def test_search_rescue_reports_are_observed_and_a_scout_there_finds_the_target():
     core = make_scenario("search_rescue", n_envs=64, seed=3)
     layout, T = core.observation_layout, core.config.n_targets

@@ -199,6 +199,14 @@ def test_every_library_subtask_maps_to_an_environment_reward(task_id):
             avoided = {s for s, w in weights.items() if s.startswith("avoid") and w > 0}
             total = sum(w for s, w in weights.items() if not s.startswith("avoid"))
             idle = label in waiting or (label == "Wait for a found target" and "Search" not in name)
+            # A scout holding while the team lifts or carries target i watches bay i.
+            moved = set(re.findall(r"(?:Lift|Carry) target (\d)", name))
+            watched = {s for s, w in weights.items() if s.startswith("watch") and w > 0}
+            if label == "Hold position" and roles:
+                assert watched == {f"watch bay {i}" for i in moved}, (name, label)
+                idle = not moved
+            else:
+                assert not watched, (name, label)
             assert total == pytest.approx(0.0 if (roles and idle) else 1.0), (name, r)
             # A scout kept off a target the team still searches for (the mutex) avoids it.
             team_searches = set(re.findall(r"Search for target (\d)", name))
