@@ -101,9 +101,10 @@ class SearchRescueConfig(ArenaConfig):
     carry_frame: str = "robot"
     """Where a carrier in a lift observes each bay: ``"robot"``, relative to itself like
     every other landmark; ``"load"``, relative to the target it carries (``bay - target``),
-    the displacement that puts the load on the bay. In the robot frame a carrier steering
-    itself onto the bay parks its load up to ``hold_radius`` short of it when both
-    carriers grasped it from the same side."""
+    the displacement that puts the load on the bay. In the robot frame carriers that steer
+    themselves onto the bay can park the load short of it: when both grasped it from one
+    side, the first to reach the bay stops there and the safety filter holds the other
+    back (13 of 400 episodes of a policy trained in the robot frame, 2026-12-24)."""
 
     def validate(self) -> None:
         """Raise :class:`EnvConfigError` naming the first invalid field."""
