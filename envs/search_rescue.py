@@ -498,15 +498,13 @@ class SearchRescue(Scenario):
 
     def _observe_load_frame(self):
         # After _sense wrote every bay relative to the robot: a carrier in a lift of target
-        # t sees bay t relative to the target instead (the load frame).
+        # t sees bay t relative to the target instead (the load frame), written in place
+        # through the complex view of the observed points that _sense fills.
         carrying = self.attached & self.lifted[:, None, :]
-        if not carrying.any():
-            return
-        T = self.config.n_targets
-        bays = self.obs[..., self.observation_layout["bays"]].reshape(*carrying.shape, 2)
-        load = (self.bay_pos - self.target_pos)[:, None].astype(np.float32)
-        bays = np.where(carrying[..., None], load, bays)
-        self.obs[..., self.observation_layout["bays"]] = bays.reshape(*carrying.shape[:2], 2 * T)
+        if carrying.any():
+            T = self.config.n_targets
+            load = self._points_c[:, None, T : 2 * T] - self._points_c[:, None, :T]  # bay - target
+            np.copyto(self._obs_points[:, :, T : 2 * T], load, casting="same_kind", where=carrying)
 
     def _status_rows(self):
         """``(n_envs, 3 n_targets)`` bool: found, lifted, rescued."""
