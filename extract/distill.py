@@ -740,9 +740,12 @@ def pretrained_commands(
             mask = arrays["token_mask"][i].astype(bool)
             tokens, mask = arrays["tokens"][i][mask], mask[mask]
         out[task_id] = PretrainedCommand(
-            task_id=task_id, text=text, embedding=arrays["embedding"][i], tokens=tokens,
+            task_id=task_id,
+            text=text,
+            embedding=arrays["embedding"][i],
+            tokens=tokens,
             token_mask=mask,
-        )  # fmt: skip
+        )
     return out
 
 
