@@ -151,10 +151,16 @@ def run_peers(
     with tempfile.TemporaryDirectory(prefix="teamdfa-peers-") as folder:
         url = "file://" + os.path.join(folder, "rendezvous")
         failures = context.SimpleQueue()
+        # ``worker`` and ``args`` (a dataset built in memory: megabytes) go through a pipe
+        # once a worker has started, not with the process: the spawn bootstrap writes its
+        # arguments while it still holds the pipe's other end, so a worker that dies in
+        # its bootstrap (a script without a ``__main__`` guard re-runs itself there) left
+        # that write blocked for good.
+        channels = [context.Pipe(duplex=False) for _ in range(1, world)]
         processes = [
             context.Process(
                 target=_worker_main,
-                args=(worker, rank, world, url, failures, args),
+                args=(rank, world, url, failures, channels[rank - 1][0]),
                 name=f"teamdfa-peer-{rank}",
                 daemon=True,
             )
@@ -162,9 +168,19 @@ def run_peers(
         ]
         for process in processes:
             process.start()
+        for reader, _ in channels:
+            reader.close()  # each worker holds its own end: a dead one breaks the pipe
         ok = False
         try:
-            _wait_until_ready(processes, failures)
+            _wait_for(processes, failures, "ready")
+            for process, (_, writer) in zip(processes, channels, strict=True):
+                try:
+                    writer.send((worker, args))
+                except OSError:
+                    _wait_for([process], failures, "loaded")  # names what happened to it
+                    raise PeerError(f"{process.name} stopped reading its task") from None
+                writer.close()
+            _wait_for(processes, failures, "loaded")
             peers = Peers(0, world, url)
             try:
                 result = leader(peers)
@@ -184,6 +200,8 @@ def run_peers(
                     raise PeerError(failures.get()) from error
             raise
         finally:
+            for _, writer in channels:
+                writer.close()
             for process in processes:
                 process.join(timeout=30 if ok else 0.1)
                 if process.is_alive():
@@ -191,30 +209,38 @@ def run_peers(
                     process.join()
 
 
-def _wait_until_ready(processes, failures) -> None:
-    """Block until every worker reports that it started (a worker that dies on the way,
-    e.g. unable to import its function, would leave the leader waiting for it at the
-    rendezvous until the timeout)."""
+def _wait_for(processes, failures, stage: str) -> None:
+    """Block until every process in ``processes`` reports ``stage`` (``"ready"``: it
+    started; ``"loaded"``: it unpickled its task). A worker that fails or dies on the way
+    is a :class:`PeerError` (else the leader would wait for it at the rendezvous until the
+    timeout)."""
     waiting = {p.name for p in processes}
     while waiting:
         if not failures.empty():
             message = failures.get()
-            if message.startswith("ready "):
-                waiting.discard(message.removeprefix("ready "))
+            done, _, name = message.partition(" ")
+            if done in ("ready", "loaded"):
+                if done == stage:
+                    waiting.discard(name)
                 continue
             raise PeerError(message)
         for process in processes:
             if process.name in waiting and process.exitcode is not None:
+                when = "before it started" if stage == "ready" else "while loading its task"
                 raise PeerError(
-                    f"{process.name} exited with code {process.exitcode} before it started "
+                    f"{process.name} exited with code {process.exitcode} {when} "
                     "(its error is printed above)"
                 )
         time.sleep(0.02)
 
 
-def _worker_main(worker, rank, world, url, failures, args) -> None:
-    failures.put(f"ready {multiprocessing.current_process().name}")
+def _worker_main(rank, world, url, failures, channel) -> None:
+    name = multiprocessing.current_process().name
+    failures.put(f"ready {name}")
     try:
+        worker, args = channel.recv()
+        channel.close()
+        failures.put(f"loaded {name}")
         peers = Peers(rank, world, url)
         try:
             worker(peers, *args)

@@ -44,3 +44,14 @@ def failing_worker(peers: Peers) -> None:
 
 def waiting_worker(peers: Peers) -> None:
     peers.total(1.0)  # blocks until the leader joins the collective (or leaves)
+
+
+def _refuse_to_load():
+    raise ValueError("this argument does not load in a worker")
+
+
+class LoadsOnlyInTheLeader:
+    """Pickles in the leader; unpickling it (in a worker) raises."""
+
+    def __reduce__(self):
+        return (_refuse_to_load, ())

@@ -15,7 +15,13 @@ from teamdfa.extract.embed import HashingEmbedder
 from teamdfa.extract.peers import PeerError, run_peers
 from teamdfa.verify.cli import main
 
-from tests.peer_workers import failing_worker, group_ops, waiting_worker, worker_checks
+from tests.peer_workers import (
+    LoadsOnlyInTheLeader,
+    failing_worker,
+    group_ops,
+    waiting_worker,
+    worker_checks,
+)
 from tests.test_distill import FAST, SHAPE, TASKS
 
 torch.set_num_threads(1)
@@ -59,10 +65,19 @@ def test_a_failing_leader_raises_its_own_error_and_stops_the_workers(importable_
     assert time.perf_counter() - start < 60  # the blocked worker did not hold it
 
 
-def test_a_worker_that_cannot_start_is_named_not_a_hang():
+def test_a_worker_that_cannot_load_its_function_is_named_not_a_hang():
     # without the repository root on the path the worker cannot import its function
-    with pytest.raises(PeerError, match="teamdfa-peer-1 exited with code 1 before it started"):
+    with pytest.raises(PeerError, match=r"worker 1 failed: ModuleNotFoundError: .*'tests'"):
         run_peers(2, lambda peers: peers.total(1.0), failing_worker)
+
+
+def test_a_worker_that_cannot_load_large_arguments_is_named_not_a_hang(importable_tests):
+    # Arguments far beyond a pipe's buffer (a dataset built in memory). Handed to the
+    # process itself, a worker that died while loading them left the leader's write to
+    # the bootstrap pipe blocked for good.
+    large = (LoadsOnlyInTheLeader(), bytes(16 << 20))
+    with pytest.raises(PeerError, match="worker 1 failed: ValueError: this argument does not"):
+        run_peers(2, lambda peers: peers.total(1.0), waiting_worker, large)
 
 
 @given(n=st.integers(0, 5000), world=st.integers(1, 8))
