@@ -123,6 +123,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--freeze-command", action="store_true",
         help="train the GRU cell and decoder only (the command encoder stays as it is)",
     )  # fmt: skip
+    distill.add_argument(
+        "--command-pretrain", type=int, default=None, metavar="STEPS",
+        help="first train the command encoder alone to tell the tasks apart (e.g. 300)",
+    )  # fmt: skip
+    distill.add_argument("--command-pretrain-lr", type=float, default=None)
     distill.add_argument("--saturation-warmup", type=float, default=None, help="ramp fraction")
     distill.add_argument("--curriculum", type=float, default=None, help="curriculum fraction")
     distill.add_argument("--warmup", type=float, default=None, help="lr warmup fraction")
@@ -256,6 +261,8 @@ def _distill(args: argparse.Namespace) -> int:
                 "hard_words_batch_size": args.hard_words_batch_size,
                 "token_drop_prob": args.token_drop,
                 "freeze_command": args.freeze_command or None,
+                "command_pretrain_steps": args.command_pretrain,
+                "command_pretrain_lr": args.command_pretrain_lr,
                 "curriculum_fraction": args.curriculum,
                 "warmup_fraction": args.warmup,
                 "eval_every": args.eval_every,
@@ -317,6 +324,7 @@ def _distill(args: argparse.Namespace) -> int:
             "val_seq": result.val_sequence_accuracy,
             "val_long_seq": result.val_long_sequence_accuracy,
             "history": result.history,
+            "command_pretrain": result.command_pretrain,
         }
     write_metrics(args.output, metrics)
     if args.plot:

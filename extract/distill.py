@@ -112,11 +112,14 @@ class TrainConfig:
     """Settings of :func:`train` (saved in ``config.json`` beside the weights).
 
     The defaults are the from-scratch recipe measured on the built-in library (27 tasks,
-    hidden 96, ``"tokens"`` encoder, one thread, 2026-12-23): 3,000 steps, 6.1 CPU-minutes,
-    train 1.000, test 0.9996 / 1.000, held-out paraphrases 0.986 / 0.993, 10x length 1.000
-    / 0.996, 100x 0.996 sequence accuracy (seeds 0 / 1). The defaults before them (4,000
-    steps of 128 + 64 walks up to length 100 at lr 3e-3, no mining) reached test 0.961 and
-    held-out 0.867 in the same CPU time.
+    hidden 96, ``"tokens"`` encoder, one thread, two runs side by side, 2026-12-24): 300
+    command pre-training steps, then up to 3,000 steps (early stop at 2,800 / 2,000), 351 /
+    258 CPU-s, train 1.000, test 0.9996 / 0.9989, held-out paraphrases 0.990 / 1.000, 10x
+    length 1.000 / 1.000, 100x 0.994 / 0.981 sequence accuracy (seeds 0 / 1); without the
+    pre-training (2026-12-23) all 3,000 steps, 367 / 368 CPU-s, test 0.9996 / 1.000,
+    held-out 0.986 / 0.993, 10x 1.000 / 0.996, 100x 0.996 / 0.996. The defaults before those (4,000 steps of 128 + 64 walks up
+    to length 100 at lr 3e-3, no mining) reached test 0.961 and held-out 0.867 in the same
+    CPU time.
     """
 
     seed: int = 0
@@ -258,6 +261,25 @@ class TrainConfig:
     """Command augmentation for the ``"tokens"`` encoder: each token of a training command
     is dropped with this probability (at least one kept), so paraphrases with other or
     fewer words land on the same automaton; 0 disables."""
+    command_pretrain_steps: int = 300
+    """Before the first step of a run from scratch, train the command encoder (token
+    encoder and MLP) alone for this many steps: the task probe of ``task_loss_weight``
+    must tell each training command's task from its projected command (cross-entropy over
+    batches of ``command_pretrain_batch_size`` training commands, mixed with paraphrases
+    and noised as in the main loop; lr ``command_pretrain_lr``, cosine to
+    ``final_lr_fraction``). The GRU then starts from commands that already tell the tasks
+    apart, the pairs that differ only by word order included, which the main loop
+    otherwise learns last. On the built-in library (two workers, 1,100 steps of the
+    doubled batch, seeds 0-2, sequence accuracy) test 1.000 / 0.999 / 0.999 and held-out
+    0.980 / 0.988 / 0.999 against 0.997 / 0.978 / 0.993 and 0.977 / 0.977 / 0.981 without
+    it, for about 20 s of the run; at 100x the training length 0.930 / 0.943 / 0.991
+    against 0.987 / 0.883 / 0.969 (the drift it does not address). Counted in the run's wall and CPU time; skipped with
+    ``init`` (a trained encoder: a fine-tune keeps it) and when resuming (the checkpoint
+    holds its result); 0 disables."""
+    command_pretrain_batch_size: int = 256
+    """Commands per pre-training step (split among ``workers``)."""
+    command_pretrain_lr: float = 1e-2
+    """Peak learning rate of the command pre-training (AdamW)."""
     freeze_command: bool = False
     """Train the GRU cell, decoder and ``x_init`` only, with the command encoder (token
     encoder and MLP) fixed: a fine-tune (``--init``) keeps what the encoder learned about
@@ -301,6 +323,10 @@ class TrainConfig:
             raise TrainConfigError(f"update_cap must be in [0, 1], got {self.update_cap!r}")
         if self.workers < 1:
             raise TrainConfigError(f"workers must be >= 1, got {self.workers!r}")
+        if self.command_pretrain_steps < 0:
+            raise TrainConfigError(
+                f"command_pretrain_steps must be >= 0, got {self.command_pretrain_steps!r}"
+            )
 
 
 @dataclass
@@ -322,6 +348,10 @@ class TrainResult:
     history: list[dict[str, float]] = field(default_factory=list)
     output: Path | None = None
     max_steps: int = 0
+    command_pretrain: dict[str, float] | None = None
+    """``TrainConfig.command_pretrain_steps``'s outcome: ``steps``, ``task_accuracy`` (of
+    the task probe over every training command, unaugmented, at its end) and its
+    ``wall_s``; ``None`` when it did not run."""
 
 
 #: Parameter-name prefixes of the command encoder (see ``TrainConfig.freeze_command``).
@@ -394,6 +424,7 @@ def _share(cfg: TrainConfig, rank: int, world: int) -> TrainConfig:
     fields = (
         "batch_size", "fresh_batch_size", "mine_walks", "hard_batch_size", "hard_buffer_size",
         "hard_words_batch_size", "contraction_samples", "box_samples",
+        "command_pretrain_batch_size",
     )  # fmt: skip
 
     def part(n: int) -> int:
@@ -434,7 +465,9 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
     task_probe = nn.Linear(model.config.command_dim, data.n_tasks).to(device)
     parameters = list(model.parameters())
     if cfg.freeze_command:
-        frozen = {id(p) for name, p in model.named_parameters() if name.startswith(_COMMAND_ENCODER)}
+        frozen = {
+            id(p) for name, p in model.named_parameters() if name.startswith(_COMMAND_ENCODER)
+        }
         for parameter in parameters:
             if id(parameter) in frozen:
                 parameter.requires_grad_(False)
@@ -497,6 +530,13 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
     started = time.perf_counter()
     started_cpu = time.process_time()
     step, stopped_early, interrupted = start_step, False, False
+    pretrained = None
+    if cfg.command_pretrain_steps > 0 and not resume and init is None:
+        pretrained = _pretrain_commands(cfg, work, data, rng, model, task_probe, tensors, peers)
+        bar.note(
+            f"command pre-training: {pretrained['steps']} steps, task accuracy "
+            f"{pretrained['task_accuracy']:.4f} on the training commands"
+        )
     last_mined = 0  # wrong walks in the last mining round (early stop needs 0)
     val_acc = val_long_acc = float(history[-1]["val_seq"]) if history else 0.0
     if history:
@@ -534,9 +574,7 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
                     _fresh_walks(work, data, rng, step, train_commands, length=fresh_length)
                 )
             if work.mine_every > 0 and step % work.mine_every == 0:
-                mined = _mine(
-                    work, model, data, rng, step, train_commands, tensors, mine_length
-                )
+                mined = _mine(work, model, data, rng, step, train_commands, tensors, mine_length)
                 last_mined = round(peers.total(len(mined.task))[0])
                 hard.add(mined)
                 model.train()
@@ -611,8 +649,7 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
                 model.train()
                 *counts, cpu_s = peers.total(*counts, time.process_time() - started_cpu)
                 val_acc, val_long_acc = (
-                    right / seen if seen else 1.0
-                    for right, seen in (counts[:2], counts[2:])
+                    right / seen if seen else 1.0 for right, seen in (counts[:2], counts[2:])
                 )
                 clean = min(val_acc, val_long_acc) == 1.0 and last_mined == 0
                 good_streak = good_streak + 1 if clean else 0
@@ -670,6 +707,7 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
         history=history,
         output=output,
         max_steps=cfg.steps,
+        command_pretrain=pretrained,
     )
 
 
@@ -791,6 +829,50 @@ def package_pretrained(
 
 
 # ----------------------------------------------------------------------- helpers
+def _pretrain_commands(cfg, work, data, rng, model, task_probe, tensors, peers) -> dict:
+    """:attr:`TrainConfig.command_pretrain_steps`: the command encoder and the task probe
+    alone, on the task of each training command (every process its share of a batch,
+    gradients averaged: the models stay identical)."""
+    started = time.perf_counter()
+    commands, tokens, token_mask = tensors
+    device = commands.device
+    parameters = [
+        p for name, p in model.named_parameters() if name.startswith(_COMMAND_ENCODER)
+    ] + list(task_probe.parameters())
+    optimizer = torch.optim.AdamW(
+        parameters, lr=cfg.command_pretrain_lr, weight_decay=cfg.weight_decay
+    )
+    train_commands = _command_table(data)
+    pool = data.train_commands()
+    command_task = torch.as_tensor(data.command_task, dtype=torch.long, device=device)
+    steps = cfg.command_pretrain_steps
+    for step in range(steps):
+        progress = 0.5 * (1 + math.cos(math.pi * step / steps))
+        for group in optimizer.param_groups:
+            group["lr"] = cfg.command_pretrain_lr * (
+                cfg.final_lr_fraction + (1 - cfg.final_lr_fraction) * progress
+            )
+        rows = rng.choice(pool, size=work.command_pretrain_batch_size)
+        vectors = _augment_commands(
+            cfg, data, rng, commands, rows, data.command_task[rows], train_commands
+        )
+        projected = model.encode_command(
+            vectors, tokens, token_mask, rows=torch.as_tensor(rows, device=device)
+        )
+        loss = nn.functional.cross_entropy(task_probe(projected), command_task[rows])
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        peers.average_gradients(parameters)
+        if cfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(parameters, cfg.grad_clip)
+        optimizer.step()
+    with torch.no_grad():
+        rows_t = torch.as_tensor(pool, device=device)
+        guess = task_probe(model.encode_command(commands[rows_t], tokens, token_mask, rows=rows_t))
+        accuracy = float((guess.argmax(-1) == command_task[rows_t]).float().mean())
+    return {"steps": steps, "task_accuracy": accuracy, "wall_s": time.perf_counter() - started}
+
+
 def _learning_rate(cfg: TrainConfig, step: int) -> float:
     warmup = max(1, round(cfg.warmup_fraction * cfg.steps))
     if step < warmup:

@@ -82,6 +82,7 @@ FAST = TrainConfig(
     warmup_fraction=0.03,
     mine_every=0,
     anywhere_relevant_fraction=0.0,
+    command_pretrain_steps=0,
 )
 
 
@@ -1023,3 +1024,41 @@ def test_package_pretrained_records_the_datasets_hash_and_each_tasks_first_comma
     (folder / TENSOR_FILE).write_bytes(bytes(blob))
     with pytest.raises(DatasetError, match="sha256"):
         package_pretrained(tmp_path / "m", folder, tmp_path / "pkg2", origin={})
+
+
+@pytest.mark.parametrize("encoder", ["mlp", "tokens"])
+def test_command_pretraining_trains_only_the_encoder_to_tell_the_tasks_apart(encoder):
+    cfg = DatasetConfig(sequences_per_task=60, length=10, heldout_per_task=10, seed=1,
+                        token_embeddings=encoder == "tokens")  # fmt: skip
+    data = build_dataset(TASKS, cfg, embedder=HashingEmbedder(dim=32))
+    shape = model_config_for(data, command_encoder=encoder, **SHAPE)
+    none = dataclasses.replace(FAST, steps=0)
+    fresh = train(none, data, model_config=shape)
+    pretrained = train(
+        dataclasses.replace(none, command_pretrain_steps=60, command_pretrain_batch_size=16),
+        data,
+        model_config=shape,
+    )
+    assert fresh.command_pretrain is None
+    report = pretrained.command_pretrain
+    assert report["steps"] == 60 and report["task_accuracy"] == 1.0
+    encoder_names = ("token_projection.", "token_gru.", "command_mlp.")
+    before = fresh.model.state_dict()
+    for name, value in pretrained.model.state_dict().items():
+        # the same seeded initialisation: only the encoder moved
+        assert torch.equal(value, before[name]) != name.startswith(encoder_names), name
+
+
+def test_command_pretraining_runs_from_scratch_only_and_is_checked(tmp_path, data, trained):
+    from teamdfa.extract.distill import TrainConfigError
+
+    with pytest.raises(TrainConfigError, match="command_pretrain_steps must be >= 0"):
+        TrainConfig(command_pretrain_steps=-1)
+    fine_tune = dataclasses.replace(FAST, steps=0, command_pretrain_steps=20)
+    assert train(fine_tune, data, init=_saved(trained, tmp_path)).command_pretrain is None
+    save_dataset(data, tmp_path / "d")
+    args = ["distill", str(tmp_path / "d"), "-o", str(tmp_path / "m"), "--command-pretrain"]
+    assert main([*args, "-5"]) != 0 and not (tmp_path / "m").exists()
+    assert main([*args, "20", "--steps", "0", "--json"]) == 0
+    metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
+    assert metrics["train"]["command_pretrain"]["steps"] == 20

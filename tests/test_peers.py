@@ -117,11 +117,14 @@ def test_workers_from_the_cli(tmp_path, data, capsys):
     save_dataset(data, tmp_path / "ds")
     code = main(
         ["distill", str(tmp_path / "ds"), "-o", str(tmp_path / "m"), "--workers", "2",
-         "--steps", "30", "--hidden", "16", "--no-progress", "--json"]
+         "--steps", "30", "--hidden", "16", "--no-progress", "--json",
+         "--command-pretrain", "20"]
     )  # fmt: skip
     assert code == 0
     report = json.loads(capsys.readouterr().out)
     assert report["train"]["steps"] == 30 and report["train"]["cpu_s"] > 0
+    # each process pre-trained on its share of the command batches, gradients averaged
+    assert report["train"]["command_pretrain"]["steps"] == 20
     saved = json.loads((tmp_path / "m" / "config.json").read_text())
     assert saved["train"]["workers"] == 2
 
