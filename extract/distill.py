@@ -117,9 +117,9 @@ class TrainConfig:
     258 CPU-s, train 1.000, test 0.9996 / 0.9989, held-out paraphrases 0.990 / 1.000, 10x
     length 1.000 / 1.000, 100x 0.994 / 0.981 sequence accuracy (seeds 0 / 1); without the
     pre-training (2026-12-23) all 3,000 steps, 367 / 368 CPU-s, test 0.9996 / 1.000,
-    held-out 0.986 / 0.993, 10x 1.000 / 0.996, 100x 0.996 / 0.996. The defaults before those (4,000 steps of 128 + 64 walks up
-    to length 100 at lr 3e-3, no mining) reached test 0.961 and held-out 0.867 in the same
-    CPU time.
+    held-out 0.986 / 0.993, 10x 1.000 / 0.996, 100x 0.996 / 0.996. The defaults before
+    those (4,000 steps of 128 + 64 walks up to length 100 at lr 3e-3, no mining) reached
+    test 0.961 and held-out 0.867 in the same CPU time.
     """
 
     seed: int = 0
@@ -273,9 +273,9 @@ class TrainConfig:
     doubled batch, seeds 0-2, sequence accuracy) test 1.000 / 0.999 / 0.999 and held-out
     0.980 / 0.988 / 0.999 against 0.997 / 0.978 / 0.993 and 0.977 / 0.977 / 0.981 without
     it, for about 20 s of the run; at 100x the training length 0.930 / 0.943 / 0.991
-    against 0.987 / 0.883 / 0.969 (the drift it does not address). Counted in the run's wall and CPU time; skipped with
-    ``init`` (a trained encoder: a fine-tune keeps it) and when resuming (the checkpoint
-    holds its result); 0 disables."""
+    against 0.987 / 0.883 / 0.969 (the drift it does not address). Counted in the run's
+    wall and CPU time; skipped with ``init`` (a trained encoder: a fine-tune keeps it) and
+    when resuming (the checkpoint holds its result); 0 disables."""
     command_pretrain_batch_size: int = 256
     """Commands per pre-training step (split among ``workers``)."""
     command_pretrain_lr: float = 1e-2
