@@ -532,6 +532,7 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
     step, stopped_early, interrupted = start_step, False, False
     pretrained = None
     if cfg.command_pretrain_steps > 0 and not resume and init is None:
+        bar.note(f"pre-training the command encoder ({cfg.command_pretrain_steps} steps)")
         pretrained = _pretrain_commands(cfg, work, data, rng, model, task_probe, tensors, peers)
         bar.note(
             f"command pre-training: {pretrained['steps']} steps, task accuracy "
@@ -1565,15 +1566,18 @@ class _Progress:
         )
         self._bar.start()
         self._task = self._bar.add_task("distill", total=total, completed=start, info="")
-        self._note = ""
+        self._note = self._stats = ""
 
     def update(self, step: int, *, loss: float, seq: float) -> None:
         if self._bar is not None and (step % 10 == 0):
-            info = f"loss {loss:.4f} seq {seq:.3f} {self._note}"
-            self._bar.update(self._task, completed=step, info=info)
+            self._stats = f"loss {loss:.4f} seq {seq:.3f}"
+            self._bar.update(self._task, completed=step, info=f"{self._stats} {self._note}")
 
     def note(self, text: str) -> None:
+        """Show ``text`` after the loss, now and until the next note."""
         self._note = text
+        if self._bar is not None:
+            self._bar.update(self._task, info=f"{self._stats} {text}".strip())
 
     def close(self) -> None:
         if self._bar is not None:

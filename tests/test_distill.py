@@ -1062,3 +1062,18 @@ def test_command_pretraining_runs_from_scratch_only_and_is_checked(tmp_path, dat
     assert main([*args, "20", "--steps", "0", "--json"]) == 0
     metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
     assert metrics["train"]["command_pretrain"]["steps"] == 20
+
+
+def test_the_progress_bar_shows_a_note_at_once_beside_the_last_loss():
+    from teamdfa.extract.distill import _Progress
+
+    bar = _Progress(10, enabled=True)
+    try:
+        info = lambda: bar._bar.tasks[0].fields["info"]  # noqa: E731
+        bar.note("pre-training the command encoder (300 steps)")  # before any step
+        assert info() == "pre-training the command encoder (300 steps)"
+        bar.update(10, loss=0.5, seq=0.25)
+        bar.note("val 1.0000")
+        assert info() == "loss 0.5000 seq 0.250 val 1.0000"
+    finally:
+        bar.close()
