@@ -465,9 +465,7 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
     task_probe = nn.Linear(model.config.command_dim, data.n_tasks).to(device)
     parameters = list(model.parameters())
     if cfg.freeze_command:
-        frozen = {
-            id(p) for name, p in model.named_parameters() if name.startswith(_COMMAND_ENCODER)
-        }
+        frozen = {id(p) for p in _encoder_parameters(model)}
         for parameter in parameters:
             if id(parameter) in frozen:
                 parameter.requires_grad_(False)
@@ -533,7 +531,9 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
     pretrained = None
     if cfg.command_pretrain_steps > 0 and not resume and init is None:
         bar.note(f"pre-training the command encoder ({cfg.command_pretrain_steps} steps)")
-        pretrained = _pretrain_commands(cfg, work, data, rng, model, task_probe, tensors, peers)
+        pretrained = _pretrain_commands(
+            cfg, work, data, rng, model, task_probe, tensors, train_commands, peers
+        )
         bar.note(
             f"command pre-training: {pretrained['steps']} steps, task accuracy "
             f"{pretrained['task_accuracy']:.4f} on the training commands"
@@ -830,20 +830,24 @@ def package_pretrained(
 
 
 # ----------------------------------------------------------------------- helpers
-def _pretrain_commands(cfg, work, data, rng, model, task_probe, tensors, peers) -> dict:
+def _encoder_parameters(model: Distiller) -> list[nn.Parameter]:
+    """The command encoder's parameters (token encoder and MLP: ``_COMMAND_ENCODER``)."""
+    return [p for name, p in model.named_parameters() if name.startswith(_COMMAND_ENCODER)]
+
+
+def _pretrain_commands(
+    cfg, work, data, rng, model, task_probe, tensors, train_commands, peers
+) -> dict:
     """:attr:`TrainConfig.command_pretrain_steps`: the command encoder and the task probe
     alone, on the task of each training command (every process its share of a batch,
     gradients averaged: the models stay identical)."""
     started = time.perf_counter()
     commands, tokens, token_mask = tensors
     device = commands.device
-    parameters = [
-        p for name, p in model.named_parameters() if name.startswith(_COMMAND_ENCODER)
-    ] + list(task_probe.parameters())
+    parameters = _encoder_parameters(model) + list(task_probe.parameters())
     optimizer = torch.optim.AdamW(
         parameters, lr=cfg.command_pretrain_lr, weight_decay=cfg.weight_decay
     )
-    train_commands = _command_table(data)
     pool = data.train_commands()
     command_task = torch.as_tensor(data.command_task, dtype=torch.long, device=device)
     steps = cfg.command_pretrain_steps
