@@ -82,6 +82,11 @@ class EvalReport:
     event_drop: dict[str, Any]
     initial: dict[str, Any]
     worst_tasks: list[tuple[str, str, float]] = field(default_factory=list)
+    misread_commands: list[dict[str, Any]] = field(default_factory=list)
+    """The held-out paraphrases some of whose walks fail, worst first: ``task``,
+    ``command`` (its text), ``seq_acc`` over its walks and ``n`` walks. A
+    paraphrase read as another task fails on every walk (``seq_acc`` 0): add commands
+    like it to the training set, or rephrase it."""
     confusable: list[dict[str, Any]] = field(default_factory=list)
     """Task pairs whose pooled command embeddings nearly coincide (cosine >=
     ``EvalConfig.confusable_cosine``, e.g. commands that differ only by word order), with
@@ -118,6 +123,11 @@ class EvalReport:
             )
         for split, task, acc in self.worst_tasks[:8]:
             lines.append(f"  weakest: {split} {task} seq_acc {acc:.4f}")
+        for c in self.misread_commands[:8]:
+            lines.append(
+                f"  misread: heldout {c['task']} seq_acc {c['seq_acc']:.2f} over "
+                f"{c['n']} walks: {c['command']!r}"
+            )
         return "\n".join(lines)
 
 
@@ -188,7 +198,7 @@ def evaluate(model: Distiller, data: Dataset, cfg: EvalConfig = EvalConfig()) ->
 
 def _evaluate(model: Distiller, data: Dataset, cfg: EvalConfig) -> EvalReport:
     rng = np.random.default_rng(cfg.seed)
-    splits = {}
+    splits, misread = {}, []
     for name in SPLITS:
         rows = data.indices(name)
         if len(rows) == 0:
@@ -196,7 +206,10 @@ def _evaluate(model: Distiller, data: Dataset, cfg: EvalConfig) -> EvalReport:
         pred = predict(
             model, data, data.events[rows], data.command[rows], batch_size=cfg.batch_size
         )
-        splits[name] = _scores(pred == data.subtasks[rows], data.task[rows], data.task_ids)
+        correct = pred == data.subtasks[rows]
+        splits[name] = _scores(correct, data.task[rows], data.task_ids)
+        if name == "heldout":  # test walks reuse training commands, a few walks each
+            misread = _misread(data, correct.all(1), data.command[rows])
 
     relevant = float(data.manifest["config"].get("relevant_fraction", 0.5))
     length = {}
@@ -232,6 +245,7 @@ def _evaluate(model: Distiller, data: Dataset, cfg: EvalConfig) -> EvalReport:
         key=lambda item: item[2],
     )
     return EvalReport(
+        misread_commands=sorted(misread, key=lambda c: c["seq_acc"]),
         confusable=_confusable(data, splits.get("test"), cfg.confusable_cosine),
         parameters=model.parameter_count(),
         splits=splits,
@@ -259,6 +273,22 @@ def _fresh(data: Dataset, rng, per_task: int, steps: int, relevant: float):
         task.append(np.full(per_task, t))
         command.append(rng.choice(data.train_commands(t), size=per_task))
     return np.concatenate(events), np.concatenate(task), np.concatenate(command)
+
+
+def _misread(data: Dataset, right: np.ndarray, command: np.ndarray) -> list[dict[str, Any]]:
+    """The commands with a wrong sequence among their walks (``right (N,)`` bool per walk,
+    ``command (N,)`` its command index)."""
+    walks = np.bincount(command, minlength=len(data.command_texts))
+    good = np.bincount(command, weights=right, minlength=len(data.command_texts))
+    return [
+        {
+            "task": data.task_ids[data.command_task[c]],
+            "command": data.command_texts[c],
+            "seq_acc": float(good[c] / walks[c]),
+            "n": int(walks[c]),
+        }
+        for c in np.flatnonzero((walks > 0) & (good < walks))
+    ]
 
 
 def _initial(model: Distiller, data: Dataset, cfg: EvalConfig) -> dict[str, Any]:

@@ -20,7 +20,13 @@ from teamdfa.extract.dataset import (
     save_dataset,
 )
 from teamdfa.extract.distill import TrainConfig, model_config_for, train
-from teamdfa.extract.distill_eval import EvalConfig, evaluate, plot_rollouts, rollout
+from teamdfa.extract.distill_eval import (
+    EvalConfig,
+    evaluate,
+    plot_rollouts,
+    predict,
+    rollout,
+)
 from teamdfa.extract.embed import HashingEmbedder
 from teamdfa.verify.cli import main
 
@@ -200,6 +206,30 @@ def test_event_drop_and_long_metrics_are_measured(data, trained):
     assert report.event_drop["p"] == 0.5 and 0.0 <= report.event_drop["seq_acc"] <= 1.0
     assert report.length["2"]["length"] == 2 * data.length
     assert np.isfinite(report.splits["heldout"]["step_acc"])
+
+
+def test_misread_paraphrases_are_named_with_their_walks(data, trained):
+    # The red task's held-out paraphrase now embeds as a blue training command: its walks
+    # start in "find blue", so the report must name it, with the accuracy of its walks.
+    held = int(np.flatnonzero(data.command_heldout & (data.command_task == 0))[0])
+    blue = int(np.flatnonzero(~data.command_heldout & (data.command_task == 1))[0])
+    embeddings = data.command_embeddings.copy()
+    embeddings[held] = embeddings[blue]
+    swapped = dataclasses.replace(data, command_embeddings=embeddings)
+    report = evaluate(trained.model, swapped, EvalConfig(long_factors=(), threads=1))
+    rows = swapped.indices("heldout")
+    right = (predict(trained.model, swapped, swapped.events[rows], swapped.command[rows])
+             == swapped.subtasks[rows]).all(1)  # fmt: skip
+    mine = swapped.command[rows] == held
+    entry = next(c for c in report.misread_commands if c["command"] == data.command_texts[held])
+    assert entry["task"] == "red" and entry["n"] == int(mine.sum())
+    assert entry["seq_acc"] == pytest.approx(right[mine].mean()) and entry["seq_acc"] < 0.5
+    accuracies = [c["seq_acc"] for c in report.misread_commands]
+    assert accuracies == sorted(accuracies) and max(accuracies) < 1.0
+    # the listed commands hold every wrong walk of the split
+    wrong = sum(round((1 - c["seq_acc"]) * c["n"]) for c in report.misread_commands)
+    assert wrong == int((~right).sum()) > 0
+    assert "misread: heldout red" in report.summary()
 
 
 def test_cli_resume_keeps_the_run_settings(tmp_path, data):
