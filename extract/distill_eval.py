@@ -5,7 +5,8 @@ each split of dataset D; length generalization on fresh walks ``10x`` / ``100x``
 than training; event-drop robustness (each event bit dropped with ``p = 0.2``: the input
 becomes all-zero and the ground truth is the DFA run on the perturbed word, i.e. a dropped
 event is no event); and initial-state correctness from the command alone (step 0,
-``"No event"``) for every training and held-out command. :func:`plot_rollouts` draws the
+``"No event"``) for every training and held-out command; the held-out paraphrases with a
+wrong walk, by name (``EvalReport.misread_commands``). :func:`plot_rollouts` draws the
 paper's "rollouts of the same RNN" figure.
 
 Examples:
@@ -84,9 +85,9 @@ class EvalReport:
     worst_tasks: list[tuple[str, str, float]] = field(default_factory=list)
     misread_commands: list[dict[str, Any]] = field(default_factory=list)
     """The held-out paraphrases some of whose walks fail, worst first: ``task``,
-    ``command`` (its text), ``seq_acc`` over its walks and ``n`` walks. A
-    paraphrase read as another task fails on every walk (``seq_acc`` 0): add commands
-    like it to the training set, or rephrase it."""
+    ``command`` (its text), ``seq_acc`` over its walks and ``n`` walks. A paraphrase
+    the encoder reads as another task fails on most of its walks: add commands like it
+    to the training set, or rephrase it."""
     confusable: list[dict[str, Any]] = field(default_factory=list)
     """Task pairs whose pooled command embeddings nearly coincide (cosine >=
     ``EvalConfig.confusable_cosine``, e.g. commands that differ only by word order), with
