@@ -327,6 +327,10 @@ class TrainConfig:
             raise TrainConfigError(
                 f"command_pretrain_steps must be >= 0, got {self.command_pretrain_steps!r}"
             )
+        for name in ("lr", "command_pretrain_lr"):  # a negative one climbs the loss
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise TrainConfigError(f"{name} must be a finite number > 0, got {value!r}")
 
 
 @dataclass

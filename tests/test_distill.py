@@ -1084,11 +1084,17 @@ def test_command_pretraining_runs_from_scratch_only_and_is_checked(tmp_path, dat
 
     with pytest.raises(TrainConfigError, match="command_pretrain_steps must be >= 0"):
         TrainConfig(command_pretrain_steps=-1)
+    for name in ("lr", "command_pretrain_lr"):
+        for bad in (0.0, -1e-2, float("nan")):
+            with pytest.raises(TrainConfigError, match=f"{name} must be a finite number > 0"):
+                TrainConfig(**{name: bad})
     fine_tune = dataclasses.replace(FAST, steps=0, command_pretrain_steps=20)
     assert train(fine_tune, data, init=_saved(trained, tmp_path)).command_pretrain is None
     save_dataset(data, tmp_path / "d")
     args = ["distill", str(tmp_path / "d"), "-o", str(tmp_path / "m"), "--command-pretrain"]
     assert main([*args, "-5"]) != 0 and not (tmp_path / "m").exists()
+    assert main([*args, "20", "--command-pretrain-lr", "-1"]) != 0
+    assert not (tmp_path / "m").exists()
     assert main([*args, "20", "--steps", "0", "--json"]) == 0
     metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
     assert metrics["train"]["command_pretrain"]["steps"] == 20
