@@ -2,6 +2,8 @@
 
 * ``teamdfa train --scenario retrieve_flag --frames 1000000 -o runs/rf``: MAPPO
   (``--method`` picks ours or a baseline); resumes when ``-o`` holds a checkpoint.
+  ``--seeds 0 1`` trains one candidate per seed side by side and keeps the one that
+  validates best (:mod:`teamdfa.policies.select`).
 * ``teamdfa eval runs/rf -o runs/rf/eval``: the scenario's paper tables as Markdown and
   JSON, and the learning curve as PNG.
 * ``teamdfa rollout runs/rf --command "Find the blue flag, then ..."``: episodes from a
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 from pathlib import Path
 
 __all__ = ["register"]
@@ -39,6 +42,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--init", default=None, metavar="CKPT", help="start from this policy checkpoint's weights"
     )
     train.add_argument("--seed", type=int, default=0)
+    train.add_argument(
+        "--seeds", type=int, nargs="+", default=None, metavar="S",
+        help="train one candidate per seed side by side (one core each), keep the one with "
+        "the best validation success in OUT; the others stay in OUT/seed-S",
+    )  # fmt: skip
+    train.add_argument(
+        "--select-episodes", type=int, default=10, metavar="N",
+        help="with --seeds: validation episodes per row (default 10)",
+    )  # fmt: skip
+    train.add_argument(
+        "--select-seed", type=int, default=None, metavar="S",
+        help="with --seeds: seed of the validation episodes (default 10007)",
+    )  # fmt: skip
     train.add_argument("--time-limit", type=float, default=None, help="seconds")
     train.add_argument(
         "--set",
@@ -174,6 +190,8 @@ def _train(args: argparse.Namespace) -> int:
     if clash:
         raise CommandError(f"--config sets {clash}, which have their own flags")
     cfg = MAPPOConfig(**settings, **extra)
+    if args.seeds is not None:
+        return _train_seeds(args, cfg)
     result = train(cfg)
     last = result.history[-1] if result.history else {}
     data = {
@@ -189,6 +207,50 @@ def _train(args: argparse.Namespace) -> int:
         f"({result.frames_per_s:,.0f} frames/s) -> {result.checkpoint}",
         data,
     )
+    return 0
+
+
+def _train_seeds(args: argparse.Namespace, cfg) -> int:
+    from teamdfa.verify.cli import CommandError, emit
+
+    from .select import VALIDATION_SEED, train_seeds
+
+    if args.seed != 0:
+        raise CommandError("--seed and --seeds are exclusive (each candidate has its seed)")
+    quiet = args.no_progress or args.json
+
+    def report(c) -> None:
+        if not quiet:
+            if c.error is not None:
+                print(f"seed {c.seed}: failed: {c.error}", file=sys.stderr)
+            else:
+                print(
+                    f"seed {c.seed}: {c.frames:,} frames in {c.wall_s:.0f} s, validation "
+                    f"success {c.success:.3f} (worst row {c.worst:.2f})",
+                    file=sys.stderr,
+                )
+
+    seed = VALIDATION_SEED if args.select_seed is None else args.select_seed
+    selection = train_seeds(
+        cfg,
+        args.seeds,
+        args.output,
+        episodes=args.select_episodes,
+        validation_seed=seed,
+        progress=not quiet,
+        on_candidate=report,
+    )
+    data = selection.to_dict()
+    lines = [
+        f"seed {c.seed}: "
+        + (f"failed: {c.error}" if c.error else f"validation {c.success:.3f} worst {c.worst:.2f}")
+        for c in selection.candidates
+    ]
+    lines.append(
+        f"kept seed {selection.chosen.seed} -> {selection.output} "
+        f"({selection.wall_s:.0f} s for {len(selection.candidates)} seeds)"
+    )
+    emit(args, "\n".join(lines), data)
     return 0
 
 
