@@ -41,6 +41,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--seed", type=int, default=None)
     build.add_argument("--tokens", action="store_true", help="store token embeddings too")
     build.add_argument(
+        "--paraphrases", type=int, default=None, metavar="N",
+        help="up to N synonym variants per training command (the library's synonym groups; "
+        "never a held-out paraphrase; default 0)",
+    )  # fmt: skip
+    build.add_argument(
         "--max-tokens", type=int, default=None,
         help="pad token embeddings to this many (default: the longest command; a longer "
         "command is an error, never cut)",
@@ -181,6 +186,7 @@ def _dataset_build(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "max_tokens": args.max_tokens,
         "token_dtype": args.token_dtype,
+        "paraphrases": args.paraphrases,
     }
     config = DatasetConfig(
         **{k: v for k, v in overrides.items() if v is not None}, token_embeddings=args.tokens
@@ -203,6 +209,7 @@ def _dataset_build(args: argparse.Namespace) -> int:
         "events": data.n_events,
         "subtasks": data.n_subtasks,
         "commands": len(data.command_texts),
+        "paraphrases": sum(t["n_paraphrases"] for t in data.manifest["tasks"]),
         "counts": data.split_counts(),
         "embedder": data.manifest["embedder"],
     }

@@ -121,6 +121,13 @@ class DatasetConfig:
     and disk: 2.7 instead of 5.4 GB for the 1,000-task procedural library; the model
     reads them in float32, and the rounding, ~5e-4 relative, is below the training
     noise on commands)."""
+    paraphrases: int = 0
+    """Text-level augmentation: up to this many new training commands per training
+    command, made by swapping phrases of the task's synonym groups
+    (:attr:`TaskSpec.synonyms`, :func:`teamdfa.extract.paraphrase.synonym_variants`).
+    They join the task's training commands after its own (the first command stays the
+    canonical one); no variant equals a held-out paraphrase or any task's own command.
+    0: none (the datasets built before 2026-12-24 are reproduced bit for bit)."""
 
 
 @dataclass(frozen=True)
@@ -136,6 +143,8 @@ class TaskSpec:
     descriptions: Mapping[Hashable, str] = field(default_factory=dict)
     commands: tuple[str, ...] = ()
     held_out: tuple[str, ...] = ()
+    synonyms: tuple[tuple[str, ...], ...] = ()
+    """Groups of interchangeable phrases of the commands (:attr:`DatasetConfig.paraphrases`)."""
 
     def subtask_texts(self) -> tuple[str, ...]:
         """The sentence of each state, in state order."""
@@ -294,6 +303,7 @@ def task_specs_from_library(tasks: Iterable[Any]) -> list[TaskSpec]:
                 descriptions=dict(descriptions),
                 commands=tuple(getattr(task, "commands", ()) or ()),
                 held_out=tuple(getattr(task, "held_out", ()) or ()),
+                synonyms=tuple(tuple(g) for g in getattr(task, "synonyms", ()) or ()),
             )
         )
     return specs
@@ -422,8 +432,10 @@ def build_dataset(
     command_texts: list[str] = []
     command_task: list[int] = []
     command_heldout: list[bool] = []
+    variants = _paraphrases(specs, config)
     for t, spec in enumerate(specs):
-        for text, held in [(c, False) for c in spec.commands] + [(c, True) for c in spec.held_out]:
+        rows = [(c, False) for c in (*spec.commands, *variants[t])]
+        for text, held in rows + [(c, True) for c in spec.held_out]:
             command_texts.append(text)
             command_task.append(t)
             command_heldout.append(held)
@@ -497,9 +509,10 @@ def build_dataset(
                 "n_states": spec.dfa.n_states,
                 "spec_hash": spec_hash(spec.dfa),
                 "n_commands": len(spec.commands),
+                "n_paraphrases": len(variants[t]),
                 "n_held_out": len(spec.held_out),
             }
-            for spec in specs
+            for t, spec in enumerate(specs)
         ],
     }
     return Dataset(
@@ -523,9 +536,35 @@ def build_dataset(
     )
 
 
+def _paraphrases(specs: Sequence[TaskSpec], config: DatasetConfig) -> list[tuple[str, ...]]:
+    """Each task's synonym variants of its training commands (own seed: the walks, the
+    pairing and the splits draw the same numbers with and without them)."""
+    if config.paraphrases <= 0:
+        return [() for _ in specs]
+    from .paraphrase import SynonymError, check_groups, normalize, synonym_variants
+
+    rng = np.random.default_rng([config.seed, 0x5A4E])
+    taken = {normalize(c) for spec in specs for c in (*spec.commands, *spec.held_out)}
+    out = []
+    for spec in specs:
+        try:
+            groups = check_groups(spec.synonyms)
+        except SynonymError as err:
+            raise DatasetError(f"task {spec.id!r}: {err}") from None
+        made: list[str] = []
+        for command in spec.commands if groups else ():
+            new = synonym_variants(command, groups, config.paraphrases, rng, exclude=taken)
+            taken.update(normalize(c) for c in new)
+            made.extend(new)
+        out.append(tuple(made))
+    return out
+
+
 def _validate(specs: Sequence[TaskSpec], config: DatasetConfig) -> None:
     if config.length < 1 or config.sequences_per_task < 1:
         raise DatasetError("length and sequences_per_task must be positive")
+    if config.paraphrases < 0:
+        raise DatasetError(f"paraphrases must be >= 0, got {config.paraphrases}")
     if config.token_dtype not in ("float32", "float16"):
         raise DatasetError(
             f"token_dtype must be 'float32' or 'float16', got {config.token_dtype!r}"

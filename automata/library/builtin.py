@@ -186,13 +186,13 @@ def _task(
     family: str,
     scenario: str,
     dfa: DFA,
-    texts: Mapping[str, tuple[tuple[str, ...], tuple[str, ...]]],
+    texts: Mapping[str, tuple[tuple[str, ...], tuple[str, ...], tuple[tuple[str, ...], ...]]],
     *,
     roles: tuple[tuple[str, tuple[str, ...]], ...] = (),
 ) -> Task:
     if task_id not in texts:
         raise SpecError(f"no commands for task {task_id!r}", item=task_id)
-    commands, held_out = texts[task_id]
+    commands, held_out, synonyms = texts[task_id]
     if len(held_out) != HELD_OUT_PER_TASK:
         raise SpecError(
             f"task {task_id!r} has {len(held_out)} held-out commands, expected {HELD_OUT_PER_TASK}",
@@ -208,6 +208,7 @@ def _task(
         held_out=held_out,
         relevant_events=relevant_events(dfa),
         role_labels=roles,
+        synonyms=synonyms,
     )
 
 
@@ -221,11 +222,18 @@ def _describe(label: object) -> str:
     raise SpecError(f"no description for sub-task {label!r}", item=label)
 
 
-def _load_texts() -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
-    out: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {}
+def _load_texts() -> dict[
+    str, tuple[tuple[str, ...], tuple[str, ...], tuple[tuple[str, ...], ...]]
+]:
+    """``{task id: (commands, held-out commands, the file's synonym groups)}``.
+
+    The groups are checked where they are used (``teamdfa.extract.paraphrase``).
+    """
+    out: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[tuple[str, ...], ...]]] = {}
     for name in _DATA_FILES:
         data = _read_json(name)
         templates = data.get("templates", {})
+        synonyms = tuple(tuple(group) for group in data.get("synonyms", ()))
         for task_id, entry in data["tasks"].items():
             if "template" in entry:
                 template = templates[entry["template"]]
@@ -236,7 +244,7 @@ def _load_texts() -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
                 commands, held_out = tuple(entry["commands"]), tuple(entry["held_out"])
             if task_id in out:
                 raise SpecError(f"{name}: duplicate task id {task_id!r}", item=task_id)
-            out[task_id] = (commands, held_out)
+            out[task_id] = (commands, held_out, synonyms)
     return out
 
 

@@ -54,6 +54,9 @@ class Task:
         role_labels: for heterogeneous teams, ``((role, labels), ...)`` where
             ``labels`` is aligned with ``dfa.states`` and names that role's sub-task
             in each state; empty for homogeneous tasks.
+        synonyms: groups of interchangeable phrases in this task's commands (its
+            library file's ``"synonyms"``), for text-level augmentation
+            (:mod:`teamdfa.extract.paraphrase`); empty: none.
     """
 
     id: str
@@ -65,6 +68,7 @@ class Task:
     held_out: tuple[str, ...]
     relevant_events: tuple[str, ...]
     role_labels: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    synonyms: tuple[tuple[str, ...], ...] = ()
 
     def __post_init__(self) -> None:
         if len(self.descriptions) != self.dfa.n_states:
