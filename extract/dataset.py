@@ -552,7 +552,7 @@ def _paraphrases(specs: Sequence[TaskSpec], config: DatasetConfig) -> list[tuple
         except SynonymError as err:
             raise DatasetError(f"task {spec.id!r}: {err}") from None
         made: list[str] = []
-        for command in spec.commands if groups else ():
+        for command in spec.commands:
             new = synonym_variants(command, groups, config.paraphrases, rng, exclude=taken)
             taken.update(normalize(c) for c in new)
             made.extend(new)

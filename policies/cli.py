@@ -55,6 +55,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--select-seed", type=int, default=None, metavar="S",
         help="with --seeds: seed of the validation episodes (default 10007)",
     )  # fmt: skip
+    train.add_argument(
+        "--select-shield", action="store_true",
+        help="with --seeds: validate behind the task shield (as 'teamdfa eval --shield')",
+    )  # fmt: skip
     train.add_argument("--time-limit", type=float, default=None, help="seconds")
     train.add_argument(
         "--set",
@@ -237,6 +241,7 @@ def _train_seeds(args: argparse.Namespace, cfg) -> int:
         args.output,
         episodes=args.select_episodes,
         validation_seed=seed,
+        shield=args.select_shield,
         progress=not quiet,
         on_candidate=report,
     )

@@ -13,7 +13,7 @@ loads like any checkpoint (``teamdfa eval OUT``). Every candidate stays in
 The choice: the highest mean success over the validation rows, then the highest worst
 row, then the lower seed. Validation rows per scenario (:func:`validation_rows`):
 multi-room's six start configurations, retrieve-the-flag's tasks, search-and-rescue's
-four families at 800 and at 250 steps; safety filter on.
+four families at 800 and at 250 steps; safety filter on, task shield on request.
 
 Re-running the same call resumes each candidate from its folder (a finished one trains
 no further) and validates again; a candidate that fails is reported with its error, the
@@ -83,6 +83,7 @@ class Selection:
     episodes: int
     validation_seed: int
     wall_s: float
+    shield: bool = False
 
     def to_dict(self) -> dict:
         return {
@@ -90,6 +91,7 @@ class Selection:
             "chosen_seed": self.chosen.seed,
             "episodes": self.episodes,
             "validation_seed": self.validation_seed,
+            "shield": self.shield,
             "wall_s": self.wall_s,
             "rule": "highest mean validation success, then highest worst row, then lower seed",
             "candidates": [dataclasses.asdict(c) for c in self.candidates],
@@ -105,8 +107,11 @@ def choose(candidates: Sequence[Candidate]) -> Candidate:
     return max(ran, key=lambda c: c.key)
 
 
-def validation_rows(loaded, *, episodes: int, seed: int = VALIDATION_SEED) -> list:
-    """The :class:`~teamdfa.policies.evaluate.EvalRow` s a candidate is judged on."""
+def validation_rows(
+    loaded, *, episodes: int, seed: int = VALIDATION_SEED, shield: bool = False
+) -> list:
+    """The :class:`~teamdfa.policies.evaluate.EvalRow` s a candidate is judged on
+    (``shield``: behind the task shield, as ``teamdfa eval --shield``)."""
     from .evaluate import MULTI_ROOM_STARTS, evaluate_tasks
 
     scenario = loaded.config.scenario
@@ -121,6 +126,7 @@ def validation_rows(loaded, *, episodes: int, seed: int = VALIDATION_SEED) -> li
                 seed=seed,
                 env_overrides={"start": start},
                 setting=start,
+                shield=shield,
             )
         ]
     if scenario == "search_rescue":
@@ -129,10 +135,12 @@ def validation_rows(loaded, *, episodes: int, seed: int = VALIDATION_SEED) -> li
             row
             for budget in (800, 250)
             for row in evaluate_tasks(
-                loaded, families, episodes=episodes, max_steps=budget, seed=seed
+                loaded, families, episodes=episodes, max_steps=budget, seed=seed, shield=shield
             )
         ]
-    return evaluate_tasks(loaded, list(loaded.task_ids), episodes=episodes, seed=seed)
+    return evaluate_tasks(
+        loaded, list(loaded.task_ids), episodes=episodes, seed=seed, shield=shield
+    )
 
 
 def train_seeds(
@@ -143,14 +151,16 @@ def train_seeds(
     episodes: int = 10,
     validation_seed: int = VALIDATION_SEED,
     workers: int | None = None,
+    shield: bool = False,
     progress: bool = True,
     on_candidate: Callable[[Candidate], None] | None = None,
 ) -> Selection:
     """Train ``cfg`` once per seed (``cfg.seed`` and ``cfg.log_dir`` are replaced), in
     ``workers`` processes of ``cfg.threads`` threads (default: one per seed, at most one
     per core; 0: in this process, one after another), validate each over ``episodes``
-    episodes per row and copy the best to ``output``. ``on_candidate`` is called as each
-    candidate finishes. Raises :class:`TrainError` when every candidate failed.
+    episodes per row (``shield``: behind the task shield) and copy the best to
+    ``output``. ``on_candidate`` is called as each candidate finishes. Raises
+    :class:`TrainError` when every candidate failed.
     """
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
@@ -180,9 +190,9 @@ def train_seeds(
     try:
         if workers == 0:
             for c in configs.values():
-                finished(_run_candidate(c, episodes, validation_seed))
+                finished(_run_candidate(c, episodes, validation_seed, shield))
         else:
-            _run_in_pool(configs, episodes, validation_seed, workers, bar, finished)
+            _run_in_pool(configs, (episodes, validation_seed, shield), workers, bar, finished)
     finally:
         bar.close()
     candidates = [results[s] for s in seeds]
@@ -195,18 +205,18 @@ def train_seeds(
         episodes=episodes,
         validation_seed=validation_seed,
         wall_s=time.perf_counter() - start,
+        shield=shield,
     )
     (output / "selection.json").write_text(json.dumps(selection.to_dict(), indent=2) + "\n")
     return selection
 
 
-def _run_in_pool(configs, episodes, validation_seed, workers, bar, finished) -> None:
-    """Each candidate in a spawned process (no state shared with this one)."""
+def _run_in_pool(configs, validation, workers, bar, finished) -> None:
+    """Each candidate in a spawned process (no state shared with this one); ``validation``
+    is ``(episodes, seed, shield)``."""
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        pending = {
-            pool.submit(_run_candidate, c, episodes, validation_seed): s for s, c in configs.items()
-        }
+        pending = {pool.submit(_run_candidate, c, *validation): s for s, c in configs.items()}
         while pending:
             done, _ = wait(pending, timeout=2.0, return_when=FIRST_COMPLETED)
             bar.update()
@@ -221,14 +231,18 @@ def _run_in_pool(configs, episodes, validation_seed, workers, bar, finished) -> 
                 finished(candidate)
 
 
-def _run_candidate(cfg: MAPPOConfig, episodes: int, validation_seed: int) -> Candidate:
+def _run_candidate(
+    cfg: MAPPOConfig, episodes: int, validation_seed: int, shield: bool = False
+) -> Candidate:
     """Train and validate one seed (in a worker process)."""
     from .mappo import load_policy, train
 
     candidate = Candidate(cfg.seed, str(cfg.log_dir))
     try:
         result = train(cfg)
-        rows = validation_rows(load_policy(cfg.log_dir), episodes=episodes, seed=validation_seed)
+        rows = validation_rows(
+            load_policy(cfg.log_dir), episodes=episodes, seed=validation_seed, shield=shield
+        )
     except (TrainError, ValueError, OSError) as error:
         candidate.error = str(error)
         return candidate

@@ -88,10 +88,14 @@ def test_two_seeds_train_side_by_side_and_the_best_is_kept(tmp_path):
     record = json.loads((out / "selection.json").read_text())
     assert record["chosen_seed"] == selection.chosen.seed and len(record["candidates"]) == 2
     # Again: both resume finished (no frame more) and validate to the same numbers.
-    again = train_seeds(MAPPOConfig(**TINY), [3, 5], out, episodes=1, workers=0, progress=False)
+    # The shield acts where a task has a team automaton; multi-room has none.
+    again = train_seeds(
+        MAPPOConfig(**TINY), [3, 5], out, episodes=1, workers=0, shield=True, progress=False
+    )
     assert [c.frames for c in again.candidates] == [c.frames for c in selection.candidates]
     assert [c.rows for c in again.candidates] == [c.rows for c in selection.candidates]
     assert again.chosen.seed == selection.chosen.seed
+    assert json.loads((out / "selection.json").read_text())["shield"] is True
 
 
 def test_failed_seeds_are_named_and_bad_settings_are_errors(tmp_path):
