@@ -268,6 +268,8 @@ class TeamGNN(nn.Module):
         out = self.head(torch.cat([h, nn.functional.elu(message)], dim=-1))
         if not self.pointer:
             return out
+        if self.training:  # read by MAPPO's pointer-entropy bonus (MAPPOConfig)
+            self.pointer_logits = out[..., 2:]
         return point(out, obs, self.target_index, self.config.target_slowdown)
 
 

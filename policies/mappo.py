@@ -176,6 +176,10 @@ class MAPPOConfig:
     """Minibatches per epoch."""
     ent_coef: float = 0.0
     """Entropy bonus coefficient."""
+    pointer_entropy_coef: float = 0.0
+    """Bonus on the entropy of the pointer head's softmax over the candidate targets
+    (``pointer_head``): keeps a robot from settling on one candidate before the reward
+    has told them apart. 0: none."""
     vf_coef: float = 0.5
     """Value loss coefficient."""
     max_grad_norm: float = 0.5
@@ -241,6 +245,13 @@ class MAPPOConfig:
         for name in ("gamma", "gae_lambda", "event_drop", "independent_subtask_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise TrainError(f"MAPPOConfig.{name} must be in [0, 1]")
+        if not 0.0 <= self.pointer_entropy_coef < math.inf:
+            raise TrainError(
+                f"MAPPOConfig.pointer_entropy_coef must be a finite number >= 0, "
+                f"got {self.pointer_entropy_coef!r}"
+            )
+        if self.pointer_entropy_coef and not self.pointer_head:
+            raise TrainError("MAPPOConfig.pointer_entropy_coef needs pointer_head=true")
 
     @property
     def conditioning_input(self) -> str:
@@ -472,6 +483,11 @@ def _train(cfg: MAPPOConfig, env_fn: EnvFn | None) -> TrainResult:
                     )
                     entropy = dist.entropy().sum(-1).mean()
                     loss = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
+                    if cfg.pointer_entropy_coef:
+                        logits = policy.actor_net.pointer_logits
+                        weights = torch.log_softmax(logits, dim=-1)
+                        spread = -(weights.exp() * weights).sum(-1).mean()
+                        loss = loss - cfg.pointer_entropy_coef * spread
                     optimizer.zero_grad()
                     loss.backward()
                     torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)

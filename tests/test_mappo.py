@@ -345,3 +345,25 @@ def test_the_task_shield_keeps_the_shipped_policy_from_breaking_the_mutex():
     assert rows[False].violated > 0 and not rows[False].shield
     assert rows[True].violated == 0.0 and rows[True].shield
     assert rows[True].success > rows[False].success and rows[True].contacts_per_1000 == 0.0
+
+
+def test_the_pointer_entropy_bonus_keeps_the_target_choice_spread():
+    """``pointer_entropy_coef`` pays for entropy of the pointer head's softmax over the
+    candidate targets: with a large bonus the trained softmax is flatter than without."""
+    base = dict(TINY, pointer_head=True, total_frames=16 * 32 * 4, learning_rate=3e-2)
+
+    def spread(coef: float) -> float:
+        policy = train(MAPPOConfig(pointer_entropy_coef=coef, **base)).policy.train()
+        generator = torch.Generator().manual_seed(0)
+        obs = torch.randn(64, 3, policy.obs_dim, generator=generator)
+        cond = torch.randn(64, 3, policy.cond_dim, generator=generator)
+        with torch.no_grad():
+            policy.actor(obs, cond, None)
+        logp = torch.log_softmax(policy.actor_net.pointer_logits, dim=-1)
+        return float(-(logp.exp() * logp).sum(-1).mean())
+
+    assert spread(1.0) > spread(0.0) + 0.2  # measured: 1.94 against 1.55
+    with pytest.raises(TrainError, match="needs pointer_head=true"):
+        MAPPOConfig(**dict(TINY, pointer_entropy_coef=0.1))
+    with pytest.raises(TrainError, match="pointer_entropy_coef must be a finite number"):
+        MAPPOConfig(**dict(base, pointer_entropy_coef=-1.0))
