@@ -48,7 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "the best validation success in OUT; the others stay in OUT/seed-S",
     )  # fmt: skip
     train.add_argument(
-        "--select-episodes", type=int, default=10, metavar="N",
+        "--select-episodes", type=int, default=None, metavar="N",
         help="with --seeds: validation episodes per row (default 10)",
     )  # fmt: skip
     train.add_argument(
@@ -196,6 +196,17 @@ def _train(args: argparse.Namespace) -> int:
     cfg = MAPPOConfig(**settings, **extra)
     if args.seeds is not None:
         return _train_seeds(args, cfg)
+    given = [
+        flag
+        for flag, value in (
+            ("--select-episodes", args.select_episodes),
+            ("--select-seed", args.select_seed),
+            ("--select-shield", args.select_shield or None),
+        )
+        if value is not None
+    ]
+    if given:
+        raise CommandError(f"{', '.join(given)} only apply with --seeds")
     result = train(cfg)
     last = result.history[-1] if result.history else {}
     data = {
@@ -239,7 +250,7 @@ def _train_seeds(args: argparse.Namespace, cfg) -> int:
         cfg,
         args.seeds,
         args.output,
-        episodes=args.select_episodes,
+        episodes=10 if args.select_episodes is None else args.select_episodes,
         validation_seed=seed,
         shield=args.select_shield,
         progress=not quiet,

@@ -116,3 +116,7 @@ def test_the_cli_refuses_seed_with_seeds(tmp_path, capsys):
     assert "--seed and --seeds are exclusive" in capsys.readouterr().err
     assert main([*args, "--select-episodes", "0", "--embedder", "hashing", "--frames", "1"]) == 2
     assert "validation episodes must be >= 1" in capsys.readouterr().err
+    single = ["train", "--scenario", "multi_room", "-o", str(tmp_path / "one")]
+    assert main([*single, "--select-shield", "--select-seed", "3", "--embedder", "hashing"]) == 2
+    assert "--select-seed, --select-shield only apply with --seeds" in capsys.readouterr().err
+    assert not (tmp_path / "one").exists()
