@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from teamdfa.automata.library import load_library
+from teamdfa.automata.library import SAR_FAMILIES, load_library
 
 from .rollout import (
     deployment_overrides,
@@ -446,7 +446,7 @@ def search_rescue_report(
     loaded, *, episodes: int = 20, seed: int = 0, shield: bool = False
 ) -> dict[str, list[EvalRow]]:
     """Paper Tables I and II for the search-and-rescue families."""
-    families = [f"sar/{f}" for f in ("either", "1-first", "2-first", "mutex")]
+    families = [f"sar/{f}" for f in SAR_FAMILIES]
     return {
         "table1_800": evaluate_tasks(
             loaded, families, episodes=episodes, max_steps=800, seed=seed, shield=shield

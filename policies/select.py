@@ -112,25 +112,16 @@ def validation_rows(
 ) -> list:
     """The :class:`~teamdfa.policies.evaluate.EvalRow` s a candidate is judged on
     (``shield``: behind the task shield, as ``teamdfa eval --shield``)."""
-    from .evaluate import MULTI_ROOM_STARTS, evaluate_tasks
+    from teamdfa.automata.library import SAR_FAMILIES
+
+    from .evaluate import evaluate_tasks, multi_room_report
 
     scenario = loaded.config.scenario
     if scenario == "multi_room":
-        return [
-            row
-            for start in MULTI_ROOM_STARTS
-            for row in evaluate_tasks(
-                loaded,
-                ["multi-room"],
-                episodes=episodes,
-                seed=seed,
-                env_overrides={"start": start},
-                setting=start,
-                shield=shield,
-            )
-        ]
+        report = multi_room_report(loaded, episodes=episodes, seed=seed, shield=shield)
+        return report["configurations"]
     if scenario == "search_rescue":
-        families = [f"sar/{f}" for f in ("either", "1-first", "2-first", "mutex")]
+        families = [f"sar/{f}" for f in SAR_FAMILIES]
         return [
             row
             for budget in (800, 250)

@@ -75,6 +75,8 @@ LIBRARY_VERSION = "1.1.0"
 #: The four search-and-rescue DFA families of the paper (Table "search-and-rescue").
 SAR_FAMILIES = ("either", "1-first", "2-first", "mutex")
 
+#: One task's texts in its library file: (commands, held-out commands, synonym groups).
+_Texts = tuple[tuple[str, ...], tuple[str, ...], tuple[tuple[str, ...], ...]]
 _DATA_FILES = ("representation.json", "multi_room.json", "retrieve_flag.json", "search_rescue.json")
 _STAGES = ("search", "lift", "carry", "rescued")
 _STAGE_EVENTS = ("found", "lifted", "rescued")
@@ -186,7 +188,7 @@ def _task(
     family: str,
     scenario: str,
     dfa: DFA,
-    texts: Mapping[str, tuple[tuple[str, ...], tuple[str, ...], tuple[tuple[str, ...], ...]]],
+    texts: Mapping[str, _Texts],
     *,
     roles: tuple[tuple[str, tuple[str, ...]], ...] = (),
 ) -> Task:
@@ -222,14 +224,12 @@ def _describe(label: object) -> str:
     raise SpecError(f"no description for sub-task {label!r}", item=label)
 
 
-def _load_texts() -> dict[
-    str, tuple[tuple[str, ...], tuple[str, ...], tuple[tuple[str, ...], ...]]
-]:
+def _load_texts() -> dict[str, _Texts]:
     """``{task id: (commands, held-out commands, the file's synonym groups)}``.
 
     The groups are checked where they are used (``teamdfa.extract.paraphrase``).
     """
-    out: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[tuple[str, ...], ...]]] = {}
+    out: dict[str, _Texts] = {}
     for name in _DATA_FILES:
         data = _read_json(name)
         templates = data.get("templates", {})
