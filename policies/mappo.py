@@ -90,6 +90,9 @@ __all__ = [
 ]
 
 METHODS = ("ours", "no-language", "tuned-rewards", "vanilla-rl")
+#: Smallest step of the running per-start-state success rates (``_Setup.start_success``):
+#: the plain mean of the first 1 / START_RATE segments, an exponential average after.
+START_RATE = 0.05
 
 EnvFn = Callable[..., Any]
 
@@ -138,6 +141,13 @@ class MAPPOConfig:
     independent_subtask_prob: float = 0.5
     """Probability that a segment draws each robot's start state independently (else one
     state for the whole team)."""
+    start_priority: float = 0.0
+    """Weight of prioritized start states, in [0, 1]: a robot's start state is drawn from
+    ``(1 - p) * uniform + p * failing``, where ``failing`` weighs each start state of the
+    task by ``1 - s + 0.05``, ``s`` the running rate (:data:`START_RATE`) at which
+    segments starting there advanced that robot's automaton (or ended in team success).
+    A start state the policy keeps failing is trained more (a curriculum, in the spirit of
+    prioritized level replay); 0: uniform, as the paper."""
     pointer_head: bool = False
     """Give the actor a pointer head over the scenario's candidate targets (every landmark
     field and the own goal; ``GNNConfig.target_columns``, filled in from the scenario's
@@ -242,7 +252,13 @@ class MAPPOConfig:
                 f"MAPPOConfig.n_envs {self.n_envs} must be divisible by n_minibatches "
                 f"{self.n_minibatches} (minibatches split whole copies)"
             )
-        for name in ("gamma", "gae_lambda", "event_drop", "independent_subtask_prob"):
+        for name in (
+            "gamma",
+            "gae_lambda",
+            "event_drop",
+            "independent_subtask_prob",
+            "start_priority",
+        ):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise TrainError(f"MAPPOConfig.{name} must be in [0, 1]")
         if not 0.0 <= self.pointer_entropy_coef < math.inf:
@@ -339,7 +355,7 @@ def _train(cfg: MAPPOConfig, env_fn: EnvFn | None) -> TrainResult:
     # Conditioning statistics: a resumed run has them, an init checkpoint may.
     needs_statistics = bool(cfg.normalize_cond and setup.cond_dim)
     if log_dir is not None and cfg.resume and (log_dir / "resume" / "state.json").is_file():
-        first_update, frames = _load_resume(log_dir, policy, optimizer, value_norm, cfg)
+        first_update, frames = _load_resume(log_dir, policy, optimizer, value_norm, cfg, setup)
         needs_statistics = False
     elif cfg.init is not None:
         if _load_init(Path(cfg.init), policy, value_norm):
@@ -418,6 +434,7 @@ def _train(cfg: MAPPOConfig, env_fn: EnvFn | None) -> TrainResult:
                     finished_returns.extend(episode_return[ids].tolist())
                     finished_success.extend(result.success[ids].astype(float).tolist())
                     episode_return[ids] = 0
+                    setup.finish_segments(ids, result.success[ids])
                     setup.reset_copies(ids, rng)
                 obs, adjacency = setup.observations(result.obs), result.adjacency
 
@@ -511,6 +528,7 @@ def _train(cfg: MAPPOConfig, env_fn: EnvFn | None) -> TrainResult:
                 "approx_kl": float(np.mean(approx_kls)),
                 "clip_fraction": float(np.mean(clip_fractions)),
                 "learning_rate": float(optimizer.param_groups[0]["lr"]),
+                "worst_start_success": setup.worst_start(),
                 "wall_s": time.perf_counter() - start_time,
             }
             history.append(row)
@@ -629,6 +647,12 @@ class _Setup:
         ]
         self.task_index = np.zeros((self.n_envs, self.n_agents), dtype=np.int64)
         self._restage: np.ndarray | None = None
+        #: per task: running success rate and segment count of each start state
+        self.start_success = [np.zeros(len(words)) for words in self.start_words]
+        self.start_count = [np.zeros(len(words), dtype=np.int64) for words in self.start_words]
+        #: per robot of each copy: the start state of its segment, whether it advanced
+        self.start_choice = np.zeros((self.n_envs, self.n_agents), dtype=np.int64)
+        self.advanced = np.zeros((self.n_envs, self.n_agents), dtype=bool)
 
     def _useful_starts(self, t: int, task: Task) -> np.ndarray:
         """``(n_states,)`` bool: states worth starting a segment in. Not a dead state (a
@@ -653,6 +677,32 @@ class _Setup:
         self.reset_copies(np.arange(self.n_envs), rng, first=True)
         return self.observations(obs), self.envs.adjacency()
 
+    def finish_segments(self, ids: np.ndarray, success: np.ndarray) -> None:
+        """Count the segments of copies ``ids`` that just ended (``success``: the team's)
+        into each robot's start-state rate: it succeeded when its automaton advanced."""
+        won = self.advanced[ids] | np.asarray(success, dtype=bool)[:, None]
+        for task, choice, ok in zip(
+            self.task_index[ids].ravel(), self.start_choice[ids].ravel(), won.ravel(), strict=True
+        ):
+            count = self.start_count[task][choice] = self.start_count[task][choice] + 1
+            rate = max(START_RATE, 1.0 / count)
+            self.start_success[task][choice] += rate * (
+                float(ok) - self.start_success[task][choice]
+            )
+
+    def worst_start(self) -> float:
+        """Lowest running success rate over the start states seen so far (nan: none yet)."""
+        seen = [s[c > 0] for s, c in zip(self.start_success, self.start_count, strict=True)]
+        rates = np.concatenate(seen) if seen else np.zeros(0)
+        return float(rates.min()) if len(rates) else math.nan
+
+    def _start_probabilities(self, task: int) -> np.ndarray:
+        """The mixture of uniform and prioritized (failing) start states of ``task``."""
+        p = self.cfg.start_priority
+        n = len(self.start_words[task])
+        failing = 1.0 - self.start_success[task] + 0.05
+        return (1.0 - p) / n + p * failing / failing.sum()
+
     def reset_copies(self, ids: np.ndarray, rng: np.random.Generator, first: bool = False):
         """New segment in copies ``ids`` (their environments were reset already)."""
         N = self.n_agents
@@ -669,7 +719,8 @@ class _Setup:
                 table = self.projected[tasks[i, r]]
                 projected[i, r] = table[rng.integers(len(table))]
         self.reasoner.reset(projected, None if first else ids)
-        words = self._prefixes(tasks, rng)
+        words, self.start_choice[ids] = self._prefixes(tasks, rng)
+        self.advanced[ids] = False
         self.reasoner.advance(words, None if first else ids)
         if self.language_free is not None:
             blank = self.mean_projected.expand(k, N, -1)
@@ -722,17 +773,20 @@ class _Setup:
             return np.array([by_room.get(int(room), candidates[0]) for room in rooms])
         return np.full(self.n_agents, candidates[rng.integers(len(candidates))])
 
-    def _prefixes(self, tasks: np.ndarray, rng) -> np.ndarray:
-        """Start-state words ``(k, N, L)`` of GRU event indices (``-1`` padded).
+    def _prefixes(self, tasks: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
+        """Start-state words ``(k, N, L)`` of GRU event indices (``-1`` padded) and the
+        ``(k, N)`` indices of the start states in ``start_words``.
 
-        Each robot's start state is uniform over its task's states within ``max_prefix``
-        events; shared (one draw for the team) unless the segment is independent."""
+        Each robot's start state is drawn over its task's states within ``max_prefix``
+        events (uniformly; ``start_priority`` favours failing ones); shared (one draw for
+        the team) unless the segment is independent."""
         cfg = self.cfg
         k, N = tasks.shape
         L = max(cfg.max_prefix, 1)
         words = np.full((k, N, L), -1, dtype=np.int64)
+        choices = np.zeros((k, N), dtype=np.int64)
         if cfg.max_prefix == 0:
-            return words
+            return words, choices
         for i in range(k):
             independent = rng.random() < cfg.independent_subtask_prob
             shared: int | None = None
@@ -741,13 +795,17 @@ class _Setup:
                 same_task = r > 0 and tasks[i, r] == tasks[i, 0]
                 if shared is not None and same_task and not independent:
                     choice = shared
+                elif cfg.start_priority:
+                    p = self._start_probabilities(int(tasks[i, r]))
+                    choice = int(rng.choice(len(options), p=p))
                 else:
                     choice = int(rng.integers(len(options)))
                 if r == 0:
                     shared = choice
+                choices[i, r] = choice
                 word = options[choice][1]
                 words[i, r, : len(word)] = word
-        return words
+        return words, choices
 
     def cond_statistics(
         self, seed: int, resets: int = 8, floor: float = 0.5
@@ -778,12 +836,13 @@ class _Setup:
         if self.language_free is not None:
             self.language_free.step(result.events, result.adjacency)
         cfg = self.cfg
-        if cfg.method == "vanilla-rl" or not (cfg.advance_bonus or cfg.violation_penalty):
-            return np.zeros((self.n_envs, self.n_agents), dtype=np.float32)
         after = self.reasoner.classes().numpy()[..., None]
         before = before[..., None]
         depth = self.map.depth[self.task_index]  # (B, N, n_classes)
         gain = np.take_along_axis(depth, after, -1) > np.take_along_axis(depth, before, -1)
+        self.advanced |= gain[..., 0]
+        if cfg.method == "vanilla-rl" or not (cfg.advance_bonus or cfg.violation_penalty):
+            return np.zeros((self.n_envs, self.n_agents), dtype=np.float32)
         dead = self.map.dead[self.task_index]
         broke = np.take_along_axis(dead, after, -1) & ~np.take_along_axis(dead, before, -1)
         reward = cfg.advance_bonus * gain[..., 0] - cfg.violation_penalty * broke[..., 0]
@@ -954,13 +1013,17 @@ def _save(log_dir: Path, policy, optimizer, value_norm, cfg, setup, update: int,
     save_file(tensors or {"empty": torch.zeros(1)}, str(resume / "state.safetensors.tmp"))
     (resume / "state.safetensors.tmp").replace(resume / "state.safetensors")
     meta.update(
-        update=update, frames=frames, value_norm=[value_norm.mean, value_norm.var, value_norm.count]
+        update=update,
+        frames=frames,
+        value_norm=[value_norm.mean, value_norm.var, value_norm.count],
+        start_success=[rates.tolist() for rates in setup.start_success],
+        start_count=[counts.tolist() for counts in setup.start_count],
     )
     _write_json(resume / "state.json", meta)
     return str(log_dir)
 
 
-def _load_resume(log_dir: Path, policy, optimizer, value_norm, cfg) -> tuple[int, int]:
+def _load_resume(log_dir: Path, policy, optimizer, value_norm, cfg, setup) -> tuple[int, int]:
     from safetensors.torch import load_file
 
     saved = json.loads((log_dir / "config.json").read_text())["mappo"]
@@ -982,6 +1045,10 @@ def _load_resume(log_dir: Path, policy, optimizer, value_norm, cfg) -> tuple[int
         state.setdefault(int(index), {})[key] = value.reshape(()) if key == "step" else value
     optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
     value_norm.mean, value_norm.var, value_norm.count = meta["value_norm"]
+    # Checkpoints from before the start-state rates: they start afresh.
+    for task, rates in enumerate(meta.get("start_success", ())):
+        setup.start_success[task][:] = rates
+        setup.start_count[task][:] = meta["start_count"][task]
     return int(meta["update"]), int(meta["frames"])
 
 

@@ -3,6 +3,8 @@ rule that follows the true sub-task, GRU copies must follow the automaton when s
 events arrive at once, and training segments must start in every sub-task with the
 scenario staged to match (flag carried, gate open)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -229,6 +231,65 @@ def test_advance_bonus_pays_only_robots_whose_automaton_advanced():
     )
     assert np.array_equal(bonus == 2.0, moved) and set(np.unique(bonus)) <= {0.0, 2.0}
     assert moved[:, 0].any() and not moved[:, 1:].any()
+
+
+def test_segment_outcomes_update_the_start_state_rates():
+    setup = _setup(independent_subtask_prob=1.0)
+    setup.reset_all(0, np.random.default_rng(0))
+    ids = np.arange(8)
+    setup.advanced[ids] = False
+    setup.advanced[ids[:4], 0] = True  # robot 0 of copies 0-3 advanced
+    setup.finish_segments(ids, np.zeros(8, dtype=bool))
+    counts = {}
+    for e in ids:
+        for r in range(setup.n_agents):
+            key = (setup.task_index[e, r], setup.start_choice[e, r])
+            counts.setdefault(key, []).append(e < 4 and r == 0)
+    for (task, choice), outcomes in counts.items():
+        assert setup.start_count[task][choice] == len(outcomes)
+        assert setup.start_success[task][choice] == pytest.approx(np.mean(outcomes))
+    # Team success counts for every robot of the copy.
+    setup.finish_segments(ids[4:5], np.ones(1, dtype=bool))
+    task, choice = setup.task_index[4, 1], setup.start_choice[4, 1]
+    assert setup.start_success[task][choice] > 0
+    assert 0.0 <= setup.worst_start() <= 1.0
+
+
+@pytest.fixture(scope="module")
+def priority_setup():
+    return _setup(start_priority=0.5)
+
+
+@given(rates=st.lists(st.floats(0.0, 1.0), min_size=2, max_size=8), priority=st.floats(0.0, 1.0))
+@settings(max_examples=50, deadline=None)
+def test_start_probabilities_mix_uniform_and_failing(priority_setup, rates, priority):
+    setup = priority_setup
+    setup.cfg = dataclasses.replace(setup.cfg, start_priority=priority)
+    task = 0
+    n = len(setup.start_words[task])
+    padded = (rates * n)[:n]
+    setup.start_success[task][:] = padded
+    p = setup._start_probabilities(task)
+    assert p.sum() == pytest.approx(1.0) and (p >= (1.0 - priority) / n - 1e-12).all()
+    # A start state the policy fails more is never drawn less often.
+    order = np.argsort(padded)
+    assert (np.diff(p[order]) <= 1e-12).all()
+
+
+def test_prioritized_starts_draw_the_failing_state_more():
+    setup = _setup(independent_subtask_prob=1.0, start_priority=1.0)
+    task = 0
+    n = len(setup.start_words[task])
+    setup.start_success[task][:] = 1.0
+    setup.start_success[task][0] = 0.0
+    tasks = np.zeros((400, setup.n_agents), dtype=np.int64)
+    _, choices = setup._prefixes(tasks, np.random.default_rng(0))
+    expected = 1.05 / (1.05 + 0.05 * (n - 1))
+    assert (choices == 0).mean() == pytest.approx(expected, abs=0.05)
+    uniform = _setup(independent_subtask_prob=1.0)
+    uniform.start_success[task][:] = setup.start_success[task]
+    _, choices = uniform._prefixes(tasks, np.random.default_rng(0))
+    assert (choices == 0).mean() == pytest.approx(1 / n, abs=0.05)
 
 
 def test_goal_observation_is_the_next_waypoint_through_the_door():
