@@ -147,7 +147,7 @@ def _train_config(items: list[str]) -> dict:
 
     from teamdfa.verify.cli import CommandError
 
-    from .gnn import GNNConfig
+    from .gnn import GNNConfig, GNNError
     from .mappo import MAPPOConfig
 
     fields = {f.name for f in dataclasses.fields(MAPPOConfig)} - {"gnn"}
@@ -165,7 +165,10 @@ def _train_config(items: list[str]) -> dict:
         else:
             raise CommandError(f"--config: unknown MAPPOConfig field {key!r}")
     if gnn:
-        kwargs["gnn"] = GNNConfig(**gnn)
+        try:
+            kwargs["gnn"] = GNNConfig(**gnn)
+        except (GNNError, TypeError, ValueError) as error:
+            raise CommandError(f"--config: {error}") from None
     return kwargs
 
 

@@ -92,6 +92,14 @@ class GNNConfig:
     what it no longer has to learn from reward is how to steer toward a chosen point."""
     target_slowdown: float = 0.05
     """Metres: the pointing direction shrinks linearly inside this distance of a target."""
+    pointer_sampling: bool = False
+    """With ``target_columns``: the training distribution (:meth:`TeamPolicy.distribution`)
+    is the mixture ``sum_k softmax(l)_k N(u + d_k, sigma)``: each sampled action heads
+    for one target, drawn from the softmax, so PPO tries the targets the softmax has
+    settled away from (with the plain Gaussian around ``sum_k softmax(l)_k d_k + u`` the
+    noise never brings a robot to them: multi-room seeds that never learnt the first
+    switch). The deterministic action, the mixture's mean, is the same function, so
+    export and the robot controllers are unchanged."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "target_columns", tuple(int(i) for i in self.target_columns))
@@ -250,6 +258,28 @@ class TeamGNN(nn.Module):
     ) -> torch.Tensor:
         """``obs (B, N, obs_dim)``, ``cond (B, N, cond_dim)`` or None, ``adjacency (B, N, N)``
         bool or None (complete graph) -> ``(B, N, out_dim)``."""
+        out = self._head(obs, cond, adjacency)
+        if not self.pointer:
+            return out
+        return point(out, obs, self.target_index, self.config.target_slowdown)
+
+    def pointer_parts(
+        self, obs: torch.Tensor, cond: torch.Tensor | None, adjacency: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The pointer head's ``(residual (B, N, 2), logits (B, N, K), directions (B, N, K,
+        2))``: :meth:`forward` is ``residual + sum_k softmax(logits)_k directions_k``."""
+        if not self.pointer:
+            raise GNNError("pointer_parts needs a pointer head (GNNConfig.target_columns)")
+        out = self._head(obs, cond, adjacency)
+        return (
+            out[..., :2],
+            out[..., 2:],
+            directions(obs, self.target_index, self.config.target_slowdown),
+        )
+
+    def _head(
+        self, obs: torch.Tensor, cond: torch.Tensor | None, adjacency: torch.Tensor | None
+    ) -> torch.Tensor:
         if self.cond_dim and cond is None:
             raise GNNError(f"this network needs a conditioning vector of size {self.cond_dim}")
         if self.cond_dim:
@@ -266,20 +296,38 @@ class TeamGNN(nn.Module):
         relative = position.unsqueeze(1) - position.unsqueeze(2)  # [b, r, j] = p_j - p_r
         message = self.attention(h, relative, adjacency)
         out = self.head(torch.cat([h, nn.functional.elu(message)], dim=-1))
-        if not self.pointer:
-            return out
-        if self.training:  # read by MAPPO's pointer-entropy bonus (MAPPOConfig)
+        if self.pointer and self.training:  # read by MAPPO's pointer-entropy bonus
             self.pointer_logits = out[..., 2:]
-        return point(out, obs, self.target_index, self.config.target_slowdown)
+        return out
+
+
+def directions(obs: torch.Tensor, target_index: torch.Tensor, slowdown: float) -> torch.Tensor:
+    """``(..., K, 2)``: the direction to each target of ``obs (..., obs_dim)``, unit length
+    beyond ``slowdown`` metres, shrinking linearly inside it."""
+    targets = obs.index_select(-1, target_index).unflatten(-1, (-1, 2))  # (..., K, 2)
+    return targets / targets.norm(dim=-1, keepdim=True).clamp_min(slowdown)
 
 
 def point(out: torch.Tensor, obs: torch.Tensor, target_index: torch.Tensor, slowdown: float):
     """The pointer head: ``out (..., 2 + K)`` = residual and logits, ``obs (..., obs_dim)``
     -> ``(..., 2)`` = ``residual + sum_k softmax(logits)_k * d_k``."""
-    targets = obs.index_select(-1, target_index).unflatten(-1, (-1, 2))  # (..., K, 2)
-    length = targets.norm(dim=-1, keepdim=True).clamp_min(slowdown)
     weights = torch.softmax(out[..., 2:], dim=-1).unsqueeze(-1)
-    return out[..., :2] + (weights * targets / length).sum(-2)
+    return out[..., :2] + (weights * directions(obs, target_index, slowdown)).sum(-2)
+
+
+class PointerMixture(torch.distributions.MixtureSameFamily):
+    """``sum_k softmax(logits)_k N(residual + d_k, sigma)`` per robot
+    (:attr:`GNNConfig.pointer_sampling`); event shape ``(2,)``. Its :meth:`entropy` is the
+    Gaussian component's, a lower bound of the mixture's (which has no closed form)."""
+
+    def __init__(self, residual, logits, directions, std) -> None:
+        component = torch.distributions.Independent(
+            torch.distributions.Normal(residual.unsqueeze(-2) + directions, std), 1
+        )
+        super().__init__(torch.distributions.Categorical(logits=logits), component)
+
+    def entropy(self) -> torch.Tensor:
+        return self.component_distribution.base_dist.entropy()[..., 0, :].sum(-1)
 
 
 class TeamPolicy(nn.Module):
@@ -298,6 +346,8 @@ class TeamPolicy(nn.Module):
         self.actor_net = TeamGNN(obs_dim, cond_dim, self.config.action_dim, self.config)
         self.critic_net = TeamGNN(obs_dim, cond_dim, 1, self.config)
         self._ignore_inputs(self.config.actor_ignores)
+        if self.config.pointer_sampling and not self.actor_net.pointer:
+            raise GNNError("GNNConfig.pointer_sampling needs target_columns (a pointer head)")
         self.log_std = nn.Parameter(
             torch.full((self.config.action_dim,), self.config.initial_log_std)
         )
@@ -359,10 +409,17 @@ class TeamPolicy(nn.Module):
 
     def distribution(
         self, obs: torch.Tensor, cond: torch.Tensor | None, adjacency: torch.Tensor | None
-    ) -> torch.distributions.Normal:
-        """The action distribution, batch shape ``(B, N, action_dim)``."""
+    ) -> torch.distributions.Distribution:
+        """The training action distribution: batch shape ``(B, N)``, event shape
+        ``(action_dim,)`` (``log_prob`` and ``entropy`` are per robot). A diagonal Gaussian
+        around :meth:`actor`'s mean, or with :attr:`GNNConfig.pointer_sampling` the
+        :class:`PointerMixture` over the targets (whose mean is the same)."""
+        if self.config.pointer_sampling and self.actor_net.pointer:
+            residual, logits, toward = self.actor_net.pointer_parts(obs, cond, adjacency)
+            return PointerMixture(residual, logits, toward, self.log_std.exp())
         mean, log_std = self.actor(obs, cond, adjacency)
-        return torch.distributions.Normal(mean, log_std.exp().expand_as(mean))
+        normal = torch.distributions.Normal(mean, log_std.exp().expand_as(mean))
+        return torch.distributions.Independent(normal, 1)
 
     def to_command(self, action: torch.Tensor) -> torch.Tensor:
         """The scenario command for ``action (B, N, action_dim)``: ``action_gain * action``."""

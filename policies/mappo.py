@@ -268,6 +268,8 @@ class MAPPOConfig:
             )
         if self.pointer_entropy_coef and not self.pointer_head:
             raise TrainError("MAPPOConfig.pointer_entropy_coef needs pointer_head=true")
+        if self.gnn.pointer_sampling and not (self.pointer_head or self.gnn.target_columns):
+            raise TrainError("GNNConfig.pointer_sampling needs pointer_head=true")
 
     @property
     def conditioning_input(self) -> str:
@@ -407,7 +409,7 @@ def _train(cfg: MAPPOConfig, env_fn: EnvFn | None) -> TrainResult:
                 with torch.no_grad():
                     dist = policy.distribution(obs_t, cond, adjacency_t)
                     action = dist.sample()
-                    b_logprobs[step] = dist.log_prob(action).sum(-1)
+                    b_logprobs[step] = dist.log_prob(action)
                     b_values[step] = policy.critic(obs_t, cond)
                 b_obs[step], b_adjacency[step], b_actions[step] = obs_t, adjacency_t, action
                 if cond is not None:
@@ -472,7 +474,7 @@ def _train(cfg: MAPPOConfig, env_fn: EnvFn | None) -> TrainResult:
                     mb = order[begin : begin + minibatch]
                     mb_cond = f_cond[mb] if setup.cond_dim else None
                     dist = policy.distribution(f_obs[mb], mb_cond, f_adjacency[mb])
-                    mb_logprobs = dist.log_prob(f_actions[mb]).sum(-1)
+                    mb_logprobs = dist.log_prob(f_actions[mb])
                     log_ratio = mb_logprobs - f_logprobs[mb]
                     ratio = log_ratio.exp()
                     with torch.no_grad():
@@ -498,7 +500,7 @@ def _train(cfg: MAPPOConfig, env_fn: EnvFn | None) -> TrainResult:
                             (mb_values - f_targets[mb]) ** 2, (clipped - f_targets[mb]) ** 2
                         ).mean()
                     )
-                    entropy = dist.entropy().sum(-1).mean()
+                    entropy = dist.entropy().mean()
                     loss = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
                     if cfg.pointer_entropy_coef:
                         logits = policy.actor_net.pointer_logits

@@ -1,5 +1,7 @@
 """Tests of the dense GATv2 team policy (teamdfa.policies.gnn)."""
 
+import math
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -114,3 +116,63 @@ def test_a_checkpoint_without_cond_normalization_loads_as_the_identity():
     assert torch.equal(fresh.critic_net.cond_scale, torch.ones(5))
     with pytest.raises(RuntimeError):
         fresh.load_state_dict({k: v for k, v in old.items() if "log_std" not in k})
+
+
+def _pointer_policy(sampling: bool):
+    torch.manual_seed(0)
+    cfg = GNNConfig(
+        hidden=8,
+        head_hidden=(8,),
+        target_columns=(4, 6, 8),
+        actor_ignores=(2, 3),
+        pointer_sampling=sampling,
+    )
+    return TeamPolicy(11, 3, cfg)
+
+
+def test_pointer_mixture_has_the_deterministic_action_as_its_mean():
+    policy = _pointer_policy(True)
+    with torch.no_grad():
+        policy.actor_net.head[-1].weight.normal_()  # spread the softmax
+    obs, cond = torch.randn(4, 3, 11), torch.randn(4, 3, 3)
+    dist = policy.distribution(obs, cond, None)
+    mean, _ = policy.actor(obs, cond, None)
+    torch.testing.assert_close(dist.mean, mean)
+    assert dist.batch_shape == (4, 3) and dist.event_shape == (2,)
+    # log p(a) = logsumexp_k(log softmax_k + log N(a; u + d_k, sigma)), by hand
+    residual, logits, toward = policy.actor_net.pointer_parts(obs, cond, None)
+    action = dist.sample()
+    std = policy.log_std.exp()
+    component = torch.distributions.Normal(residual.unsqueeze(-2) + toward, std)
+    by_hand = torch.logsumexp(
+        torch.log_softmax(logits, -1) + component.log_prob(action.unsqueeze(-2)).sum(-1), -1
+    )
+    torch.testing.assert_close(dist.log_prob(action), by_hand)
+    assert dist.entropy().shape == (4, 3)
+
+
+def test_pointer_sampling_heads_for_one_target_drawn_from_the_softmax():
+    policy = _pointer_policy(True)
+    with torch.no_grad():
+        head = policy.actor_net.head[-1]
+        head.weight.zero_()
+        head.bias.copy_(torch.tensor([0.0, 0.0, 0.0, math.log(3.0), -30.0]))  # 1:3:0
+    policy.log_std.data.fill_(-4.0)
+    obs = torch.zeros(1, 1, 11)
+    obs[0, 0, 4:6] = torch.tensor([2.0, 0.0])  # target 0 to the east
+    obs[0, 0, 6:8] = torch.tensor([0.0, 2.0])  # target 1 to the north
+    samples = policy.distribution(obs.expand(4000, 1, 11), torch.zeros(4000, 1, 3), None).sample()
+    east = (samples[:, 0] - torch.tensor([1.0, 0.0])).norm(dim=-1) < 0.1
+    north = (samples[:, 0] - torch.tensor([0.0, 1.0])).norm(dim=-1) < 0.1
+    assert (east | north).all()
+    assert abs(float(north.float().mean()) - 0.75) < 0.03
+    # The plain Gaussian sits between them, where no target is.
+    plain = _pointer_policy(False)
+    plain.load_state_dict(policy.state_dict())
+    middle = plain.distribution(obs, torch.zeros(1, 1, 3), None).mean[0, 0]
+    torch.testing.assert_close(middle, torch.tensor([0.25, 0.75]), atol=1e-4, rtol=0)
+
+
+def test_pointer_sampling_needs_a_pointer_head():
+    with pytest.raises(GNNError, match="pointer_sampling needs target_columns"):
+        TeamPolicy(11, 3, GNNConfig(pointer_sampling=True))
