@@ -578,6 +578,13 @@ class _Setup:
         self.tasks = tasks
         overrides = dict(cfg.env_overrides)
         overrides["max_steps"] = cfg.segment_steps
+        if cfg.scenario == "multi_room" and "random_rooms" not in overrides:
+            # Random starts in every room, the goal room too: the goal room's own task
+            # ("multi-room/from-room-4") trains only on robots that start there.
+            from teamdfa.envs.multi_room import MultiRoomConfig
+
+            n_rooms = int(overrides.get("n_rooms", MultiRoomConfig.n_rooms))
+            overrides["random_rooms"] = tuple(range(1, n_rooms + 1))
         # The automaton's advance bonus replaces the per-sub-task reach bonus (farmable).
         overrides.setdefault("reach_bonus", 0.0)
         # Tasks that need different scenario settings (retrieve-the-flag's task_flags)

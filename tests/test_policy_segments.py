@@ -292,6 +292,22 @@ def test_prioritized_starts_draw_the_failing_state_more():
     assert (choices == 0).mean() == pytest.approx(1 / n, abs=0.05)
 
 
+def test_multi_room_segments_train_every_room_task_the_goal_room_included():
+    def trained(**overrides):
+        cfg = MAPPOConfig(
+            scenario="multi_room", n_envs=32, embedder="hashing", progress=False, **overrides
+        )
+        setup = _Setup(cfg, None)
+        setup.reset_all(0, np.random.default_rng(0))
+        return {setup.tasks[t].id for t in np.unique(setup.task_index)}, setup
+
+    ids, setup = trained()
+    assert ids == {task.id for task in setup.tasks} and "multi-room/from-room-4" in ids
+    # The environment's own default (rooms 1-3) never starts a robot in the goal room.
+    ids, _ = trained(env_overrides=(("random_rooms", (1, 2, 3)),))
+    assert "multi-room/from-room-4" not in ids
+
+
 def test_goal_observation_is_the_next_waypoint_through_the_door():
     env = make_batched("retrieve_flag", n_envs=1, seed=0)
     env.reset(seed=0)
