@@ -92,14 +92,18 @@ class GNNConfig:
     what it no longer has to learn from reward is how to steer toward a chosen point."""
     target_slowdown: float = 0.05
     """Metres: the pointing direction shrinks linearly inside this distance of a target."""
-    pointer_sampling: bool = False
-    """With ``target_columns``: the training distribution (:meth:`TeamPolicy.distribution`)
+    pointer_sampling: bool = True
+    """With ``target_columns`` (no effect without): the training distribution (:meth:`TeamPolicy.distribution`)
     is the mixture ``sum_k softmax(l)_k N(u + d_k, sigma)``: each sampled action heads
     for one target, drawn from the softmax, so PPO tries the targets the softmax has
     settled away from (with the plain Gaussian around ``sum_k softmax(l)_k d_k + u`` the
     noise never brings a robot to them: multi-room seeds that never learnt the first
     switch). The deterministic action, the mixture's mean, is the same function, so
-    export and the robot controllers are unchanged."""
+    export and the robot controllers are unchanged. Measured (1e6 frames of multi-room,
+    2M of retrieve-the-flag, 2026-12-24): every one of six training seeds at >= 95% in
+    each configuration or task at validation, where three of eight seeds without it had
+    left one below 10%. False: the Gaussian around the mean (policies shipped before
+    2026-12-24 were trained so)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "target_columns", tuple(int(i) for i in self.target_columns))
@@ -346,8 +350,6 @@ class TeamPolicy(nn.Module):
         self.actor_net = TeamGNN(obs_dim, cond_dim, self.config.action_dim, self.config)
         self.critic_net = TeamGNN(obs_dim, cond_dim, 1, self.config)
         self._ignore_inputs(self.config.actor_ignores)
-        if self.config.pointer_sampling and not self.actor_net.pointer:
-            raise GNNError("GNNConfig.pointer_sampling needs target_columns (a pointer head)")
         self.log_std = nn.Parameter(
             torch.full((self.config.action_dim,), self.config.initial_log_std)
         )

@@ -189,7 +189,9 @@ class MAPPOConfig:
     pointer_entropy_coef: float = 0.0
     """Bonus on the entropy of the pointer head's softmax over the candidate targets
     (``pointer_head``): keeps a robot from settling on one candidate before the reward
-    has told them apart. 0: none."""
+    has told them apart. 0: none. Tried against the Gaussian training distribution
+    (``gnn.pointer_sampling=false``), where it rescued some stuck seeds and broke others;
+    sampling the target (the default) is what made training reliable."""
     vf_coef: float = 0.5
     """Value loss coefficient."""
     max_grad_norm: float = 0.5
@@ -268,8 +270,6 @@ class MAPPOConfig:
             )
         if self.pointer_entropy_coef and not self.pointer_head:
             raise TrainError("MAPPOConfig.pointer_entropy_coef needs pointer_head=true")
-        if self.gnn.pointer_sampling and not (self.pointer_head or self.gnn.target_columns):
-            raise TrainError("GNNConfig.pointer_sampling needs pointer_head=true")
 
     @property
     def conditioning_input(self) -> str:
@@ -1032,16 +1032,29 @@ def _save(log_dir: Path, policy, optimizer, value_norm, cfg, setup, update: int,
     return str(log_dir)
 
 
+#: Settings a checkpoint written before they existed ran with, where that is not today's
+#: default (a missing key otherwise means the default).
+_BEFORE_SAVED = {"gnn.pointer_sampling": False}
+
+
+def _flat_config(config: dict) -> dict:
+    """A MAPPO config's JSON with the GNN fields as ``gnn.KEY``."""
+    flat = {k: v for k, v in config.items() if k != "gnn"}
+    flat.update({f"gnn.{k}": v for k, v in config.get("gnn", {}).items()})
+    return flat
+
+
 def _load_resume(log_dir: Path, policy, optimizer, value_norm, cfg, setup) -> tuple[int, int]:
     from safetensors.torch import load_file
 
-    saved = json.loads((log_dir / "config.json").read_text())["mappo"]
-    current = cfg.to_json()
+    saved = _flat_config(json.loads((log_dir / "config.json").read_text())["mappo"])
+    current = _flat_config(cfg.to_json())
+    defaults = _flat_config(MAPPOConfig(scenario=cfg.scenario).to_json())
     differs = sorted(
         k
         for k in current
         if k not in ("total_frames", "progress", "time_limit_s", "resume", "log_dir", "threads")
-        and current[k] != saved.get(k)
+        and current[k] != saved.get(k, _BEFORE_SAVED.get(k, defaults.get(k)))
     )
     if differs:
         raise TrainError(f"{log_dir}: cannot resume, config differs in {differs}")

@@ -173,6 +173,13 @@ def test_pointer_sampling_heads_for_one_target_drawn_from_the_softmax():
     torch.testing.assert_close(middle, torch.tensor([0.25, 0.75]), atol=1e-4, rtol=0)
 
 
-def test_pointer_sampling_needs_a_pointer_head():
-    with pytest.raises(GNNError, match="pointer_sampling needs target_columns"):
-        TeamPolicy(11, 3, GNNConfig(pointer_sampling=True))
+def test_without_a_pointer_head_the_distribution_is_the_gaussian():
+    torch.manual_seed(0)
+    policy = TeamPolicy(11, 3, GNNConfig(hidden=8, head_hidden=(8,), pointer_sampling=True))
+    obs, cond = torch.randn(4, 3, 11), torch.randn(4, 3, 3)
+    dist = policy.distribution(obs, cond, None)
+    mean, log_std = policy.actor(obs, cond, None)
+    normal = torch.distributions.Normal(mean, log_std.exp())
+    action = dist.sample()
+    torch.testing.assert_close(dist.log_prob(action), normal.log_prob(action).sum(-1))
+    torch.testing.assert_close(dist.entropy(), normal.entropy().sum(-1))

@@ -350,7 +350,8 @@ def test_the_task_shield_keeps_the_shipped_policy_from_breaking_the_mutex():
 def test_the_pointer_entropy_bonus_keeps_the_target_choice_spread():
     """``pointer_entropy_coef`` pays for entropy of the pointer head's softmax over the
     candidate targets: with a large bonus the trained softmax is flatter than without."""
-    base = dict(TINY, pointer_head=True, total_frames=16 * 32 * 4, learning_rate=3e-2)
+    gaussian = GNNConfig(hidden=32, head_hidden=(32,), pointer_sampling=False)
+    base = dict(TINY, pointer_head=True, total_frames=16 * 32 * 4, learning_rate=3e-2, gnn=gaussian)
 
     def spread(coef: float) -> float:
         policy = train(MAPPOConfig(pointer_entropy_coef=coef, **base)).policy.train()
@@ -367,3 +368,20 @@ def test_the_pointer_entropy_bonus_keeps_the_target_choice_spread():
         MAPPOConfig(**dict(TINY, pointer_entropy_coef=0.1))
     with pytest.raises(TrainError, match="pointer_entropy_coef must be a finite number"):
         MAPPOConfig(**dict(base, pointer_entropy_coef=-1.0))
+
+
+def test_resume_names_the_setting_that_differs_and_reads_older_checkpoints(tmp_path):
+    base = dict(TINY, total_frames=16 * 32 * 2, checkpoint_every=1, time_limit_s=0.0)
+    train(MAPPOConfig(log_dir=str(tmp_path / "run"), **base))
+    config_file = tmp_path / "run" / "config.json"
+    config = json.loads(config_file.read_text())
+    # A checkpoint from before start_priority and gnn.pointer_sampling were saved.
+    del config["mappo"]["start_priority"], config["mappo"]["gnn"]["pointer_sampling"]
+    config_file.write_text(json.dumps(config))
+    with pytest.raises(TrainError, match=r"config differs in \['gnn.pointer_sampling'\]"):
+        train(MAPPOConfig(log_dir=str(tmp_path / "run"), **base))
+    older = dict(base, gnn=GNNConfig(hidden=32, head_hidden=(32,), pointer_sampling=False))
+    resumed = train(MAPPOConfig(log_dir=str(tmp_path / "run"), **dict(older, time_limit_s=None)))
+    assert resumed.frames == 16 * 32 * 2 and len(resumed.history) == 1
+    with pytest.raises(TrainError, match=r"config differs in \['gamma'\]"):
+        train(MAPPOConfig(log_dir=str(tmp_path / "run"), **dict(older, gamma=0.5)))

@@ -15,7 +15,7 @@ from teamdfa.envs import make_batched
 from teamdfa.envs.base import EnvConfigError
 from teamdfa.envs.retrieve_flag import FLAG_AT_HOME, FLAG_CARRIED, FLAG_DELIVERED
 from teamdfa.extract.compile import compile_dfa
-from teamdfa.policies.mappo import MAPPOConfig, TrainError, _Setup
+from teamdfa.policies.mappo import MAPPOConfig, _Setup
 from teamdfa.policies.rollout import TeamReasoner, shortest_words, task_env_overrides
 
 torch.set_num_threads(1)
@@ -404,8 +404,6 @@ def test_train_config_flag_parses_nested_fields_and_names_unknown_ones():
         _train_config(["gnn.hiden=3"])
     with pytest.raises(CommandError, match=r"--config: GNNConfig\.hidden must be a positive int"):
         _train_config(["gnn.hidden=-1"])
-    with pytest.raises(TrainError, match="pointer_sampling needs pointer_head"):
-        MAPPOConfig(scenario="multi_room", **_train_config(["gnn.pointer_sampling=true"]))
 
 
 # ---- staging search-and-rescue and multi-room segments (Scenario.stage_events)
