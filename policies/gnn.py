@@ -93,17 +93,17 @@ class GNNConfig:
     target_slowdown: float = 0.05
     """Metres: the pointing direction shrinks linearly inside this distance of a target."""
     pointer_sampling: bool = True
-    """With ``target_columns`` (no effect without): the training distribution (:meth:`TeamPolicy.distribution`)
-    is the mixture ``sum_k softmax(l)_k N(u + d_k, sigma)``: each sampled action heads
-    for one target, drawn from the softmax, so PPO tries the targets the softmax has
-    settled away from (with the plain Gaussian around ``sum_k softmax(l)_k d_k + u`` the
-    noise never brings a robot to them: multi-room seeds that never learnt the first
-    switch). The deterministic action, the mixture's mean, is the same function, so
-    export and the robot controllers are unchanged. Measured (1e6 frames of multi-room,
-    2M of retrieve-the-flag, 2026-12-24): every one of six training seeds at >= 95% in
-    each configuration or task at validation, where three of eight seeds without it had
-    left one below 10%. False: the Gaussian around the mean (policies shipped before
-    2026-12-24 were trained so)."""
+    """With ``target_columns`` (no effect without): the training distribution
+    (:meth:`TeamPolicy.distribution`) is the mixture ``sum_k softmax(l)_k N(u + d_k,
+    sigma)``: each sampled action heads for one target drawn from the softmax, so PPO
+    tries the targets the softmax has settled away from. Around the mean alone (False:
+    the Gaussian around ``sum_k softmax(l)_k d_k + u``) the noise never brought a robot
+    to them, and multi-room seeds never learnt the first switch. The deterministic
+    action, the mixture's mean, is the same function, so export and the robot
+    controllers are unchanged. Measured from scratch (2026-12-24): eight training seeds
+    of multi-room and retrieve-the-flag with it all validate at >= 95% in every
+    configuration or task; three of eight without it left one below 10%. The shipped
+    multi-room policy and the first four search-and-rescue stages were trained without."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "target_columns", tuple(int(i) for i in self.target_columns))
