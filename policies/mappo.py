@@ -1183,11 +1183,18 @@ class _ScalarLog:
         directory.mkdir(parents=True, exist_ok=True)
         self.csv_path = directory / "scalars.csv"
         self.json_path = directory / "scalars.jsonl"
+        self.columns: list[str] | None = None
+        if self.csv_path.is_file():  # a resumed run keeps the columns it started with
+            with self.csv_path.open(newline="") as handle:
+                self.columns = next(csv.reader(handle), None)
 
     def write(self, row: dict[str, float]) -> None:
-        new = not self.csv_path.is_file()
-        with self.csv_path.open("a", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(row))
+        new = not self.columns
+        if new:
+            self.columns = list(row)
+        with self.csv_path.open("w" if new else "a", newline="") as handle:
+            # Columns added since the run started go to the JSON lines only.
+            writer = csv.DictWriter(handle, fieldnames=self.columns, extrasaction="ignore")
             if new:
                 writer.writeheader()
             writer.writerow(row)

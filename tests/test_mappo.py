@@ -385,3 +385,15 @@ def test_resume_names_the_setting_that_differs_and_reads_older_checkpoints(tmp_p
     assert resumed.frames == 16 * 32 * 2 and len(resumed.history) == 1
     with pytest.raises(TrainError, match=r"config differs in \['gamma'\]"):
         train(MAPPOConfig(log_dir=str(tmp_path / "run"), **dict(older, gamma=0.5)))
+
+
+def test_scalar_log_keeps_the_columns_a_resumed_run_started_with(tmp_path):
+    from teamdfa.policies.mappo import _ScalarLog
+
+    _ScalarLog(tmp_path).write({"update": 1, "frames": 10})
+    later = _ScalarLog(tmp_path)  # resumed by a version that logs one scalar more
+    later.write({"update": 2, "frames": 20, "worst_start_success": 0.5})
+    rows = (tmp_path / "scalars.csv").read_text().split()
+    assert rows == ["update,frames", "1,10", "2,20"]
+    lines = (tmp_path / "scalars.jsonl").read_text().splitlines()
+    assert json.loads(lines[-1])["worst_start_success"] == 0.5
