@@ -15,7 +15,7 @@ from teamdfa.envs import make_batched
 from teamdfa.envs.base import EnvConfigError
 from teamdfa.envs.retrieve_flag import FLAG_AT_HOME, FLAG_CARRIED, FLAG_DELIVERED
 from teamdfa.extract.compile import compile_dfa
-from teamdfa.policies.mappo import MAPPOConfig, _Setup
+from teamdfa.policies.mappo import START_RATE, MAPPOConfig, _Setup
 from teamdfa.policies.rollout import TeamReasoner, shortest_words, task_env_overrides
 
 torch.set_num_threads(1)
@@ -248,11 +248,22 @@ def test_segment_outcomes_update_the_start_state_rates():
     for (task, choice), outcomes in counts.items():
         assert setup.start_count[task][choice] == len(outcomes)
         assert setup.start_success[task][choice] == pytest.approx(np.mean(outcomes))
-    # Team success counts for every robot of the copy.
+    # Team success counts for every robot of the copy: each one's rate steps toward 1.
+    keys = [(setup.task_index[4, r], setup.start_choice[4, r]) for r in range(setup.n_agents)]
+    expected = {}
+    for task, choice in keys:
+        rate, count = expected.get(
+            (task, choice), (setup.start_success[task][choice], setup.start_count[task][choice])
+        )
+        count += 1
+        expected[(task, choice)] = (rate + max(START_RATE, 1 / count) * (1 - rate), count)
     setup.finish_segments(ids[4:5], np.ones(1, dtype=bool))
-    task, choice = setup.task_index[4, 1], setup.start_choice[4, 1]
-    assert setup.start_success[task][choice] > 0
-    assert 0.0 <= setup.worst_start() <= 1.0
+    for (task, choice), (rate, count) in expected.items():
+        assert setup.start_count[task][choice] == count
+        assert setup.start_success[task][choice] == pytest.approx(rate)
+    seen = zip(setup.start_success, setup.start_count, strict=True)
+    rates = np.concatenate([rate[count > 0] for rate, count in seen])
+    assert setup.worst_start() == rates.min()
 
 
 @pytest.fixture(scope="module")
