@@ -152,9 +152,17 @@ def _train_config(items: list[str]) -> dict:
 
     fields = {f.name for f in dataclasses.fields(MAPPOConfig)} - {"gnn"}
     gnn_fields = {f.name for f in dataclasses.fields(GNNConfig)}
+    switches = {  # a string such as "maybe" would pass as True
+        prefix + f.name
+        for prefix, config in (("", MAPPOConfig), ("gnn.", GNNConfig))
+        for f in dataclasses.fields(config)
+        if f.type in ("bool", bool)
+    }
     kwargs: dict = {}
     gnn: dict = {}
     for key, value in _overrides(items):
+        if key in switches and not isinstance(value, bool):
+            raise CommandError(f"--config: {key} expects true or false, got {value!r}")
         if key.startswith("gnn."):
             name = key[4:]
             if name not in gnn_fields:

@@ -415,6 +415,11 @@ def test_train_config_flag_parses_nested_fields_and_names_unknown_ones():
         _train_config(["gnn.hiden=3"])
     with pytest.raises(CommandError, match=r"--config: GNNConfig\.hidden must be a positive int"):
         _train_config(["gnn.hidden=-1"])
+    with pytest.raises(CommandError, match=r"gnn\.pointer_sampling expects true or false"):
+        _train_config(["gnn.pointer_sampling=maybe"])
+    with pytest.raises(CommandError, match="pointer_head expects true or false, got 1"):
+        _train_config(["pointer_head=1"])
+    assert _train_config(["gnn.pointer_sampling=false"])["gnn"].pointer_sampling is False
 
 
 # ---- staging search-and-rescue and multi-room segments (Scenario.stage_events)
