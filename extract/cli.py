@@ -133,6 +133,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="first train the command encoder alone to tell the tasks apart (e.g. 300)",
     )  # fmt: skip
     distill.add_argument("--command-pretrain-lr", type=float, default=None)
+    distill.add_argument(
+        "--command-contrast", type=float, default=None, metavar="WEIGHT",
+        help="weight of the supervised contrastive term of the command pre-training "
+        "(default 0: off)",
+    )  # fmt: skip
     distill.add_argument("--saturation-warmup", type=float, default=None, help="ramp fraction")
     distill.add_argument("--curriculum", type=float, default=None, help="curriculum fraction")
     distill.add_argument("--warmup", type=float, default=None, help="lr warmup fraction")
@@ -270,6 +275,7 @@ def _distill(args: argparse.Namespace) -> int:
                 "freeze_command": args.freeze_command or None,
                 "command_pretrain_steps": args.command_pretrain,
                 "command_pretrain_lr": args.command_pretrain_lr,
+                "command_contrast_weight": args.command_contrast,
                 "curriculum_fraction": args.curriculum,
                 "warmup_fraction": args.warmup,
                 "eval_every": args.eval_every,

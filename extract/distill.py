@@ -94,6 +94,7 @@ __all__ = [
     "package_pretrained",
     "pretrained_commands",
     "pretrained_path",
+    "supervised_contrast",
     "train",
 ]
 
@@ -280,6 +281,20 @@ class TrainConfig:
     """Commands per pre-training step (split among ``workers``)."""
     command_pretrain_lr: float = 1e-2
     """Peak learning rate of the command pre-training (AdamW)."""
+    command_contrast_weight: float = 0.0
+    """Weight of a supervised contrastive term (Khosla et al., NeurIPS 2020) in the
+    command pre-training, beside the task probe's cross-entropy: over each batch, every
+    projected command is pulled towards the other commands of its task and pushed away
+    from the rest, on the unit sphere (:func:`supervised_contrast`), so each task's
+    commands form a tight cluster instead of merely a linearly separable one. Measured on
+    the built-in library: the pre-training alone at weight 3 (seeds 0-5, its probe reading
+    the 162 held-out paraphrases) misreads 8 of 972 against 21 without it; but after the
+    whole 2-minute recipe (README, seeds 0-5, sequence accuracy) test 1.000 in 5 of 6
+    seeds (without: 2 of 6) and held-out 0.999 / 0.996 / 0.976 / 0.972 / 0.972 / 0.994
+    (without: 0.996 / 0.985 / 0.991 / 0.980 / 0.987 / 0.995): exact on the test split more
+    often, no better on unseen paraphrases, so off by default; 0 disables."""
+    command_contrast_temperature: float = 0.1
+    """Temperature of :attr:`command_contrast_weight`'s similarities."""
     freeze_command: bool = False
     """Train the GRU cell, decoder and ``x_init`` only, with the command encoder (token
     encoder and MLP) fixed: a fine-tune (``--init``) keeps what the encoder learned about
@@ -327,7 +342,7 @@ class TrainConfig:
             raise TrainConfigError(
                 f"command_pretrain_steps must be >= 0, got {self.command_pretrain_steps!r}"
             )
-        for name in ("lr", "command_pretrain_lr"):  # a negative one climbs the loss
+        for name in ("lr", "command_pretrain_lr", "command_contrast_temperature"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise TrainConfigError(f"{name} must be a finite number > 0, got {value!r}")
@@ -868,7 +883,12 @@ def _pretrain_commands(
         projected = model.encode_command(
             vectors, tokens, token_mask, rows=torch.as_tensor(rows, device=device)
         )
-        loss = nn.functional.cross_entropy(task_probe(projected), command_task[rows])
+        labels = command_task[rows]
+        loss = nn.functional.cross_entropy(task_probe(projected), labels)
+        if cfg.command_contrast_weight > 0:
+            loss = loss + cfg.command_contrast_weight * supervised_contrast(
+                projected, labels, cfg.command_contrast_temperature
+            )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         peers.average_gradients(parameters)
@@ -880,6 +900,35 @@ def _pretrain_commands(
         guess = task_probe(model.encode_command(commands[rows_t], tokens, token_mask, rows=rows_t))
         accuracy = float((guess.argmax(-1) == command_task[rows_t]).float().mean())
     return {"steps": steps, "task_accuracy": accuracy, "wall_s": time.perf_counter() - started}
+
+
+def supervised_contrast(
+    features: torch.Tensor, labels: torch.Tensor, temperature: float = 0.1
+) -> torch.Tensor:
+    """The supervised contrastive loss (Khosla et al. 2020, the "out" form) of ``features
+    (B, d)`` with class ``labels (B,)``: for each row with another row of its class, the
+    mean over those positives of ``-log softmax_j(cos(f_i, f_j) / temperature)`` over the
+    other rows ``j``; averaged over such rows (0 when there is none).
+
+    Examples:
+        >>> labels = torch.tensor([0, 0, 1, 1])
+        >>> tight = torch.tensor([[1.0, 0.0], [1.0, 0.01], [0.0, 1.0], [0.01, 1.0]])
+        >>> mixed = tight[[0, 2, 1, 3]]
+        >>> bool(supervised_contrast(tight, labels) < supervised_contrast(mixed, labels))
+        True
+    """
+    unit = nn.functional.normalize(features, dim=-1)
+    similarity = unit @ unit.T / temperature
+    itself = torch.eye(len(labels), dtype=torch.bool, device=features.device)
+    similarity = similarity.masked_fill(itself, -1e9)  # finite: no NaN in the backward
+    log_prob = similarity - torch.logsumexp(similarity, dim=1, keepdim=True)
+    positive = (labels[:, None] == labels[None, :]) & ~itself
+    count = positive.sum(1)
+    anchors = count > 0
+    if not bool(anchors.any()):
+        return features.sum() * 0.0
+    per_row = log_prob.masked_fill(~positive, 0.0).sum(1)[anchors] / count[anchors]
+    return -per_row.mean()
 
 
 def _learning_rate(cfg: TrainConfig, step: int) -> float:

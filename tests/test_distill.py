@@ -1084,7 +1084,7 @@ def test_command_pretraining_runs_from_scratch_only_and_is_checked(tmp_path, dat
 
     with pytest.raises(TrainConfigError, match="command_pretrain_steps must be >= 0"):
         TrainConfig(command_pretrain_steps=-1)
-    for name in ("lr", "command_pretrain_lr"):
+    for name in ("lr", "command_pretrain_lr", "command_contrast_temperature"):
         for bad in (0.0, -1e-2, float("nan")):
             with pytest.raises(TrainConfigError, match=f"{name} must be a finite number > 0"):
                 TrainConfig(**{name: bad})
@@ -1094,10 +1094,79 @@ def test_command_pretraining_runs_from_scratch_only_and_is_checked(tmp_path, dat
     args = ["distill", str(tmp_path / "d"), "-o", str(tmp_path / "m"), "--command-pretrain"]
     assert main([*args, "-5"]) != 0 and not (tmp_path / "m").exists()
     assert main([*args, "20", "--command-pretrain-lr", "-1"]) != 0
+    assert main([*args, "20", "--command-contrast", "-1"]) != 0
     assert not (tmp_path / "m").exists()
     assert main([*args, "20", "--steps", "0", "--json"]) == 0
     metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
     assert metrics["train"]["command_pretrain"]["steps"] == 20
+
+
+def _contrast_by_hand(features, labels, temperature):
+    """The supervised contrastive loss written out row by row (the reference)."""
+    unit = [f / f.norm() for f in features]
+    rows = []
+    for i, anchor in enumerate(unit):
+        others = [j for j in range(len(unit)) if j != i]
+        positives = [j for j in others if labels[j] == labels[i]]
+        if not positives:
+            continue
+        scores = {j: float(anchor @ unit[j]) / temperature for j in others}
+        norm = np.log(sum(np.exp(v) for v in scores.values()))
+        rows.append(-sum(scores[j] - norm for j in positives) / len(positives))
+    return float(np.mean(rows)) if rows else 0.0
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(1, 12).flatmap(
+        lambda n: st.tuples(
+            st.lists(st.lists(st.floats(-3, 3), min_size=3, max_size=3), min_size=n,
+                     max_size=n).filter(lambda f: all(np.linalg.norm(r) > 0.1 for r in f)),
+            st.lists(st.integers(0, 3), min_size=n, max_size=n),
+        )
+    ),
+    st.sampled_from([0.05, 0.1, 0.5]),
+    st.floats(0.5, 4.0),
+)  # fmt: skip
+def test_supervised_contrast_is_the_row_by_row_loss_and_ignores_scale(case, temperature, scale):
+    from teamdfa.extract.distill import supervised_contrast
+
+    rows, classes = case
+    features = torch.tensor(rows, dtype=torch.float64, requires_grad=True)
+    labels = torch.tensor(classes)
+    loss = supervised_contrast(features, labels, temperature)
+    expected = _contrast_by_hand(features.detach(), classes, temperature)
+    assert float(loss.detach()) == pytest.approx(expected, rel=1e-6, abs=1e-9)
+    scaled = supervised_contrast(features.detach() * scale, labels, temperature)
+    assert float(scaled) == pytest.approx(float(loss.detach()), rel=1e-6, abs=1e-9)
+    loss.backward()  # a batch without any positive pair still has a finite gradient
+    assert torch.isfinite(features.grad).all()
+
+
+def test_the_contrast_term_tightens_each_tasks_commands_in_the_pretraining():
+    """With the contrast term, the pre-trained projections of a task's commands form
+    tighter clusters (a lower contrastive loss over all training commands) than with the
+    probe alone, from the same initialisation."""
+    from teamdfa.extract.distill import supervised_contrast
+
+    cfg = DatasetConfig(sequences_per_task=60, length=10, heldout_per_task=10, seed=1,
+                        token_embeddings=True)  # fmt: skip
+    data = build_dataset(TASKS, cfg, embedder=HashingEmbedder(dim=32))
+    shape = model_config_for(data, command_encoder="tokens", **SHAPE)
+    rows = torch.as_tensor(data.train_commands())
+    commands = torch.as_tensor(data.command_embeddings)[rows]
+    tokens = torch.as_tensor(data.command_tokens)[rows]
+    mask = torch.as_tensor(data.command_token_mask)[rows]
+    task = torch.as_tensor(data.command_task, dtype=torch.long)[rows]
+
+    def contrast(weight):
+        run = dataclasses.replace(FAST, steps=0, command_pretrain_steps=80,
+                                  command_pretrain_batch_size=32, command_contrast_weight=weight)  # fmt: skip
+        model = train(run, data, model_config=shape).model
+        with torch.no_grad():
+            return float(supervised_contrast(model.encode_command(commands, tokens, mask), task))
+
+    assert contrast(3.0) < 0.8 * contrast(0.0)
 
 
 def test_the_progress_bar_shows_a_note_at_once_beside_the_last_loss():
