@@ -134,6 +134,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     distill.add_argument("--command-pretrain-lr", type=float, default=None)
     distill.add_argument(
+        "--commands-per-task", type=int, default=None, metavar="K",
+        help="each step's rows read K commands per task (faster token encoder; 0: all)",
+    )  # fmt: skip
+    distill.add_argument(
         "--command-contrast", type=float, default=None, metavar="WEIGHT",
         help="weight of the supervised contrastive term of the command pre-training "
         "(default 0: off)",
@@ -276,6 +280,7 @@ def _distill(args: argparse.Namespace) -> int:
                 "command_pretrain_steps": args.command_pretrain,
                 "command_pretrain_lr": args.command_pretrain_lr,
                 "command_contrast_weight": args.command_contrast,
+                "commands_per_task": args.commands_per_task,
                 "curriculum_fraction": args.curriculum,
                 "warmup_fraction": args.warmup,
                 "eval_every": args.eval_every,

@@ -295,6 +295,18 @@ class TrainConfig:
     often, no better on unseen paraphrases, so off by default; 0 disables."""
     command_contrast_temperature: float = 0.1
     """Temperature of :attr:`command_contrast_weight`'s similarities."""
+    commands_per_task: int = 0
+    """Each step draws this many training commands of every task (without replacement)
+    and every row of the step's minibatch (D's rows, fresh walks, mined walks) reads one
+    of them, so the token encoder runs over ``n_tasks * k`` commands a step instead of
+    nearly one per row, and each command drawn gets several rows of gradient; the mining
+    rounds still draw from all commands; 0: every row draws from all of its task's. On
+    the built-in library with the 2-minute flags (README; seeds 0-3, sequence accuracy)
+    k = 2 reached test 0.9996 / 1.000 / 1.000 / 1.000 and held-out 1.000 / 1.000 / 0.990
+    / 0.975 against 1.000 / 0.9996 / 0.9996 / 0.9993 and 0.996 / 0.985 / 0.991 / 0.980
+    without; with two workers, alone on the machine, seed 0 trained in 156 s against 190 s
+    (1.2x; CPU 282 against 339 s); one process and one thread: 119 against 157 ms a step
+    (1.3x, two runs side by side). Off by default (the shipped models predate it)."""
     freeze_command: bool = False
     """Train the GRU cell, decoder and ``x_init`` only, with the command encoder (token
     encoder and MLP) fixed: a fine-tune (``--init``) keeps what the encoder learned about
@@ -336,6 +348,10 @@ class TrainConfig:
                 raise TrainConfigError(f"{f.name} must be a finite number >= 0, got {value!r}")
         if not 0.0 <= self.update_cap <= 1.0:
             raise TrainConfigError(f"update_cap must be in [0, 1], got {self.update_cap!r}")
+        if self.commands_per_task < 0:
+            raise TrainConfigError(
+                f"commands_per_task must be >= 0, got {self.commands_per_task!r}"
+            )
         if self.workers < 1:
             raise TrainConfigError(f"workers must be >= 1, got {self.workers!r}")
         if self.command_pretrain_steps < 0:
@@ -600,6 +616,9 @@ def _train(cfg, data, *, model_config, output, resume, init, state_levels, shoul
                 model.train()
             if work.hard_batch_size > 0 and len(hard):
                 parts.append(hard.sample(rng, work.hard_batch_size))
+            if cfg.commands_per_task > 0:  # the step's few commands (one token pass each)
+                pool = _command_pool(rng, train_commands, cfg.commands_per_task)
+                parts = [p._replace(command=_pick_commands(rng, pool, p.task)) for p in parts]
             if seeded is not None and work.hard_words_batch_size > 0:
                 parts.append(_hard_word_walks(work, data, rng, seeded, train_commands))
 
@@ -1487,6 +1506,17 @@ def _pick_commands(rng, train_commands, task: np.ndarray) -> np.ndarray:
     ``(table (n_tasks, max_commands), counts (n_tasks,))`` pair."""
     table, counts = train_commands
     return table[task, (rng.random(len(task)) * counts[task]).astype(np.int64)]
+
+
+def _command_pool(rng, train_commands, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``k`` training commands of each task drawn without replacement (all of a task with
+    fewer), as a padded ``(table, counts)`` pair like ``train_commands``."""
+    table, counts = train_commands
+    order = np.argsort(
+        rng.random(table.shape) + (np.arange(table.shape[1]) >= counts[:, None]), axis=1
+    )
+    chosen = np.minimum(counts, k)
+    return np.take_along_axis(table, order[:, :k], axis=1), chosen
 
 
 def _augment_commands(cfg, data, rng, commands, mb_command, mb_task, train_commands):

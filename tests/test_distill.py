@@ -1182,3 +1182,50 @@ def test_the_progress_bar_shows_a_note_at_once_beside_the_last_loss():
         assert info() == "loss 0.5000 seq 0.250 val 1.0000"
     finally:
         bar.close()
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    st.lists(st.integers(1, 6), min_size=1, max_size=6),
+    st.integers(1, 4),
+    st.integers(0, 2**32 - 1),
+)
+def test_a_steps_command_pool_draws_distinct_commands_of_each_task(counts, k, seed):
+    from teamdfa.extract.distill import _command_pool, _pick_commands
+
+    counts = np.array(counts)
+    table = np.zeros((len(counts), counts.max()), dtype=np.int64)
+    start = 0
+    for task, n in enumerate(counts):  # task t owns commands start..start+n-1
+        table[task, :n] = np.arange(start, start + n)
+        start += n
+    rng = np.random.default_rng(seed)
+    pool, chosen = _command_pool(rng, (table, counts), k)
+    assert pool.shape == (len(counts), min(k, counts.max())) and list(chosen) == list(
+        np.minimum(counts, k)
+    )
+    for task, n in enumerate(counts):
+        drawn = pool[task, : chosen[task]]
+        assert len(set(drawn)) == len(drawn)
+        assert set(drawn) <= set(table[task, :n])
+    tasks = rng.integers(0, len(counts), size=50)
+    picked = _pick_commands(rng, (pool, chosen), tasks)
+    for task, command in zip(tasks, picked, strict=True):
+        assert command in pool[task, : chosen[task]]
+
+
+def test_a_step_command_pool_trains_every_command_to_100_percent(data, trained):
+    from teamdfa.extract.distill import TrainConfigError
+
+    with pytest.raises(TrainConfigError, match="commands_per_task must be >= 0"):
+        TrainConfig(commands_per_task=-1)
+    pooled = train(
+        dataclasses.replace(FAST, commands_per_task=1),
+        data,
+        model_config=model_config_for(data, **SHAPE),
+    )
+    # the same seed without the pool trains other rows: other weights
+    assert not torch.equal(pooled.model.decoder.weight, trained.model.decoder.weight)
+    report = evaluate(pooled.model, data, EvalConfig(long_factors=(3,), threads=1))
+    assert report.splits["test"]["seq_acc"] == 1.0
+    assert report.initial["train_commands"] == 1.0
