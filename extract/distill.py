@@ -301,10 +301,10 @@ class TrainConfig:
     of them, so the token encoder runs over ``n_tasks * k`` commands a step instead of
     nearly one per row, and each command drawn gets several rows of gradient; the mining
     rounds still draw from all commands; 0: every row draws from all of its task's. On
-    the built-in library with the 2-minute flags (README; seeds 0-3, sequence accuracy)
-    k = 2 reached test 0.9996 / 1.000 / 1.000 / 1.000 and held-out 1.000 / 1.000 / 0.990
-    / 0.975 against 1.000 / 0.9996 / 0.9996 / 0.9993 and 0.996 / 0.985 / 0.991 / 0.980
-    without; with two workers, alone on the machine, seed 0 trained in 156 s against 190 s
+    the built-in library with the 2-minute flags (README; seeds 0-5, sequence accuracy)
+    k = 2 reached test 1.000 in 4 seeds of 6 (without: 2) and held-out 1.000 / 1.000 /
+    0.990 / 0.975 / 0.993 / 0.998 against 0.996 / 0.985 / 0.991 / 0.980 / 0.987 / 0.995
+    without, but 100x the training length 0.757 in seed 5 (without: 0.981); with two workers, alone on the machine, seed 0 trained in 156 s against 190 s
     (1.2x; CPU 282 against 339 s); one process and one thread: 119 against 157 ms a step
     (1.3x, two runs side by side). Off by default (the shipped models predate it)."""
     freeze_command: bool = False
