@@ -29,6 +29,7 @@ from .ops import (
     reachable,
     relabel,
     rename_events,
+    repeat_counterexample,
     restrict,
     trim,
 )
@@ -89,6 +90,7 @@ __all__ = [
     "reachable",
     "relabel",
     "rename_events",
+    "repeat_counterexample",
     "restrict",
     "shortest_accepted",
     "to_dot",

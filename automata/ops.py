@@ -38,6 +38,7 @@ __all__ = [
     "reachable",
     "relabel",
     "rename_events",
+    "repeat_counterexample",
     "restrict",
     "trim",
 ]
@@ -326,3 +327,65 @@ def fatal_events(d: DFA) -> np.ndarray:
     """
     live = live_mask(d)
     return live[:, None] & ~live[d.table]
+
+
+def repeat_counterexample(d: DFA, resets: Iterable[str] = ()) -> tuple[tuple[str, ...], str] | None:
+    """A shortest word after which repeating an event moves ``d`` though no reset happened
+    since that event last moved it; ``None`` when there is none.
+
+    Returns ``(word, event)``: ``event`` moved ``d`` somewhere in ``word``, no event of
+    ``resets`` came after, and ``event`` read once more after ``word`` changes the state.
+    ``None`` means ``d`` is *repeat-stable*: an event that fired keeps the state it led to,
+    whatever came between, until a reset. Such a task reads the same states whether its
+    events fire in the step their condition begins (edge) or in every step it holds
+    (level; an event dropped once fires again): see ``ArenaConfig.event_trigger``.
+    Searched breadth-first over (state, event since the last reset): time
+    ``O(n_states * n_events^2)``.
+
+    Examples:
+        >>> from teamdfa.automata.dfa import DFA
+        >>> toggle = DFA.from_table([[1, 0], [0, 1]], ["press", "wait"], accepting=[1])
+        >>> repeat_counterexample(toggle)
+        (('press',), 'press')
+        >>> latch = DFA.from_table([[1, 0], [1, 1]], ["press", "wait"], accepting=[1])
+        >>> repeat_counterexample(latch) is None
+        True
+    """
+    reset = np.isin(np.asarray(d.events, dtype=object), list(resets))
+    unknown = sorted(set(resets) - set(d.events))
+    if unknown:
+        raise SpecError(f"reset events {unknown} are not in the alphabet", item=unknown)
+    moves = d.table != np.arange(d.n_states)[:, None]
+    found = [_repeat_word(d, int(e), moves, reset) for e in np.flatnonzero(moves.any(0) & ~reset)]
+    found = [word for word in found if word is not None]
+    return min(found, key=lambda item: len(item[0])) if found else None
+
+
+def _repeat_word(d: DFA, e: int, moves: np.ndarray, reset: np.ndarray):
+    """Shortest ``(word, event e)`` of :func:`repeat_counterexample` for one event."""
+    table = d.table
+    n, n_events = table.shape
+    # Breadth-first over (state, e moved it since the last reset); parents for the word.
+    parent = np.full((n, 2, 2), -1, dtype=np.int64)  # (previous node 2 q + armed, event)
+    seen = np.zeros((n, 2), dtype=bool)
+    seen[d.initial, 0] = True
+    frontier = [(d.initial, 0)]
+    while frontier:
+        following = []
+        for q, armed in frontier:
+            if armed and moves[q, e]:
+                word = []
+                node = (q, armed)
+                while parent[node][0] >= 0:
+                    word.append(d.events[parent[node][1]])
+                    node = divmod(int(parent[node][0]), 2)
+                return tuple(reversed(word)), d.events[e]
+            for f in range(n_events):
+                r = int(table[q, f])
+                flag = 0 if reset[f] else (1 if f == e and moves[q, e] else armed)
+                if not seen[r, flag]:
+                    seen[r, flag] = True
+                    parent[r, flag] = (2 * q + armed, f)
+                    following.append((r, flag))
+        frontier = following
+    return None

@@ -96,6 +96,16 @@ class ArenaConfig:
     """Constant subtracted from every sub-task reward each step."""
     terminate_on_success: bool = True
     """End the episode (terminated) when the whole task is done."""
+    event_trigger: str = "edge"
+    """When a condition event fires: ``"edge"``, in the step its condition becomes true (a
+    robot entering a region, a flag coming within reach); ``"level"``, in every step the
+    condition holds, as a labelling function reads propositions, so an event a noisy
+    channel dropped fires again in the next step while the robot is still there (the
+    paper's Table II: events as signals that can be re-discovered). Disruptions
+    (``"Flag lost"``) fire once either way, and sub-task rewards always count the edge.
+    Every built-in task automaton, once an event moved it, self-loops on that event until a
+    disruption (:func:`teamdfa.automata.repeat_counterexample` finds no word against it),
+    so repeats leave its state as the edge left it."""
     layout_seed: int | None = None
     """None: objects (switches, flags, goals, targets, bays) move to random cells at every
     reset; an int: one fixed object layout drawn from this seed (robot starts stay random)."""
@@ -118,6 +128,10 @@ class ArenaConfig:
         _check_int(self, "render_scale", minimum=1)
         if not 0.0 < self.velocity_gain <= 1.0:
             raise EnvConfigError(f"velocity_gain must be in (0, 1], got {self.velocity_gain!r}")
+        if self.event_trigger not in ("edge", "level"):
+            raise EnvConfigError(
+                f"event_trigger must be 'edge' or 'level', got {self.event_trigger!r}"
+            )
         if self.reward not in ("task", "subtask"):
             raise EnvConfigError(f"reward must be 'task' or 'subtask', got {self.reward!r}")
         if not isinstance(self.step_penalty, int | float) or math.isnan(self.step_penalty):
@@ -379,6 +393,9 @@ class Scenario:
             reward += self._reached() * cfg.reach_bonus
         if cfg.step_penalty:
             reward -= cfg.step_penalty
+        if cfg.event_trigger == "level":  # after the rewards, which count the edges
+            self._hold_events()
+            self._mark_no_event()
         self._subtask_rewards[...] = reward
         self._phi = phi
         progress = self._progress()
@@ -676,6 +693,11 @@ class Scenario:
 
     def _update(self, previous_pos: np.ndarray) -> None:
         """After physics and ``_sense``: update the state, fill ``events``, set ``gate_open``."""
+        raise NotImplementedError
+
+    def _hold_events(self) -> None:
+        """After the rewards, with ``event_trigger="level"``: OR every condition that still
+        holds into ``events`` (the edges ``_update`` wrote are among them)."""
         raise NotImplementedError
 
     def _observe(self) -> None:

@@ -283,6 +283,11 @@ class MultiRoom(Scenario):
         np.logical_and(in_goal, ~self._in_goal, out=self.events[..., n])
         self._in_goal = in_goal
 
+    def _hold_events(self):
+        n = self.config.n_rooms - 1
+        self.events[..., :n] |= self._in_switch
+        self.events[..., n] |= self._in_goal
+
     def keep_out(self, fatal):
         """Discs per robot (see :meth:`Scenario.keep_out`): ``switch_radius`` around each
         switch whose event is fatal for the robot, ``goal_radius`` around its own goal.

@@ -173,6 +173,7 @@ class RetrieveFlag(Scenario):
         self.goal_pos = np.zeros((E, N, 2))
         self._near_flag = np.zeros((E, N, F), dtype=bool)
         self._at_switch = np.zeros((E, N), dtype=bool)
+        self._switch_on = np.zeros(E, dtype=bool)
         self._switch_entered = np.zeros((E, N), dtype=bool)
         self._in_goal = np.zeros((E, N), dtype=bool)
         self._task = np.array([cfg.flags.index(f) for f in cfg.task_flags])
@@ -387,6 +388,7 @@ class RetrieveFlag(Scenario):
         # without a flag (the "Switch" event needs a delivery).
         self._switch_entered = entered
         self._at_switch = at_switch
+        self._switch_on = switch_on
         lost = self._inject.copy()
         if len(self._lost_steps):
             last = len(self._lost_steps) - 1
@@ -413,6 +415,14 @@ class RetrieveFlag(Scenario):
         if changed:  # flags moved (picked, delivered, returned): observe them where they are
             self._points_c[:, :F] = self._flag_positions_c()
             self._sense()
+
+    def _hold_events(self):
+        # A lost flag's copies cleared ``_near_flag``: its finder sees it again at its place.
+        F = len(self.config.flags)
+        events = self.events
+        events[..., :F] |= self._near_flag
+        events[..., F] |= self._at_switch & self._switch_on[:, None]
+        events[..., F + 2] |= self._in_goal
 
     def _observe(self):
         # These fields follow the flags and the gate, which change in few steps: rewrite

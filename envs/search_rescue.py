@@ -340,6 +340,13 @@ class SearchRescue(Scenario):
         if newly_found.any():  # reveal the found targets in this step's observation
             self._sense()
 
+    def _hold_events(self):
+        T, S = self.config.n_targets, self.config.scouts
+        events = self.events
+        events[:, :S, :T] |= self._in_sense[:, :S]
+        events[..., T : 2 * T] |= self._lifting & self.lifted[:, None, :]
+        events[..., 2 * T : 3 * T] |= self._in_sense & self.rescued[:, None, :]
+
     def _attachment(self, distance):
         """``(attached (E, N, T), lifted (E, T))`` from the robot-target distances: a
         carrier is attached to its nearest found, unrescued target within reach

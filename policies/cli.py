@@ -107,6 +107,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="keep each robot out of the regions where it could fire an event its copy of "
         "the task automaton says is fatal (enforced by the safety filter)",
     )
+    evaluate.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="scenario settings over the checkpoint's, e.g. event_trigger=level",
+    )
     evaluate.set_defaults(handler=_eval)
 
     rollout = subparsers.add_parser("rollout", help="run a policy from a natural-language command")
@@ -119,6 +126,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rollout.add_argument("--no-filter", action="store_true", help="disable the safety filter")
     rollout.add_argument(
         "--shield", action="store_true", help="add the task shield (see `teamdfa eval --shield`)"
+    )
+    rollout.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="scenario settings over the checkpoint's, e.g. event_trigger=level",
     )
     rollout.set_defaults(handler=_rollout)
 
@@ -298,6 +312,13 @@ def _eval(args: argparse.Namespace) -> int:
     if args.aggregate is not None:
         for item in loaded:  # validated by MAPPOConfig
             item.config = dataclasses.replace(item.config, aggregate=args.aggregate)
+    if args.set:
+        from teamdfa.envs import make_config
+
+        for item in loaded:
+            settings = dict(item.config.env_overrides) | dict(_overrides(args.set))
+            make_config(item.config.scenario, **settings)  # names a bad key or value now
+            item.config = dataclasses.replace(item.config, env_overrides=tuple(settings.items()))
     scenarios = {item.config.scenario for item in loaded}
     if len(scenarios) > 1:
         raise TrainError(f"eval compares checkpoints of one scenario, got {sorted(scenarios)}")
@@ -355,6 +376,7 @@ def _rollout(args: argparse.Namespace) -> int:
         seed=args.seed,
         safety=not args.no_filter,
         shield=args.shield,
+        env_overrides=dict(_overrides(args.set)),
     )
     changes = stats.subtask_changes()
     data = {

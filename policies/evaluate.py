@@ -107,6 +107,9 @@ class EvalRow:
     shield: bool = False
     """Whether each robot's copy of the task automaton kept it out of the regions where it
     could fire a fatal event (:class:`teamdfa.policies.rollout.TaskShield`)."""
+    event_trigger: str = "edge"
+    """When the scenario's events fired (``ArenaConfig.event_trigger``): ``"edge"``, once as
+    a condition begins; ``"level"``, every step it holds (a dropped event fires again)."""
 
 
 def evaluate_tasks(
@@ -207,6 +210,7 @@ def _row(stats, env, **fields) -> EvalRow:
         else float("nan"),
         contacts_per_1000=stats.contacts_per_1000,
         violated=None if stats.violated is None else float(stats.violated.mean()),
+        event_trigger=env.config.event_trigger,
         **fields,
     )
 
@@ -544,6 +548,7 @@ def write_report(report: dict[str, list[EvalRow]], directory: str | Path, name: 
         "safety",
         "shield",
         "event_drop",
+        "event_trigger",
     ]
     parts = [f"# {name}\n"]
     for section, rows in report.items():

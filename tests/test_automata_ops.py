@@ -15,11 +15,18 @@ from teamdfa.automata.ops import (
     reachable,
     relabel,
     rename_events,
+    repeat_counterexample,
     restrict,
     trim,
 )
 
-from tests.strategies import all_words, dfas, reference_accepts, reference_bfs_order
+from tests.strategies import (
+    all_words,
+    dfas,
+    reference_accepts,
+    reference_bfs_order,
+    reference_run,
+)
 
 SETTINGS = settings(max_examples=100, deadline=None)
 
@@ -157,3 +164,51 @@ def test_fatal_events_are_the_steps_from_a_live_state_to_a_dead_one(d):
         for e, event in enumerate(d.events):
             successor = int(d.table[q, e])
             assert fatal[q, e] == (live(q) and not live(successor)), (q, event)
+
+
+# ------------------------------------------------------------ repeat stability
+def _reference_repeat(d: DFA, resets: set, max_len: int):
+    """Shortest word of :func:`repeat_counterexample` by brute force: every word, every
+    event that moved the run and was followed by no reset."""
+    for word in all_words(d.events, max_len):
+        q, armed = d.initial, set()
+        rows = d.table.tolist()
+        for event in word:
+            r = rows[q][d.events.index(event)]
+            if event in resets:
+                armed.clear()
+            elif r != q:
+                armed.add(event)
+            q = r
+        for event in sorted(armed, key=d.events.index):
+            if rows[q][d.events.index(event)] != q:
+                return word, event
+    return None
+
+
+@SETTINGS
+@given(dfas(max_states=4), st.data())
+def test_repeat_counterexample_is_a_shortest_witness_and_none_means_stable(d, data):
+    resets = set(data.draw(st.sets(st.sampled_from(d.events), max_size=1)))
+    found = repeat_counterexample(d, resets)
+    # The (state, armed) search has 2 n nodes: a witness, if any, is at most that long.
+    expected = _reference_repeat(d, resets, 2 * d.n_states)
+    assert (found is None) == (expected is None)
+    if found is not None:
+        word, event = found
+        assert len(word) == len(expected[0])
+        assert _reference_repeat(d, resets, len(word)) is not None
+        q = reference_run(d, word)
+        assert d.table[q, d.events.index(event)] != q
+        last_reset = max((i for i, e in enumerate(word) if e in resets), default=-1)
+        states = [d.initial]
+        for e in word:
+            states.append(reference_run(d, [e], states[-1]))
+        moved = [i for i, e in enumerate(word) if e == event and states[i + 1] != states[i]]
+        assert moved and moved[-1] > last_reset
+
+
+def test_repeat_counterexample_names_unknown_resets():
+    d = DFA.from_table([[1, 0], [1, 1]], ["press", "wait"])
+    with pytest.raises(SpecError, match="reset events \\['lost'\\]"):
+        repeat_counterexample(d, ["lost"])

@@ -786,6 +786,70 @@ def test_no_event_fires_exactly_when_nothing_else_does(name):
     assert fired_any
 
 
+def _same_but_events(edge, level):
+    """Step results of an edge- and a level-triggered copy: equal but for the events,
+    whose level bits hold every edge bit and "Flag lost" exactly."""
+    for key in ("obs", "adjacency", "task_reward", "subtask_reward", "success", "truncated"):
+        np.testing.assert_array_equal(getattr(edge, key), getattr(level, key), err_msg=key)
+    assert (level.events >= edge.events)[..., :-1].all()
+    np.testing.assert_array_equal(level.events[..., -1], ~level.events[..., :-1].any(-1))
+
+
+@pytest.mark.parametrize("name", ["multi_room", "retrieve_flag"])
+def test_level_events_keep_firing_while_their_condition_holds(name):
+    extra = {"flag_lost_prob": 0.02} if name == "retrieve_flag" else {}
+    edge = make_scenario(name, n_envs=16, seed=3, **extra)
+    level = make_scenario(name, n_envs=16, seed=3, event_trigger="level", **extra)
+    rng = np.random.default_rng(3)
+    counts = np.zeros((2, len(edge.event_names)), dtype=np.int64)
+    for _ in range(300):  # slow random walks: robots linger where they arrive
+        actions = 0.3 * rng.uniform(-1, 1, (16, edge.n_agents, 2))
+        a, b = edge.step(actions), level.step(actions)
+        _same_but_events(a, b)
+        counts += a.events.sum((0, 1)), b.events.sum((0, 1))
+        if name == "retrieve_flag":
+            lost = edge.event_index("Flag lost")
+            np.testing.assert_array_equal(a.events[..., lost], b.events[..., lost])
+    others = slice(0, -1)
+    assert counts[0, others].sum() > 0 and counts[1, others].sum() > 5 * counts[0, others].sum()
+
+
+def test_level_events_of_search_and_rescue_repeat_found_lifted_and_rescued():
+    cores = [
+        make_scenario("search_rescue", n_envs=1, seed=5, layout_seed=1, event_trigger=mode)
+        for mode in ("edge", "level")
+    ]
+    core = cores[0]
+    counts = np.zeros((2, len(core.event_names)), dtype=np.int64)
+    for _ in range(core.config.max_steps):
+        pending = [t for t in range(2) if not core.rescued[0, t]]
+        if not pending:
+            break
+        t = pending[0]
+        actions = np.zeros((1, 4, 2))
+        for i in range(4):  # scouts park on a found target, carriers lift and carry
+            if core.is_scout[i]:
+                goal = core.target_pos[0, t] if not core.found[0, t] else core.pos[0, i]
+            elif not core.lifted[0, t]:
+                goal = core.target_pos[0, t] + (0.12 if i == 2 else -0.12, 0.0)
+            else:
+                goal = core.pos[0, i] + core.bay_pos[0, t] - core.target_pos[0, t]
+            actions[0, i] = _toward(goal - core.pos[0, i])
+        a, b = (c.step(actions, autoreset=False) for c in cores)
+        _same_but_events(a, b)
+        counts += a.events.sum((0, 1)), b.events.sum((0, 1))
+    assert core.rescued[0].all()
+    found, lifted = slice(0, 2), slice(2, 4)
+    assert (counts[1, found] > counts[0, found]).all()  # the parked scouts
+    assert (counts[1, lifted] > 10 * counts[0, lifted]).all()  # every step of the carry
+    assert (counts[0, :-1] > 0).all()
+
+
+def test_event_trigger_is_validated():
+    with pytest.raises(EnvConfigError, match="event_trigger must be 'edge' or 'level'"):
+        make_scenario("multi_room", n_envs=1, event_trigger="pulse")
+
+
 def test_no_event_with_event_rows_longer_than_one_word():
     # 3 targets: 9 events + "No event" span two 8-byte words of the padded event rows.
     core = make_scenario("search_rescue", n_envs=8, seed=2, n_targets=3, n_robots=6)

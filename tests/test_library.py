@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from teamdfa.automata import SpecError
+from teamdfa.automata import SpecError, repeat_counterexample
 from teamdfa.automata.library import (
     GLOBAL_EVENTS,
     HELD_OUT_PER_TASK,
@@ -74,6 +74,15 @@ def test_accepting_state_is_reachable(task):
 def test_minimal_by_labels_and_by_language(task):
     assert is_minimal(task.dfa, by="labels")
     assert is_minimal(task.dfa, by="language")
+
+
+def test_repeats_keep_the_state_until_a_disruption(task):
+    # What makes level-triggered events (``event_trigger="level"``) read the task as the
+    # edge-triggered ones do: an event that moved the task keeps its state until "Flag lost".
+    assert repeat_counterexample(task.dfa, resets=["Flag lost"]) is None
+    if task.scenario == "retrieve_flag":  # a lost flag must be found again
+        word, event = repeat_counterexample(task.dfa)
+        assert word[-1] == "Flag lost" and event == word[0]
 
 
 def test_commands_and_held_out_split(task):

@@ -183,6 +183,11 @@ def test_cli_train_rollout_and_report_files(tmp_path, capsys):
     )
     data = json.loads(capsys.readouterr().out)
     assert data["subtasks_robot0"][0] == [0, "Go to goal"] and data["contacts_per_1000"] == 0
+    argv = ["rollout", str(out), "--command", "Head to the goal.", "--steps", "5", "--json"]
+    assert main([*argv, "--set", "event_trigger=level"]) == 0
+    assert json.loads(capsys.readouterr().out)["subtasks_robot0"][0] == [0, "Go to goal"]
+    assert main([*argv, "--set", "event_trigger=pulse"]) == 2
+    assert "event_trigger" in capsys.readouterr().err
     assert main(["train", "--set", "oops", "-o", str(tmp_path / "x")]) == 2
     row = EvalRow(
         task="t",
@@ -248,6 +253,15 @@ def test_cli_eval_compares_methods_side_by_side(tmp_path, capsys):
     assert main(argv) == 0
     rows = json.loads((report / "s" / "multi_room.json").read_text())["configurations"]
     assert {r["shield"] for r in rows} == {False}
+    assert {r["event_trigger"] for r in rows} == {"edge"}
+    argv = ["eval", runs[0], "--episodes", "1", "-o", str(report / "l"), "--json"]
+    assert main([*argv, "--set", "event_trigger=level"]) == 0
+    rows = json.loads((report / "l" / "multi_room.json").read_text())["configurations"]
+    assert {r["event_trigger"] for r in rows} == {"level"}
+    capsys.readouterr()
+    assert main([*argv, "--set", "event_trigger=pulse"]) == 2
+    assert "event_trigger must be 'edge' or 'level'" in capsys.readouterr().err
+    assert main([*argv, "--set", "colour=red"]) == 2
 
 
 def test_the_shipped_multi_room_policy_loads_and_solves_room_four():
