@@ -208,9 +208,13 @@ def test_a_compiled_mutant_is_never_certified(dfa, seed, levels):
         faulty = _quantized(faulty, levels)
     result = certify_task(faulty, dfa, None, FAST)
     assert not result.certified
-    assert result.failure.reason == "mismatch"
     if not levels:
+        # Continuous: a sampled word meets the fault, or no word does and the search's
+        # enclosure of an image mixes sub-tasks first (hypothesis found one: 4 states, the
+        # fault 0 -c-> 1 between two "find" states, witness a b c c c): refused either way.
+        assert result.failure.reason in ("mismatch", "decoder margin")
         return
+    assert result.failure.reason == "mismatch"
     # With (almost) no sampled words, the search itself meets the wrong grid point, and
     # its word is a real counterexample: replayed on torch, the last sub-task is wrong.
     # With max_counterexamples it goes on and collects more, each one real.
