@@ -128,9 +128,15 @@ def run(
         frames = record_scene(n, steps, seed)
         central = SafetyFilter(n, CONFIG)
         decentral = SafetyFilter(n, dataclasses.replace(CONFIG, mode="decentralized"))
+        octagon = dataclasses.replace(CONFIG, speed_set="octagon")
         variants = {
             "ours-central": central.solve,
             "ours-decentral": decentral.solve,
+            # The velocity set of speed-limited robots (what the scenarios' rollouts use).
+            "ours-central-oct": SafetyFilter(n, octagon).solve,
+            "ours-decentral-oct": SafetyFilter(
+                n, dataclasses.replace(octagon, mode="decentralized")
+            ).solve,
         }
         if peers:
             reference = cvxpy_reference(n, CONFIG, solver="OSQP")
@@ -148,7 +154,9 @@ def run(
                     n_robots=n,
                     median_ms=float(np.median(times)),
                     p95_ms=float(np.percentile(times, 95)),
-                    per_robot_ms=float(np.median(times)) / n if name == "ours-decentral" else None,
+                    per_robot_ms=float(np.median(times)) / n
+                    if name.startswith("ours-decentral")
+                    else None,
                     steps=len(frames),
                     notes=notes,
                 )

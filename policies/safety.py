@@ -8,7 +8,8 @@ every robot outside each of its own keep-out discs:
     s.t.   -2 (p_i - p_j) . (u_i - u_j) <= gamma h_ij,   h_ij = ||p_i - p_j||^2 - D^2
            -2 (p_i - c_iw) . u_i        <= gamma h_iw,   h_iw = ||p_i - c_iw||^2 - r^2
            -2 (p_i - c_ik) . u_i        <= gamma h_ik,   h_ik = ||p_i - c_ik||^2 - R_ik^2
-           |u_i|_inf <= v_max
+           |u_i|_inf <= v_max                  (speed_set="box"), or
+           n_k . u_i <= v_max cos(pi/8), k < 8 (speed_set="octagon": ||u_i|| <= v_max)
 
 with ``c_iw`` the point of wall segment ``w`` closest to robot ``i``, and ``(c_ik, R_ik)`` the
 centre and radius of robot ``i``'s keep-out disc ``k`` (``keep_out[i, k]``; a disc constrains
@@ -92,11 +93,18 @@ __all__ = [
 
 Mode = Literal["centralized", "decentralized"]
 Fallback = Literal["stop_all", "stop_component"]
+SpeedSet = Literal["box", "octagon"]
 
 _ROW_TOLERANCE = 1e-4
 """Slack (in barrier-rate units) under which a constraint counts as satisfied / active."""
 
 _BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+_OCTAGON_NORMALS = np.stack(
+    [np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)], axis=1
+)
+"""Outward unit normals of the octagon's faces (angles k pi / 4)."""
+_OCTAGON_APOTHEM = math.cos(math.pi / 8)
+"""Face distance of the octagon inscribed in the unit circle (vertices at pi / 8 + k pi / 4)."""
 """Rows of the velocity box ``|u|_inf <= v_max`` of one robot."""
 
 
@@ -117,8 +125,17 @@ class SafetyConfig:
     dt: float = 0.05
     """Control period in seconds; ``gamma * dt <= 1`` is required for discrete-time safety."""
     v_max: float | None = 0.5
-    """Bound on each velocity component (``|u_i|_inf <= v_max``); ``None`` = unbounded (then
-    no pair is provably redundant and every pair gets a row)."""
+    """Speed bound: on each velocity component (``|u_i|_inf <= v_max``, ``speed_set="box"``) or
+    on the speed (``speed_set="octagon"``); ``None`` = unbounded (then no pair is provably
+    redundant and every pair gets a row)."""
+    speed_set: SpeedSet = "box"
+    """The commands a robot can carry out: ``"box"`` (each component up to ``v_max``, the
+    Robotarium's form) or ``"octagon"``, the regular octagon inscribed in the disc of radius
+    ``v_max`` (four rows per robot: ``|u_x|, |u_y|, |u_x + u_y| / sqrt 2, |u_x - u_y| / sqrt 2
+    <= v_max cos(pi/8)``), for robots that scale a faster command down to ``v_max`` (the
+    teamdfa scenarios do): a box command's speed reaches ``sqrt 2 v_max``, and scaled down it
+    is no longer the certified one (robots touched so at 6-12 robots). Pair pruning keeps
+    the box's bound, which holds for the octagon inside it (sound, a few redundant rows)."""
     margin: float = 1e-3
     """Added to both distances inside the QP, so solver tolerance never eats the real ones."""
     neighbor_radius: float | None = None
@@ -184,6 +201,12 @@ class SafetyConfig:
             raise SafetyError(
                 f"SafetyConfig.mode must be 'centralized' or 'decentralized', got {self.mode!r}"
             )
+        if self.speed_set not in ("box", "octagon"):
+            raise SafetyError(
+                f"SafetyConfig.speed_set must be 'box' or 'octagon', got {self.speed_set!r}"
+            )
+        if self.speed_set == "octagon" and self.v_max is None:
+            raise SafetyError("SafetyConfig.speed_set='octagon' needs a finite v_max")
         if self.fallback not in ("stop_all", "stop_component"):
             raise SafetyError(
                 f"SafetyConfig.fallback must be 'stop_all' or 'stop_component', "
@@ -286,10 +309,7 @@ class SafetyFilter:
             polishing=False,
             warm_starting=True,
         )
-        n_box = 2 * self.n_robots if cfg.v_max is not None else 0
-        self._box_lower = np.full(n_box, -(cfg.v_max or 0.0))
-        self._box_upper = np.full(n_box, cfg.v_max or 0.0)
-        self._box_values = np.ones(n_box)
+        self._set_speed_rows()
         self._slots = min(cfg.max_neighbors, self.n_robots - 1)
         # Wall (disc) slot rows join the pattern the first time walls (discs) are given, and
         # then stay: without obstacles they would be inert rows that still cost every ADMM
@@ -299,7 +319,6 @@ class SafetyFilter:
         self._obstacle_slot_count = 0
         self._no_obstacle_values = np.zeros(0)
         self._no_obstacle_upper = np.zeros(0)
-        self._box_robots = np.repeat(np.arange(self.n_robots), 2)[:n_box]
         self._qp: FixedPatternQP | None = None
         self._infeasible_robots = np.zeros(self.n_robots, dtype=bool)
         self._pattern_row = np.full(len(self._upper_i), -1, dtype=np.intp)
@@ -379,7 +398,9 @@ class SafetyFilter:
                 u, solved = nominal, True
             elif rows.centralized:
                 outcome = self._qp.solve(rows.values, -u_nom.ravel(), self._lower, rows.upper)
-                u = outcome.x.reshape(self.n_robots, 2)
+                # Within OSQP's tolerance of the velocity set: put it inside exactly (the
+                # next-step check below still judges the distances).
+                u = self._clip(outcome.x.reshape(self.n_robots, 2))
                 solved, solver_status = outcome.solved, outcome.status
                 iterations, solver_time = outcome.iterations, outcome.solver_time_s
             else:
@@ -397,8 +418,9 @@ class SafetyFilter:
         if solved:
             stopped = np.zeros(self.n_robots, dtype=bool)
             n_active = 0 if rows is None else rows.active_count(u)
-            if self._box_values.size:
-                n_active += int(np.count_nonzero(np.abs(u) >= self.config.v_max - _ROW_TOLERANCE))
+            if self._n_box_rows:
+                lhs = np.abs(self._speed_lhs(u))
+                n_active += int(np.count_nonzero(lhs >= self._box_upper - _ROW_TOLERANCE))
         else:
             infeasible = status == "fallback_infeasible"
             u, stopped = self._fallback(
@@ -561,6 +583,7 @@ class SafetyFilter:
             upper=np.concatenate([pair_upper, obstacle_upper, self._box_upper]),
             obstacle_slot_count=self._obstacle_slot_count,
             box_robots=self._box_robots,
+            n_robots=self.n_robots,
         )
         return rows, rebuilt
 
@@ -611,7 +634,7 @@ class SafetyFilter:
         # old pattern keeps its duals, one that just joined starts at zero.
         n, walls, width = self.n_robots, self._wall_width, self._wall_width + self._disc_width
         old_width = old_walls + old_discs
-        old_pairs = len(y) - n * old_width - len(self._box_values)
+        old_pairs = len(y) - n * old_width - self._n_box_rows
         old_obstacles = y[old_pairs : old_pairs + n * old_width].reshape(n, old_width)
         obstacles = np.zeros((n, width))
         if old_walls == walls:
@@ -619,7 +642,7 @@ class SafetyFilter:
         if old_discs == self._disc_width:
             obstacles[:, walls:] = old_obstacles[:, old_walls:]
         carried[n_pairs : n_pairs + n * width] = obstacles.ravel()
-        carried[len(carried) - len(self._box_values) :] = y[old_pairs + n * old_width :]
+        carried[len(carried) - self._n_box_rows :] = y[old_pairs + n * old_width :]
         self._qp.warm_start(x, carried)
 
     # ---- decentralized
@@ -645,6 +668,7 @@ class SafetyFilter:
             upper=pair_upper.ravel(),
             obstacle_slot_count=0 if obstacles is None else obstacles.valid.size,
             box_robots=self._box_robots,
+            n_robots=self.n_robots,
         )
         return rows, n_dropped
 
@@ -668,9 +692,12 @@ class SafetyFilter:
             bounds.append(obstacles.budget[:, :width])
             valid.append(obstacles.valid[:, :width])
         if self.config.v_max is not None:
-            normals.append(np.broadcast_to(_BOX_NORMALS, (n, 4, 2)))
-            bounds.append(np.full((n, 4), float(self.config.v_max)))
-            valid.append(np.ones((n, 4), dtype=bool))
+            octagon = self._speed_per_robot == 4
+            faces = _OCTAGON_NORMALS if octagon else _BOX_NORMALS
+            face = self.config.v_max * (_OCTAGON_APOTHEM if octagon else 1.0)
+            normals.append(np.broadcast_to(faces, (n, len(faces), 2)))
+            bounds.append(np.full((n, len(faces)), float(face)))
+            valid.append(np.ones((n, len(faces)), dtype=bool))
         return project_onto_halfplanes(
             u_nom,
             np.concatenate(normals, axis=1),
@@ -733,13 +760,13 @@ class SafetyFilter:
         self._no_obstacle_upper = np.full(self._obstacle_slot_count, OSQP_INFINITY)
         obstacle_rows = n_pair_rows + np.repeat(np.arange(n * width), 2)
         obstacle_cols = (2 * np.repeat(np.arange(n), width)[:, None] + np.arange(2)).ravel()
-        n_box = len(self._box_values)
+        box_rows, box_cols = self._box_pattern
         box_first = n_pair_rows + n * width
         pattern = (
             2 * n,
-            np.concatenate([pair_rows, obstacle_rows, box_first + np.arange(n_box)]),
-            np.concatenate([pair_cols, obstacle_cols, np.arange(n_box)]),
-            box_first + n_box,
+            np.concatenate([pair_rows, obstacle_rows, box_first + box_rows]),
+            np.concatenate([pair_cols, obstacle_cols, box_cols]),
+            box_first + self._n_box_rows,
         )
         if self._qp is None:
             self._qp = FixedPatternQP(*pattern, **self._settings)
@@ -748,9 +775,49 @@ class SafetyFilter:
         self._lower = np.concatenate([np.full(box_first, -OSQP_INFINITY), self._box_lower])
         self.n_rebuilds += 1
 
+    def _set_speed_rows(self) -> None:
+        """The velocity-set rows per robot (robot-major, after the barrier rows): the box's
+        ``u_x, u_y``, or the octagon's ``u_x, u_y, u_x + u_y, u_x - u_y``; their pattern
+        ``(rows, cols)`` relative to the first, entries and bounds."""
+        n, cfg = self.n_robots, self.config
+        per = 0 if cfg.v_max is None else (2 if cfg.speed_set == "box" else 4)
+        self._speed_per_robot = per
+        base = np.arange(n)[:, None]
+        if per == 2:
+            rows, cols = np.arange(2 * n), np.arange(2 * n)
+            values = np.ones(2 * n)
+            bound = np.full(2 * n, float(cfg.v_max))
+        elif per == 4:
+            # Entries per robot: (0, x), (1, y), (2, x), (2, y), (3, x), (3, y).
+            rows = (4 * base + np.array([0, 1, 2, 2, 3, 3])).ravel()
+            cols = (2 * base + np.array([0, 1, 0, 1, 0, 1])).ravel()
+            values = np.tile([1.0, 1.0, 1.0, 1.0, 1.0, -1.0], n)
+            face = float(cfg.v_max) * _OCTAGON_APOTHEM
+            bound = np.tile([face, face, math.sqrt(2) * face, math.sqrt(2) * face], n)
+        else:
+            rows = cols = np.zeros(0, dtype=np.intp)
+            values = bound = np.zeros(0)
+        self._box_pattern = (rows, cols)
+        self._box_values = values
+        self._box_upper = bound
+        self._box_lower = -bound
+        self._n_box_rows = per * n
+        self._box_robots = np.repeat(np.arange(n), per)
+
+    def _speed_lhs(self, u: np.ndarray) -> np.ndarray:
+        """``(n_box_rows,)`` left-hand sides of the velocity-set rows at ``u``."""
+        if self._speed_per_robot == 4:
+            return np.stack([u[:, 0], u[:, 1], u[:, 0] + u[:, 1], u[:, 0] - u[:, 1]], 1).ravel()
+        return u.ravel() if self._speed_per_robot else np.zeros(0)
+
     def _clip(self, u: np.ndarray) -> np.ndarray:
+        """The closest command in the velocity set (its Euclidean projection)."""
         v_max = self.config.v_max
-        return u.copy() if v_max is None else np.minimum(np.maximum(u, -v_max), v_max)
+        if v_max is None:
+            return u.copy()
+        if self._speed_per_robot == 2:
+            return np.minimum(np.maximum(u, -v_max), v_max)
+        return _project_onto_octagon(u, v_max)
 
     def _unsafe(
         self,
@@ -805,7 +872,7 @@ class SafetyFilter:
             if self._unsafe(positions, kept, pairs, walls, keep_out).any():
                 return stop_all
             return kept, stopped
-        if not self._box_values.size:
+        if not self._n_box_rows:
             return stop_all
         if infeasible:
             # Rows that OSQP's infeasibility certificate uses: the contradicting constraints.
@@ -821,8 +888,8 @@ class SafetyFilter:
         stopped = _components_touching(n, rows.interaction_edges(), culprits)
         # Same pattern: pin the stopped robots' velocities to zero and free their rows.
         upper = rows.without_robots(stopped)
-        fixed = np.repeat(stopped, 2)
-        box_count = len(self._box_values)
+        fixed = np.repeat(stopped, self._speed_per_robot)
+        box_count = self._n_box_rows
         upper[-box_count:] = np.where(fixed, 0.0, self._box_upper)
         lower = self._lower.copy()
         lower[-box_count:] = np.where(fixed, 0.0, self._box_lower)
@@ -894,7 +961,8 @@ class _Rows:
     values: np.ndarray  # centralized: entries of A in pattern order (decentralized: empty)
     upper: np.ndarray  # all row upper bounds
     obstacle_slot_count: int  # obstacle rows in the pattern (n * slot width), used or not
-    box_robots: np.ndarray  # robot of each velocity-box row
+    box_robots: np.ndarray  # robot of each velocity-set row
+    n_robots: int
 
     @property
     def n_finite(self) -> int:
@@ -940,7 +1008,7 @@ class _Rows:
     def robots_of_rows(self, selected: np.ndarray) -> np.ndarray:
         """``(n,)`` bool: robots touched by the selected rows (pair, obstacle, box order)."""
         n_pairs, n_obstacles = self.pair_used.size, self.obstacle_slot_count
-        bad = np.zeros(self.box_robots.size // 2, dtype=bool)
+        bad = np.zeros(self.n_robots, dtype=bool)
         pair_rows = selected[:n_pairs].reshape(self.pair_used.shape)
         bad[self.first[pair_rows]] = True
         bad[self.second[pair_rows]] = True
@@ -1008,3 +1076,23 @@ def _components_touching(n: int, edges: tuple[np.ndarray, np.ndarray], seeds: np
     graph = coo_matrix((np.ones(len(first)), (first, second)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
     return np.isin(labels, np.unique(labels[seeds]))
+
+
+def _project_onto_octagon(u: np.ndarray, v_max: float) -> np.ndarray:
+    """Rows of ``u (n, 2)`` projected onto the regular octagon inscribed in the disc of radius
+    ``v_max`` (vertices at angles ``pi/8 + k pi/4``): inside rows unchanged, the others onto
+    the nearest point of the nearest face segment."""
+    face = v_max * _OCTAGON_APOTHEM
+    support = u @ _OCTAGON_NORMALS.T  # (n, 8)
+    outside = (support > face).any(axis=1)
+    if not outside.any():
+        return u.copy()
+    out = u.copy()
+    w = u[outside]
+    half = v_max * math.sin(math.pi / 8)  # half a face's length
+    tangents = np.stack([-_OCTAGON_NORMALS[:, 1], _OCTAGON_NORMALS[:, 0]], axis=1)
+    along = np.clip(w @ tangents.T, -half, half)  # (m, 8)
+    points = face * _OCTAGON_NORMALS[None] + along[..., None] * tangents[None]  # (m, 8, 2)
+    nearest = np.argmin(((points - w[:, None]) ** 2).sum(axis=2), axis=1)
+    out[outside] = points[np.arange(len(w)), nearest]
+    return out

@@ -9,10 +9,11 @@ def test_quick_benchmark_runs_and_reports_every_variant(capsys):
     bench = load_bench("safety")
     assert bench.main(["--quick", "--steps", "8"]) == 0
     out = capsys.readouterr().out
-    for variant in ("ours-central", "ours-decentral", "cvxpy-param", "osqp-rebuild"):
+    variants = ("ours-central", "ours-decentral", "ours-central-oct", "ours-decentral-oct")
+    for variant in (*variants, "cvxpy-param", "osqp-rebuild"):
         assert variant in out
     rows = bench.run(sizes=(3,), steps=5, peers=False)
-    assert {row.variant for row in rows} == {"ours-central", "ours-decentral"}
+    assert {row.variant for row in rows} == set(variants)
     assert all(row.median_ms > 0 and row.p95_ms >= row.median_ms for row in rows)
 
 

@@ -23,6 +23,7 @@ from teamdfa.policies.safety import (
 RADIUS = 0.1
 CONFIG = SafetyConfig(safe_distance=2 * RADIUS, gamma=10.0, dt=0.05, v_max=0.5)
 MODES = ("centralized", "decentralized")
+SPEED_SETS = ("box", "octagon")
 ARENA = 1.2  # half side of the walled square used by the dense scenes
 
 
@@ -82,17 +83,20 @@ def _adversarial_command(kind: str, positions: np.ndarray, rng: np.random.Genera
     kind=st.sampled_from(["center", "swap", "wall", "random"]),
     mode=st.sampled_from(MODES),
     with_walls=st.booleans(),
+    speed=st.sampled_from(SPEED_SETS),
 )
-def test_no_collision_ever_in_dense_scenes(scene, kind, mode, with_walls):
+def test_no_collision_ever_in_dense_scenes(scene, kind, mode, with_walls, speed):
     positions, seed = scene
     rng = np.random.default_rng(seed)
     walls = _box_walls(ARENA) if with_walls else None
-    config = dataclasses.replace(CONFIG, mode=mode)
+    config = dataclasses.replace(CONFIG, mode=mode, speed_set=speed)
     safety = SafetyFilter(len(positions), config)
     for step in range(50):
         u_nom = _adversarial_command(kind, positions, rng, step)
         result = safety.solve(positions, u_nom, walls)
         assert result.u.shape == positions.shape
+        if speed == "octagon":  # a command a speed-limited robot carries out as it is
+            assert np.linalg.norm(result.u, axis=1).max() <= config.v_max + 1e-9
         positions = positions + result.u * config.dt
         assert _min_pair_distance(positions) >= 2 * RADIUS - 1e-6, (step, result.status)
         if walls is not None:
@@ -121,13 +125,17 @@ def test_head_on_pair_slows_down_and_never_touches(mode):
     n=st.integers(1, 10),
     seed=st.integers(0, 2**31 - 1),
     mode=st.sampled_from(MODES),
+    speed=st.sampled_from(SPEED_SETS),
 )
-def test_safe_nominal_command_is_returned_unchanged(n, seed, mode):
+def test_safe_nominal_command_is_returned_unchanged(n, seed, mode, speed):
     rng = np.random.default_rng(seed)
     positions = np.stack([np.arange(n) * 3.0, rng.uniform(-1, 1, n)], axis=1)
     u_nom = rng.uniform(-CONFIG.v_max, CONFIG.v_max, (n, 2))
+    if speed == "octagon":  # inside the octagon's inscribed circle
+        u_nom *= np.cos(np.pi / 8) / np.sqrt(2)
     walls = np.array([[[-5.0, -20.0], [-5.0, 20.0]]])
-    result = SafetyFilter(n, dataclasses.replace(CONFIG, mode=mode)).solve(positions, u_nom, walls)
+    config = dataclasses.replace(CONFIG, mode=mode, speed_set=speed)
+    result = SafetyFilter(n, config).solve(positions, u_nom, walls)
     np.testing.assert_allclose(result.u, u_nom, atol=1e-6)
     assert result.status == "unconstrained" and not result.fell_back
 
@@ -148,12 +156,15 @@ def test_close_but_diverging_robots_keep_their_command(mode):
     scene=dense_scenes(max_robots=9, spread=0.8),
     mode=st.sampled_from(MODES),
     with_walls=st.booleans(),
+    speed=st.sampled_from(SPEED_SETS),
 )
-def test_osqp_agrees_with_cvxpy_reference(scene, mode, with_walls):
+def test_osqp_agrees_with_cvxpy_reference(scene, mode, with_walls, speed):
     positions, seed = scene
     rng = np.random.default_rng(seed)
     n = len(positions)
-    config = dataclasses.replace(CONFIG, mode=mode, eps_abs=1e-7, eps_rel=1e-7, max_neighbors=11)
+    config = dataclasses.replace(
+        CONFIG, mode=mode, eps_abs=1e-7, eps_rel=1e-7, max_neighbors=11, speed_set=speed
+    )
     walls = _box_walls(0.9) if with_walls else None
     u_nom = rng.uniform(-2 * config.v_max, 2 * config.v_max, (n, 2))
     result = SafetyFilter(n, config).solve(positions, u_nom, walls)
@@ -259,6 +270,62 @@ def test_exact_planar_projection_agrees_with_clarabel(n_rows, seed, scale):
         assert not feasible[0] and np.all(u == 0.0)
 
 
+@settings(max_examples=50, deadline=None)
+@given(
+    st.lists(st.tuples(st.floats(-3, 3), st.floats(-3, 3)), min_size=1, max_size=6),
+    st.floats(0.01, 2.0),
+)
+def test_octagon_projection_is_the_closest_point_of_the_octagon(points, v_max):
+    """The unconstrained path's projection: inside the disc of radius v_max, and no vertex
+    of the octagon lies on the far side of the normal through it (the variational
+    inequality of a projection onto a convex polygon)."""
+    u = np.array(points)
+    config = dataclasses.replace(CONFIG, v_max=v_max, speed_set="octagon")
+    projected = (
+        SafetyFilter(len(u), config)
+        .solve(np.stack([np.arange(len(u)) * 1e3, np.zeros(len(u))], 1), u)
+        .u
+    )
+    assert np.linalg.norm(projected, axis=1).max() <= v_max * (1 + 1e-9)
+    angles = np.pi / 8 + np.arange(8) * np.pi / 4
+    vertices = v_max * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    for w, p in zip(u, projected, strict=True):
+        assert ((vertices - p) @ (w - p) <= 1e-9 * max(1.0, np.abs(w).max())).all()
+        if np.linalg.norm(w) <= v_max * np.cos(np.pi / 8):
+            np.testing.assert_array_equal(p, w)
+
+
+@pytest.mark.parametrize("speed", SPEED_SETS)
+def test_filtered_commands_are_ones_a_real_team_carries_out(speed):
+    """Twelve robots of a pymunk scenario crowding a moving point: the robots scale a
+    command faster than max_speed down, so only commands within that speed are the ones
+    the filter certified. The octagon's always are (and nobody touches); the box's corners
+    are not (the robots touched so in team rollouts at 6-12 robots)."""
+    from teamdfa.envs import make_scenario
+    from teamdfa.policies.rollout import safety_config_for
+
+    env = make_scenario("retrieve_flag", n_envs=1, seed=2, n_robots=12, max_steps=400)
+    config = dataclasses.replace(safety_config_for(env), speed_set=speed)
+    safety = SafetyFilter(12, config)
+    touching = too_fast = 0
+    for step in range(150):
+        centre = np.array([2.2, 2.0]) + 0.4 * np.array([np.cos(step / 10), np.sin(step / 10)])
+        direction = centre - env.pos[0]
+        u_nom = config.v_max * direction / np.linalg.norm(direction, axis=1, keepdims=True)
+        predicted = env.pos[0] + env.vel[0] * env.config.dt  # the command acts a step later
+        u = safety.filter(predicted, u_nom, np.concatenate([env.walls, env.gates]))
+        too_fast += int((np.linalg.norm(u, axis=1) > config.v_max * (1 + 1e-12)).sum())
+        env.step((u / env.config.max_speed)[None], autoreset=False)
+        gap = np.linalg.norm(env.pos[0][:, None] - env.pos[0][None], axis=-1)
+        touching += int(
+            ((gap < 2 * env.config.robot_radius - 1e-3) & ~np.eye(12, dtype=bool)).sum()
+        )
+    if speed == "octagon":
+        assert too_fast == 0 and touching == 0
+    else:
+        assert too_fast > 0
+
+
 # ---------------------------------------------------------------------- fallbacks
 @pytest.mark.parametrize("mode", MODES)
 def test_squeezed_overlapping_robots_fall_back_to_a_stop(mode):
@@ -341,11 +408,14 @@ def test_walls_stop_a_robot_at_the_wall_distance():
         ("fallback", "explode", "fallback"),
         ("max_neighbors", 0, "max_neighbors"),
         ("v_max", float("inf"), "v_max"),
+        ("speed_set", "disc", "speed_set"),
     ],
 )
 def test_bad_config_names_the_field(field, value, match):
     with pytest.raises(SafetyError, match=match):
         dataclasses.replace(CONFIG, **{field: value})
+    with pytest.raises(SafetyError, match="speed_set='octagon' needs a finite v_max"):
+        SafetyConfig(v_max=None, speed_set="octagon")
 
 
 def test_bad_input_names_the_problem():
