@@ -94,9 +94,14 @@ def test_the_shares_of_a_batch_add_up_to_it(n, world):
 def test_two_workers_learn_the_tiny_library_reproducibly_and_resume(tmp_path, data):
     cfg = dataclasses.replace(FAST, workers=2, threads=2, checkpoint_every=30)
     shape = model_config_for(data, **SHAPE)
+    own = time.process_time()
     full = train(cfg, data, model_config=shape)
+    own = time.process_time() - own
     assert full.stopped_early and full.val_sequence_accuracy == 1.0
-    assert full.cpu_s > full.wall_s * 1.2  # two processes worked
+    # Two processes worked: the run's CPU time, summed over them from their first step, is
+    # above this (the leader's) process's whole call, set-up included; one process alone
+    # stays below it. CPU time, not wall time: against wall time this failed on a busy host.
+    assert full.cpu_s > 1.1 * own, (full.cpu_s, own)
 
     cut = train(cfg, data, model_config=shape, output=tmp_path / "a", should_stop=lambda s: s == 60)
     again = train(
