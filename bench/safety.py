@@ -128,14 +128,14 @@ def run(
         frames = record_scene(n, steps, seed)
         central = SafetyFilter(n, CONFIG)
         decentral = SafetyFilter(n, dataclasses.replace(CONFIG, mode="decentralized"))
-        octagon = dataclasses.replace(CONFIG, speed_set="octagon")
+        polygon = dataclasses.replace(CONFIG, speed_set="polygon")
         variants = {
             "ours-central": central.solve,
             "ours-decentral": decentral.solve,
             # The velocity set of speed-limited robots (what the scenarios' rollouts use).
-            "ours-central-oct": SafetyFilter(n, octagon).solve,
-            "ours-decentral-oct": SafetyFilter(
-                n, dataclasses.replace(octagon, mode="decentralized")
+            "ours-central-16gon": SafetyFilter(n, polygon).solve,
+            "ours-decentral-16gon": SafetyFilter(
+                n, dataclasses.replace(polygon, mode="decentralized")
             ).solve,
         }
         if peers:

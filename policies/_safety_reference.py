@@ -128,10 +128,11 @@ class CvxpySafetyFilter:
                     cp.sum(cp.multiply(parameters[f"{kind}_gradient"], u[robots]), axis=1)
                     <= parameters[f"{kind}_budget"]
                 )
-        if cfg.v_max is not None and cfg.speed_set == "octagon":
-            face = cfg.v_max * np.cos(np.pi / 8)
-            normals = np.stack([np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)])
-            constraints.append(u @ normals <= face)
+        if cfg.v_max is not None and cfg.speed_set == "polygon":
+            sides = cfg.speed_sides
+            angles = 2 * np.pi * np.arange(sides) / sides
+            normals = np.stack([np.cos(angles), np.sin(angles)])  # (2, sides), written anew
+            constraints.append(u @ normals <= cfg.v_max * np.cos(np.pi / sides))
         elif cfg.v_max is not None:
             constraints += [u <= cfg.v_max, u >= -cfg.v_max]
         problem = cp.Problem(cp.Minimize(cp.sum_squares(u - parameters["u_nom"])), constraints)

@@ -654,7 +654,7 @@ def safety_config_for(env, clearance: float = 0.01):
     """The safety filter's settings for a scenario: robots stay ``clearance`` beyond contact
     with each other and with the (thick) walls, at the scenario's control period, with the
     commands the robots carry out (a faster command is scaled down to ``max_speed``: the
-    octagon inscribed in that disc, never the box, whose corners a robot cannot follow)."""
+    16-gon inscribed in that disc, never the box, whose corners a robot cannot follow)."""
     from .safety import SafetyConfig
 
     cfg = env.config
@@ -664,7 +664,7 @@ def safety_config_for(env, clearance: float = 0.01):
         dt=cfg.dt,
         gamma=1.0 / cfg.dt,
         v_max=cfg.max_speed,
-        speed_set="octagon",
+        speed_set="polygon",
     )
 
 

@@ -9,7 +9,7 @@ every robot outside each of its own keep-out discs:
            -2 (p_i - c_iw) . u_i        <= gamma h_iw,   h_iw = ||p_i - c_iw||^2 - r^2
            -2 (p_i - c_ik) . u_i        <= gamma h_ik,   h_ik = ||p_i - c_ik||^2 - R_ik^2
            |u_i|_inf <= v_max                  (speed_set="box"), or
-           n_k . u_i <= v_max cos(pi/8), k < 8 (speed_set="octagon": ||u_i|| <= v_max)
+           |n_k . u_i| <= v_max cos(pi/m), k < m/2 (speed_set="polygon": ||u_i|| <= v_max)
 
 with ``c_iw`` the point of wall segment ``w`` closest to robot ``i``, and ``(c_ik, R_ik)`` the
 centre and radius of robot ``i``'s keep-out disc ``k`` (``keep_out[i, k]``; a disc constrains
@@ -89,22 +89,28 @@ __all__ = [
     "SafetyFilter",
     "SafetyResult",
     "cvxpy_reference",
+    "polygon_normals",
+    "project_onto_polygon",
 ]
 
 Mode = Literal["centralized", "decentralized"]
 Fallback = Literal["stop_all", "stop_component"]
-SpeedSet = Literal["box", "octagon"]
+SpeedSet = Literal["box", "polygon"]
 
 _ROW_TOLERANCE = 1e-4
 """Slack (in barrier-rate units) under which a constraint counts as satisfied / active."""
 
 _BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-_OCTAGON_NORMALS = np.stack(
-    [np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)], axis=1
-)
-"""Outward unit normals of the octagon's faces (angles k pi / 4)."""
-_OCTAGON_APOTHEM = math.cos(math.pi / 8)
-"""Face distance of the octagon inscribed in the unit circle (vertices at pi / 8 + k pi / 4)."""
+
+
+def polygon_normals(sides: int) -> np.ndarray:
+    """``(sides, 2)`` outward unit normals of the faces of the regular ``sides``-gon inscribed
+    in the unit circle with vertices at ``pi/sides + 2 pi k/sides`` (a face normal on the x
+    axis); its faces lie at distance ``cos(pi / sides)``."""
+    angles = 2 * np.pi * np.arange(sides) / sides
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1)
+
+
 """Rows of the velocity box ``|u|_inf <= v_max`` of one robot."""
 
 
@@ -126,16 +132,19 @@ class SafetyConfig:
     """Control period in seconds; ``gamma * dt <= 1`` is required for discrete-time safety."""
     v_max: float | None = 0.5
     """Speed bound: on each velocity component (``|u_i|_inf <= v_max``, ``speed_set="box"``) or
-    on the speed (``speed_set="octagon"``); ``None`` = unbounded (then no pair is provably
+    on the speed (``speed_set="polygon"``); ``None`` = unbounded (then no pair is provably
     redundant and every pair gets a row)."""
     speed_set: SpeedSet = "box"
     """The commands a robot can carry out: ``"box"`` (each component up to ``v_max``, the
-    Robotarium's form) or ``"octagon"``, the regular octagon inscribed in the disc of radius
-    ``v_max`` (four rows per robot: ``|u_x|, |u_y|, |u_x + u_y| / sqrt 2, |u_x - u_y| / sqrt 2
-    <= v_max cos(pi/8)``), for robots that scale a faster command down to ``v_max`` (the
+    Robotarium's form) or ``"polygon"``, the regular ``speed_sides``-gon inscribed in the disc
+    of radius ``v_max`` (``speed_sides / 2`` rows per robot, ``|n_k . u| <= v_max
+    cos(pi / speed_sides)``), for robots that scale a faster command down to ``v_max`` (the
     teamdfa scenarios do): a box command's speed reaches ``sqrt 2 v_max``, and scaled down it
     is no longer the certified one (robots touched so at 6-12 robots). Pair pruning keeps
-    the box's bound, which holds for the octagon inside it (sound, a few redundant rows)."""
+    the box's bound, which holds for the polygon inside it (sound, a few redundant rows)."""
+    speed_sides: int = 16
+    """Faces of the ``"polygon"`` speed set (even, >= 4): it reaches ``cos(pi / sides)`` of
+    ``v_max`` in every direction (8: 92.4%, 16: 98.1%) for ``sides / 2`` rows per robot."""
     margin: float = 1e-3
     """Added to both distances inside the QP, so solver tolerance never eats the real ones."""
     neighbor_radius: float | None = None
@@ -201,12 +210,15 @@ class SafetyConfig:
             raise SafetyError(
                 f"SafetyConfig.mode must be 'centralized' or 'decentralized', got {self.mode!r}"
             )
-        if self.speed_set not in ("box", "octagon"):
+        if self.speed_set not in ("box", "polygon"):
             raise SafetyError(
-                f"SafetyConfig.speed_set must be 'box' or 'octagon', got {self.speed_set!r}"
+                f"SafetyConfig.speed_set must be 'box' or 'polygon', got {self.speed_set!r}"
             )
-        if self.speed_set == "octagon" and self.v_max is None:
-            raise SafetyError("SafetyConfig.speed_set='octagon' needs a finite v_max")
+        sides = self.speed_sides
+        if isinstance(sides, bool) or not isinstance(sides, int) or sides < 4 or sides % 2:
+            raise SafetyError(f"SafetyConfig.speed_sides must be an even int >= 4, got {sides!r}")
+        if self.speed_set == "polygon" and self.v_max is None:
+            raise SafetyError("SafetyConfig.speed_set='polygon' needs a finite v_max")
         if self.fallback not in ("stop_all", "stop_component"):
             raise SafetyError(
                 f"SafetyConfig.fallback must be 'stop_all' or 'stop_component', "
@@ -692,9 +704,8 @@ class SafetyFilter:
             bounds.append(obstacles.budget[:, :width])
             valid.append(obstacles.valid[:, :width])
         if self.config.v_max is not None:
-            octagon = self._speed_per_robot == 4
-            faces = _OCTAGON_NORMALS if octagon else _BOX_NORMALS
-            face = self.config.v_max * (_OCTAGON_APOTHEM if octagon else 1.0)
+            faces = self._speed_faces
+            face = self.config.v_max * self._speed_apothem
             normals.append(np.broadcast_to(faces, (n, len(faces), 2)))
             bounds.append(np.full((n, len(faces)), float(face)))
             valid.append(np.ones((n, len(faces)), dtype=bool))
@@ -777,26 +788,28 @@ class SafetyFilter:
 
     def _set_speed_rows(self) -> None:
         """The velocity-set rows per robot (robot-major, after the barrier rows): the box's
-        ``u_x, u_y``, or the octagon's ``u_x, u_y, u_x + u_y, u_x - u_y``; their pattern
-        ``(rows, cols)`` relative to the first, entries and bounds."""
+        ``u_x, u_y``, or one row ``n_k . u`` per pair of opposite faces of the polygon; their
+        pattern ``(rows, cols)`` relative to the first, entries and bounds."""
         n, cfg = self.n_robots, self.config
-        per = 0 if cfg.v_max is None else (2 if cfg.speed_set == "box" else 4)
-        self._speed_per_robot = per
-        base = np.arange(n)[:, None]
-        if per == 2:
+        self._speed_faces, self._speed_apothem = _BOX_NORMALS, 1.0
+        if cfg.v_max is None:
+            per = 0
+            rows = cols = np.zeros(0, dtype=np.intp)
+            values = bound = np.zeros(0)
+        elif cfg.speed_set == "box":
+            per = 2
             rows, cols = np.arange(2 * n), np.arange(2 * n)
             values = np.ones(2 * n)
             bound = np.full(2 * n, float(cfg.v_max))
-        elif per == 4:
-            # Entries per robot: (0, x), (1, y), (2, x), (2, y), (3, x), (3, y).
-            rows = (4 * base + np.array([0, 1, 2, 2, 3, 3])).ravel()
-            cols = (2 * base + np.array([0, 1, 0, 1, 0, 1])).ravel()
-            values = np.tile([1.0, 1.0, 1.0, 1.0, 1.0, -1.0], n)
-            face = float(cfg.v_max) * _OCTAGON_APOTHEM
-            bound = np.tile([face, face, math.sqrt(2) * face, math.sqrt(2) * face], n)
         else:
-            rows = cols = np.zeros(0, dtype=np.intp)
-            values = bound = np.zeros(0)
+            self._speed_faces = polygon_normals(cfg.speed_sides)
+            self._speed_apothem = math.cos(math.pi / cfg.speed_sides)
+            per = cfg.speed_sides // 2
+            rows = np.repeat(np.arange(per * n), 2)  # two entries (x, y) per row
+            cols = (2 * np.arange(n)[:, None] + np.tile([0, 1], per)).ravel()
+            values = np.tile(self._speed_faces[:per].ravel(), n)
+            bound = np.full(per * n, float(cfg.v_max) * self._speed_apothem)
+        self._speed_per_robot = per
         self._box_pattern = (rows, cols)
         self._box_values = values
         self._box_upper = bound
@@ -806,18 +819,20 @@ class SafetyFilter:
 
     def _speed_lhs(self, u: np.ndarray) -> np.ndarray:
         """``(n_box_rows,)`` left-hand sides of the velocity-set rows at ``u``."""
-        if self._speed_per_robot == 4:
-            return np.stack([u[:, 0], u[:, 1], u[:, 0] + u[:, 1], u[:, 0] - u[:, 1]], 1).ravel()
-        return u.ravel() if self._speed_per_robot else np.zeros(0)
+        if self.config.v_max is None:
+            return np.zeros(0)
+        if self.config.speed_set == "box":
+            return u.ravel()
+        return (u @ self._speed_faces[: self._speed_per_robot].T).ravel()
 
     def _clip(self, u: np.ndarray) -> np.ndarray:
         """The closest command in the velocity set (its Euclidean projection)."""
         v_max = self.config.v_max
         if v_max is None:
             return u.copy()
-        if self._speed_per_robot == 2:
+        if self.config.speed_set == "box":
             return np.minimum(np.maximum(u, -v_max), v_max)
-        return _project_onto_octagon(u, v_max)
+        return project_onto_polygon(u, v_max, self.config.speed_sides)
 
     def _unsafe(
         self,
@@ -1078,21 +1093,26 @@ def _components_touching(n: int, edges: tuple[np.ndarray, np.ndarray], seeds: np
     return np.isin(labels, np.unique(labels[seeds]))
 
 
-def _project_onto_octagon(u: np.ndarray, v_max: float) -> np.ndarray:
-    """Rows of ``u (n, 2)`` projected onto the regular octagon inscribed in the disc of radius
-    ``v_max`` (vertices at angles ``pi/8 + k pi/4``): inside rows unchanged, the others onto
-    the nearest point of the nearest face segment."""
-    face = v_max * _OCTAGON_APOTHEM
-    support = u @ _OCTAGON_NORMALS.T  # (n, 8)
-    outside = (support > face).any(axis=1)
+def project_onto_polygon(u: np.ndarray, v_max: float, sides: int) -> np.ndarray:
+    """Rows of ``u (n, 2)`` projected onto the regular ``sides``-gon inscribed in the disc of
+    radius ``v_max`` (:func:`polygon_normals`): inside rows unchanged, the others onto the
+    nearest point of the nearest face segment.
+
+    Examples:
+        >>> project_onto_polygon(np.array([[0.1, 0.0], [3.0, 0.0]]), 1.0, 4).round(4).tolist()
+        [[0.1, 0.0], [0.7071, 0.0]]
+    """
+    normals = polygon_normals(sides)
+    face = v_max * math.cos(math.pi / sides)
+    outside = (u @ normals.T > face).any(axis=1)
     if not outside.any():
         return u.copy()
     out = u.copy()
     w = u[outside]
-    half = v_max * math.sin(math.pi / 8)  # half a face's length
-    tangents = np.stack([-_OCTAGON_NORMALS[:, 1], _OCTAGON_NORMALS[:, 0]], axis=1)
-    along = np.clip(w @ tangents.T, -half, half)  # (m, 8)
-    points = face * _OCTAGON_NORMALS[None] + along[..., None] * tangents[None]  # (m, 8, 2)
+    half = v_max * math.sin(math.pi / sides)  # half a face's length
+    tangents = np.stack([-normals[:, 1], normals[:, 0]], axis=1)
+    along = np.clip(w @ tangents.T, -half, half)  # (m, sides)
+    points = face * normals[None] + along[..., None] * tangents[None]  # (m, sides, 2)
     nearest = np.argmin(((points - w[:, None]) ** 2).sum(axis=2), axis=1)
     out[outside] = points[np.arange(len(w)), nearest]
     return out

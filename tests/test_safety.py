@@ -23,7 +23,7 @@ from teamdfa.policies.safety import (
 RADIUS = 0.1
 CONFIG = SafetyConfig(safe_distance=2 * RADIUS, gamma=10.0, dt=0.05, v_max=0.5)
 MODES = ("centralized", "decentralized")
-SPEED_SETS = ("box", "octagon")
+SPEED_SETS = ("box", "polygon")
 ARENA = 1.2  # half side of the walled square used by the dense scenes
 
 
@@ -95,7 +95,7 @@ def test_no_collision_ever_in_dense_scenes(scene, kind, mode, with_walls, speed)
         u_nom = _adversarial_command(kind, positions, rng, step)
         result = safety.solve(positions, u_nom, walls)
         assert result.u.shape == positions.shape
-        if speed == "octagon":  # a command a speed-limited robot carries out as it is
+        if speed == "polygon":  # a command a speed-limited robot carries out as it is
             assert np.linalg.norm(result.u, axis=1).max() <= config.v_max + 1e-9
         positions = positions + result.u * config.dt
         assert _min_pair_distance(positions) >= 2 * RADIUS - 1e-6, (step, result.status)
@@ -131,8 +131,8 @@ def test_safe_nominal_command_is_returned_unchanged(n, seed, mode, speed):
     rng = np.random.default_rng(seed)
     positions = np.stack([np.arange(n) * 3.0, rng.uniform(-1, 1, n)], axis=1)
     u_nom = rng.uniform(-CONFIG.v_max, CONFIG.v_max, (n, 2))
-    if speed == "octagon":  # inside the octagon's inscribed circle
-        u_nom *= np.cos(np.pi / 8) / np.sqrt(2)
+    if speed == "polygon":  # inside the 16-gon's inscribed circle
+        u_nom *= np.cos(np.pi / 16) / np.sqrt(2)
     walls = np.array([[[-5.0, -20.0], [-5.0, 20.0]]])
     config = dataclasses.replace(CONFIG, mode=mode, speed_set=speed)
     result = SafetyFilter(n, config).solve(positions, u_nom, walls)
@@ -274,24 +274,22 @@ def test_exact_planar_projection_agrees_with_clarabel(n_rows, seed, scale):
 @given(
     st.lists(st.tuples(st.floats(-3, 3), st.floats(-3, 3)), min_size=1, max_size=6),
     st.floats(0.01, 2.0),
+    st.sampled_from([4, 8, 16, 32]),
 )
-def test_octagon_projection_is_the_closest_point_of_the_octagon(points, v_max):
+def test_polygon_projection_is_the_closest_point_of_the_polygon(points, v_max, sides):
     """The unconstrained path's projection: inside the disc of radius v_max, and no vertex
-    of the octagon lies on the far side of the normal through it (the variational
-    inequality of a projection onto a convex polygon)."""
+    of the polygon lies on the far side of the normal through it (the variational
+    inequality of a projection onto a convex polygon); points inside stay."""
     u = np.array(points)
-    config = dataclasses.replace(CONFIG, v_max=v_max, speed_set="octagon")
-    projected = (
-        SafetyFilter(len(u), config)
-        .solve(np.stack([np.arange(len(u)) * 1e3, np.zeros(len(u))], 1), u)
-        .u
-    )
+    config = dataclasses.replace(CONFIG, v_max=v_max, speed_set="polygon", speed_sides=sides)
+    apart = np.stack([np.arange(len(u)) * 1e3, np.zeros(len(u))], axis=1)
+    projected = SafetyFilter(len(u), config).solve(apart, u).u
     assert np.linalg.norm(projected, axis=1).max() <= v_max * (1 + 1e-9)
-    angles = np.pi / 8 + np.arange(8) * np.pi / 4
+    angles = np.pi / sides + 2 * np.pi * np.arange(sides) / sides
     vertices = v_max * np.stack([np.cos(angles), np.sin(angles)], axis=1)
     for w, p in zip(u, projected, strict=True):
         assert ((vertices - p) @ (w - p) <= 1e-9 * max(1.0, np.abs(w).max())).all()
-        if np.linalg.norm(w) <= v_max * np.cos(np.pi / 8):
+        if np.linalg.norm(w) <= v_max * np.cos(np.pi / sides):
             np.testing.assert_array_equal(p, w)
 
 
@@ -299,7 +297,7 @@ def test_octagon_projection_is_the_closest_point_of_the_octagon(points, v_max):
 def test_filtered_commands_are_ones_a_real_team_carries_out(speed):
     """Twelve robots of a pymunk scenario crowding a moving point: the robots scale a
     command faster than max_speed down, so only commands within that speed are the ones
-    the filter certified. The octagon's always are (and nobody touches); the box's corners
+    the filter certified. The polygon's always are (and nobody touches); the box's corners
     are not (the robots touched so in team rollouts at 6-12 robots)."""
     from teamdfa.envs import make_scenario
     from teamdfa.policies.rollout import safety_config_for
@@ -320,7 +318,7 @@ def test_filtered_commands_are_ones_a_real_team_carries_out(speed):
         touching += int(
             ((gap < 2 * env.config.robot_radius - 1e-3) & ~np.eye(12, dtype=bool)).sum()
         )
-    if speed == "octagon":
+    if speed == "polygon":
         assert too_fast == 0 and touching == 0
     else:
         assert too_fast > 0
@@ -414,8 +412,10 @@ def test_walls_stop_a_robot_at_the_wall_distance():
 def test_bad_config_names_the_field(field, value, match):
     with pytest.raises(SafetyError, match=match):
         dataclasses.replace(CONFIG, **{field: value})
-    with pytest.raises(SafetyError, match="speed_set='octagon' needs a finite v_max"):
-        SafetyConfig(v_max=None, speed_set="octagon")
+    with pytest.raises(SafetyError, match="speed_set='polygon' needs a finite v_max"):
+        SafetyConfig(v_max=None, speed_set="polygon")
+    with pytest.raises(SafetyError, match="speed_sides must be an even int >= 4"):
+        SafetyConfig(speed_set="polygon", speed_sides=7)
 
 
 def test_bad_input_names_the_problem():
