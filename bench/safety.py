@@ -168,14 +168,14 @@ def format_table(rows: Sequence[BenchRow]) -> str:
     """Plain-text table with each variant's median ratio to ``ours-central``."""
     ours = {row.n_robots: row.median_ms for row in rows if row.variant == "ours-central"}
     lines = [
-        f"{'variant':<16}{'robots':>7}{'median ms':>11}{'p95 ms':>9}{'per robot':>11}"
+        f"{'variant':<22}{'robots':>7}{'median ms':>11}{'p95 ms':>9}{'per robot':>11}"
         f"{'x ours':>8}  notes"
     ]
     for row in rows:
         per_robot = "" if row.per_robot_ms is None else f"{row.per_robot_ms:.4f}"
         ratio = row.median_ms / ours[row.n_robots] if row.n_robots in ours else float("nan")
         lines.append(
-            f"{row.variant:<16}{row.n_robots:>7}{row.median_ms:>11.3f}{row.p95_ms:>9.3f}"
+            f"{row.variant:<22}{row.n_robots:>7}{row.median_ms:>11.3f}{row.p95_ms:>9.3f}"
             f"{per_robot:>11}{ratio:>8.2f}  {row.notes}"
         )
     return "\n".join(lines)
