@@ -389,25 +389,36 @@ def test_retrieve_flag_injected_loss_and_sequence_variant():
     assert core.gate_open[0, 0]
 
 
+def _rescue_team(core):
+    """Scripted commands ``(1, 4, 2)`` for copy 0 of a 2-scout, 2-carrier team: rescue the
+    first pending target (scouts find it, then stay put; carriers lift it from both sides
+    and carry it to its bay); None once both are rescued."""
+    pending = [t for t in range(2) if not core.rescued[0, t]]
+    if not pending:
+        return None
+    t = pending[0]
+    actions = np.zeros((1, 4, 2))
+    for i in range(4):
+        if core.is_scout[i]:
+            goal = core.target_pos[0, t] if not core.found[0, t] else core.pos[0, i]
+        elif not core.lifted[0, t]:
+            goal = core.target_pos[0, t] + (0.12 if i == 2 else -0.12, 0.0)
+        else:
+            goal = core.pos[0, i] + core.bay_pos[0, t] - core.target_pos[0, t]
+        actions[0, i] = _toward(goal - core.pos[0, i])
+    return actions
+
+
 def test_search_rescue_hidden_targets_lift_and_rescue():
     core = make_scenario("search_rescue", n_envs=1, seed=5, layout_seed=1)
     layout = core.observation_layout
     assert not core.obs[0, :, layout["targets"]].any()  # hidden at the start
     seen = set()
     for _ in range(core.config.max_steps):
-        actions = np.zeros((1, 4, 2))
-        pending = [t for t in range(2) if not core.rescued[0, t]]
-        if not pending:
+        actions = _rescue_team(core)
+        if actions is None:
             break
-        t = pending[0]
-        for i in range(4):
-            if core.is_scout[i]:
-                goal = core.target_pos[0, t] if not core.found[0, t] else core.pos[0, i]
-            elif not core.lifted[0, t]:
-                goal = core.target_pos[0, t] + (0.12 if i == 2 else -0.12, 0.0)
-            else:
-                goal = core.pos[0, i] + core.bay_pos[0, t] - core.target_pos[0, t]
-            actions[0, i] = _toward(goal - core.pos[0, i])
+        t = int(np.flatnonzero(~core.rescued[0])[0])  # the target the team works on
         result = core.step(actions, autoreset=False)
         seen.update(n for n, f in zip(core.event_names, result.events[0].any(0), strict=True) if f)
         if core.found[0, t]:
@@ -822,19 +833,9 @@ def test_level_events_of_search_and_rescue_repeat_found_lifted_and_rescued():
     core = cores[0]
     counts = np.zeros((2, len(core.event_names)), dtype=np.int64)
     for _ in range(core.config.max_steps):
-        pending = [t for t in range(2) if not core.rescued[0, t]]
-        if not pending:
+        actions = _rescue_team(core)  # scouts park on a found target
+        if actions is None:
             break
-        t = pending[0]
-        actions = np.zeros((1, 4, 2))
-        for i in range(4):  # scouts park on a found target, carriers lift and carry
-            if core.is_scout[i]:
-                goal = core.target_pos[0, t] if not core.found[0, t] else core.pos[0, i]
-            elif not core.lifted[0, t]:
-                goal = core.target_pos[0, t] + (0.12 if i == 2 else -0.12, 0.0)
-            else:
-                goal = core.pos[0, i] + core.bay_pos[0, t] - core.target_pos[0, t]
-            actions[0, i] = _toward(goal - core.pos[0, i])
         a, b = (c.step(actions, autoreset=False) for c in cores)
         _same_but_events(a, b)
         counts += a.events.sum((0, 1)), b.events.sum((0, 1))
