@@ -101,6 +101,7 @@ _ROW_TOLERANCE = 1e-4
 """Slack (in barrier-rate units) under which a constraint counts as satisfied / active."""
 
 _BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+"""Rows of the velocity box ``|u|_inf <= v_max`` of one robot."""
 
 
 def polygon_normals(sides: int) -> np.ndarray:
@@ -109,9 +110,6 @@ def polygon_normals(sides: int) -> np.ndarray:
     axis); its faces lie at distance ``cos(pi / sides)``."""
     angles = 2 * np.pi * np.arange(sides) / sides
     return np.stack([np.cos(angles), np.sin(angles)], axis=1)
-
-
-"""Rows of the velocity box ``|u|_inf <= v_max`` of one robot."""
 
 
 class SafetyError(ValueError):
