@@ -60,13 +60,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="with --seeds: validate behind the task shield (as 'teamdfa eval --shield')",
     )  # fmt: skip
     train.add_argument("--time-limit", type=float, default=None, help="seconds")
-    train.add_argument(
-        "--set",
-        nargs="*",
-        default=[],
-        metavar="KEY=VALUE",
-        help="scenario config overrides, e.g. n_robots=3",
-    )
+    _add_set(train, "scenario config overrides, e.g. n_robots=3")
     train.add_argument(
         "--config",
         nargs="*",
@@ -107,13 +101,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="keep each robot out of the regions where it could fire an event its copy of "
         "the task automaton says is fatal (enforced by the safety filter)",
     )
-    evaluate.add_argument(
-        "--set",
-        nargs="*",
-        default=[],
-        metavar="KEY=VALUE",
-        help="scenario settings over the checkpoint's, e.g. event_trigger=level",
-    )
+    _add_set(evaluate, "scenario settings over the checkpoint's, e.g. event_trigger=level")
     evaluate.set_defaults(handler=_eval)
 
     rollout = subparsers.add_parser("rollout", help="run a policy from a natural-language command")
@@ -127,14 +115,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rollout.add_argument(
         "--shield", action="store_true", help="add the task shield (see `teamdfa eval --shield`)"
     )
-    rollout.add_argument(
-        "--set",
-        nargs="*",
-        default=[],
-        metavar="KEY=VALUE",
-        help="scenario settings over the checkpoint's, e.g. event_trigger=level",
-    )
+    _add_set(rollout, "scenario settings over the checkpoint's, e.g. event_trigger=level")
     rollout.set_defaults(handler=_rollout)
+
+
+def _add_set(parser: argparse.ArgumentParser, text: str) -> None:
+    """The ``--set KEY=VALUE ...`` scenario settings (read by :func:`_overrides`)."""
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help=text)
 
 
 def _overrides(items: list[str]) -> tuple[tuple[str, object], ...]:
