@@ -791,37 +791,34 @@ class SafetyFilter:
         n, cfg = self.n_robots, self.config
         self._speed_faces, self._speed_apothem = _BOX_NORMALS, 1.0
         if cfg.v_max is None:
-            per = 0
+            normals = np.zeros((0, 2))
             rows = cols = np.zeros(0, dtype=np.intp)
-            values = bound = np.zeros(0)
+            values = np.zeros(0)
         elif cfg.speed_set == "box":
-            per = 2
+            normals = np.eye(2)  # one entry per row: the identity
             rows, cols = np.arange(2 * n), np.arange(2 * n)
             values = np.ones(2 * n)
-            bound = np.full(2 * n, float(cfg.v_max))
         else:
             self._speed_faces = polygon_normals(cfg.speed_sides)
             self._speed_apothem = math.cos(math.pi / cfg.speed_sides)
-            per = cfg.speed_sides // 2
-            rows = np.repeat(np.arange(per * n), 2)  # two entries (x, y) per row
-            cols = (2 * np.arange(n)[:, None] + np.tile([0, 1], per)).ravel()
-            values = np.tile(self._speed_faces[:per].ravel(), n)
-            bound = np.full(per * n, float(cfg.v_max) * self._speed_apothem)
+            normals = self._speed_faces[: cfg.speed_sides // 2]
+            rows = np.repeat(np.arange(len(normals) * n), 2)  # two entries (x, y) per row
+            cols = (2 * np.arange(n)[:, None] + np.tile([0, 1], len(normals))).ravel()
+            values = np.tile(normals.ravel(), n)
+        per = len(normals)
+        self._speed_rows = normals
+        """``(per, 2)``: robot ``i``'s velocity-set rows read ``normals @ u_i``."""
         self._speed_per_robot = per
         self._box_pattern = (rows, cols)
         self._box_values = values
-        self._box_upper = bound
-        self._box_lower = -bound
+        self._box_upper = np.full(per * n, (cfg.v_max or 0.0) * self._speed_apothem)
+        self._box_lower = -self._box_upper
         self._n_box_rows = per * n
         self._box_robots = np.repeat(np.arange(n), per)
 
     def _speed_lhs(self, u: np.ndarray) -> np.ndarray:
         """``(n_box_rows,)`` left-hand sides of the velocity-set rows at ``u``."""
-        if self.config.v_max is None:
-            return np.zeros(0)
-        if self.config.speed_set == "box":
-            return u.ravel()
-        return (u @ self._speed_faces[: self._speed_per_robot].T).ravel()
+        return (u @ self._speed_rows.T).ravel()
 
     def _clip(self, u: np.ndarray) -> np.ndarray:
         """The closest command in the velocity set (its Euclidean projection)."""
