@@ -304,9 +304,12 @@ class TrainConfig:
     the built-in library with the 2-minute flags (README; seeds 0-5, sequence accuracy)
     k = 2 reached test 1.000 in 4 seeds of 6 (without: 2) and held-out 1.000 / 1.000 /
     0.990 / 0.975 / 0.993 / 0.998 against 0.996 / 0.985 / 0.991 / 0.980 / 0.987 / 0.995
-    without, but 100x the training length 0.757 in seed 5 (without: 0.981); with two workers, alone on the machine, seed 0 trained in 156 s against 190 s
-    (1.2x; CPU 282 against 339 s); one process and one thread: 119 against 157 ms a step
-    (1.3x, two runs side by side). Off by default (the shipped models predate it)."""
+    without, but 100x the training length 0.757 in seed 5 (without: 0.981); with two
+    workers, alone on the machine, seed 0 trained in 156 s against 190 s (1.2x; CPU 282
+    against 339 s); one process and one thread: 119 against 157 ms a step (1.3x, two runs
+    side by side). Over seeds 0-7 held-out >= 0.99 in 6 of 8 with k = 2 or 3 (without: 3),
+    every accuracy target at once in 3 / 2 (without: 2). Off by default (the shipped
+    models predate it, and the default recipe never ran with it)."""
     freeze_command: bool = False
     """Train the GRU cell, decoder and ``x_init`` only, with the command encoder (token
     encoder and MLP) fixed: a fine-tune (``--init``) keeps what the encoder learned about
