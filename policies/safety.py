@@ -65,6 +65,7 @@ stop).
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -104,12 +105,16 @@ _BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 """Rows of the velocity box ``|u|_inf <= v_max`` of one robot."""
 
 
+@functools.lru_cache(maxsize=8)
 def polygon_normals(sides: int) -> np.ndarray:
     """``(sides, 2)`` outward unit normals of the faces of the regular ``sides``-gon inscribed
     in the unit circle with vertices at ``pi/sides + 2 pi k/sides`` (a face normal on the x
-    axis); its faces lie at distance ``cos(pi / sides)``."""
+    axis); its faces lie at distance ``cos(pi / sides)``. Read-only, made once per ``sides``
+    (the filter's unconstrained path projects onto the polygon every step)."""
     angles = 2 * np.pi * np.arange(sides) / sides
-    return np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    normals.setflags(write=False)
+    return normals
 
 
 class SafetyError(ValueError):
