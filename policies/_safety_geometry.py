@@ -7,7 +7,8 @@ positions, so their tangent at ``p`` is a lower bound: ``h(p + u dt) >= h(p) + d
 . u``. The constraint ``-grad(h) . u <= gamma h`` therefore gives ``h(p + u dt) >= (1 - gamma
 dt) h(p)``: with ``gamma dt <= 1`` the discrete-time step can never leave the safe set. This
 module computes gradients, barrier values, which constraints can bind at all, and the exact
-solution of the decentralized mode's 2-variable QPs (:func:`project_onto_halfplanes`).
+solution of the decentralized mode's 2-variable QPs (:func:`project_onto_halfplanes`, and
+:func:`project_onto_halfplanes_in_polygon` for the polygon speed set).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ __all__ = [
     "next_step_violations",
     "pair_redundant",
     "project_onto_halfplanes",
+    "project_onto_halfplanes_in_polygon",
     "segment_geometry",
 ]
 
@@ -207,16 +209,73 @@ def project_onto_halfplanes(
         >>> u.tolist(), ok.tolist()
         ([[1.0, 0.5]], [True])
     """
+    return _project(targets, normals, bounds, valid, None)
+
+
+def project_onto_halfplanes_in_polygon(
+    targets: np.ndarray,
+    normals: np.ndarray,
+    bounds: np.ndarray,
+    valid: np.ndarray,
+    sides: int,
+    apothem: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`project_onto_halfplanes` with every robot's half-planes cut by one regular polygon.
+
+    The polygon is ``{u : n_k . u <= apothem}`` with the unit face normals ``n_k`` at angles
+    ``2 pi k / sides`` (those of :func:`~teamdfa.policies.safety.polygon_normals`; ``sides=4``
+    and ``apothem=v`` is the box ``|u|_inf <= v``). Its faces are not enumerated as rows: with
+    them the candidates grow with ``(K + sides)^2`` and each is checked against ``K + sides``
+    rows (a 16-gon's faces as rows took 1.7 times as long at 50 robots). The active set at
+    the optimum instead holds
+
+    * no row ``g_k``: the optimum is the projection of the target onto the polygon (the
+      target itself when it is inside), found from its nearest face in O(1);
+    * rows ``g_k`` of rank 1 (with or without faces): it minimises the distance over the
+      chord that the polygon cuts from that line (the KKT conditions of the projection onto
+      the half-plane and the polygon hold there), so it is the target's projection onto the
+      line clipped to the chord's ends;
+    * two independent rows ``g_k``: their crossing.
+
+    That is ``1 + K + K (K - 1) / 2`` candidates (plus the target), each checked against the
+    ``K`` rows and against the polygon in O(1): ``max_k n_k . u`` is ``|u| cos`` of the angle
+    to the nearest face normal. The optimum is the closest feasible candidate, as in
+    :func:`project_onto_halfplanes`, whose answer this is (to rounding) for the same rows
+    with the polygon's faces appended.
+
+    Args:
+        targets, normals, bounds, valid: as for :func:`project_onto_halfplanes`.
+        sides: face count of the polygon (>= 3).
+        apothem: distance of its faces from the origin (> 0).
+
+    Returns:
+        ``u (n, 2)`` (zero where infeasible) and ``feasible (n,)`` bool.
+
+    Examples:
+        >>> u, ok = project_onto_halfplanes_in_polygon(
+        ...     np.array([[2.0, 0.5]]), np.array([[[0.0, 1.0]]]), np.array([[0.25]]),
+        ...     np.ones((1, 1), dtype=bool), sides=4, apothem=1.0,
+        ... )
+        >>> u.tolist(), ok.tolist()
+        ([[1.0, 0.25]], [True])
+    """
+    return _project(targets, normals, bounds, valid, (sides, float(apothem)))
+
+
+def _project(targets, normals, bounds, valid, polygon):
+    """Both projections: candidates in chunks of robots (``polygon``: ``(sides, apothem)``)."""
     n, k = bounds.shape
     first, second = _line_pairs(k)
     per_robot = (1 + k + len(first)) * max(k, 1)
+    if polygon is not None:
+        per_robot += k * polygon[0]  # the chord ends' bounds, one per row and face
     chunk = max(1, _CANDIDATE_BUDGET // per_robot)
     u = np.zeros((n, 2))
     feasible = np.zeros(n, dtype=bool)
     for begin in range(0, n, chunk):
         part = slice(begin, min(n, begin + chunk))
         u[part], feasible[part] = _project_chunk(
-            targets[part], normals[part], bounds[part], valid[part], first, second
+            targets[part], normals[part], bounds[part], valid[part], first, second, polygon
         )
     return u, feasible
 
@@ -227,7 +286,67 @@ def _line_pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
     return np.triu_indices(k, 1)
 
 
-def _project_chunk(targets, normals, bounds, valid, first, second):
+@functools.lru_cache(maxsize=8)
+def _face_normals(sides: int) -> tuple[np.ndarray, np.ndarray]:
+    """``x`` and ``y`` components of the regular polygon's face normals (angles ``2 pi k /
+    sides``), cached as :func:`_line_pairs` is."""
+    angles = 2 * np.pi * np.arange(sides) / sides
+    return np.cos(angles), np.sin(angles)
+
+
+def _polygon_support(x: np.ndarray, y: np.ndarray, sides: int) -> np.ndarray:
+    """``max_k n_k . u`` over the faces of the regular polygon, in O(1) per point.
+
+    ``n_k . u = |u| cos(angle(u) - 2 pi k / sides)`` is largest for the face normal nearest in
+    angle to ``u``.
+    """
+    turns = np.arctan2(y, x) * (sides / (2 * np.pi))
+    return np.hypot(x, y) * np.cos((turns - np.rint(turns)) * (2 * np.pi / sides))
+
+
+def _onto_polygon(tx: np.ndarray, ty: np.ndarray, sides: int, apothem: float):
+    """Projection of the points ``(tx, ty)`` onto the regular polygon.
+
+    A point outside projects onto the segment of the face whose normal is nearest to it in
+    angle (past that face's ends lie the normal cones of its vertices, reached by clipping
+    along the face; the next face's strip starts past the vertex's angle): its component
+    along that normal is cut to the apothem and the one along the face to half its length.
+    A point inside keeps both components.
+    """
+    step = 2 * np.pi / sides
+    angle = np.rint(np.arctan2(ty, tx) / step) * step
+    nx, ny = np.cos(angle), np.sin(angle)
+    half = apothem * np.tan(np.pi / sides)
+    normal = np.minimum(nx * tx + ny * ty, apothem)
+    along = np.clip(nx * ty - ny * tx, -half, half)
+    return normal * nx - along * ny, normal * ny + along * nx
+
+
+def _nearest_on_chords(tx, ty, gx, gy, bounds, norm2, usable, sides, apothem):
+    """Per line ``g . u = b`` the point of its chord in the polygon nearest to the target.
+
+    The line is ``u = (b g + s d) / |g|^2`` with ``d = (-g_y, g_x)``, and the target's
+    projection onto it has ``s = d . target``; face ``k`` bounds ``s`` above where ``n_k . d
+    > 0`` and below where ``< 0``, so the chord is ``lower <= s <= upper``. A face (nearly)
+    parallel to the line bounds nothing (the crossing test of :func:`_project_chunk`): if the
+    line is outside it, every point of the line fails the polygon check. Where the polygon
+    misses the line, ``lower > upper`` and the point (at ``upper``) fails it too.
+    """
+    face_x, face_y = _face_normals(sides)
+    gx3, gy3 = gx[..., None], gy[..., None]
+    b = np.where(usable, bounds, 0.0)
+    det = gx3 * face_y - gy3 * face_x  # n_k . d
+    rhs = apothem * norm2[..., None] - b[..., None] * (gx3 * face_x + gy3 * face_y)
+    crossing = np.abs(det) > 1e-12 * np.sqrt(norm2)[..., None]
+    s = rhs / np.where(crossing, det, 1.0)
+    upper = np.where(crossing & (det > 0), s, np.inf).min(axis=2)
+    lower = np.where(crossing & (det < 0), s, -np.inf).max(axis=2)
+    along = np.minimum(np.maximum(gx * ty - gy * tx, lower), upper)
+    safe_norm2 = np.where(usable, norm2, 1.0)
+    return (b * gx - along * gy) / safe_norm2, (b * gy + along * gx) / safe_norm2
+
+
+def _project_chunk(targets, normals, bounds, valid, first, second, polygon):
     # Components kept apart: einsum over a length-2 axis is several times slower here.
     gx = np.where(valid, normals[..., 0], 0.0)
     gy = np.where(valid, normals[..., 1], 0.0)
@@ -235,10 +354,16 @@ def _project_chunk(targets, normals, bounds, valid, first, second):
     tx, ty = targets[:, :1], targets[:, 1:]
     norm2 = gx * gx + gy * gy
     usable = valid & (norm2 > 0)
-    # Candidates: the target, its projection onto each line, each crossing of two lines.
-    excess = gx * tx + gy * ty - bounds
-    step = np.divide(excess, norm2, out=np.zeros_like(excess), where=usable)
-    line_x, line_y = tx - step * gx, ty - step * gy
+    # Candidates: the target, a point of each line (the target's projection onto it; with a
+    # polygon, onto its chord), each crossing of two lines; with a polygon also the
+    # target's projection onto the polygon.
+    if polygon is None:
+        excess = gx * tx + gy * ty - bounds
+        step = np.divide(excess, norm2, out=np.zeros_like(excess), where=usable)
+        line_x, line_y = tx - step * gx, ty - step * gy
+    else:
+        sides, apothem = polygon
+        line_x, line_y = _nearest_on_chords(tx, ty, gx, gy, bounds, norm2, usable, sides, apothem)
     g1x, g1y, g2x, g2y = gx[:, first], gy[:, first], gx[:, second], gy[:, second]
     det = g1x * g2y - g1y * g2x
     crossing = usable[:, first] & usable[:, second]
@@ -248,13 +373,26 @@ def _project_chunk(targets, normals, bounds, valid, first, second):
     b2 = np.where(crossing, bounds[:, second], 0.0)
     corner_x = (b1 * g2y - b2 * g1y) / safe_det
     corner_y = (g1x * b2 - g2x * b1) / safe_det
-    cand_x = np.concatenate([tx, line_x, corner_x], axis=1)
-    cand_y = np.concatenate([ty, line_y, corner_y], axis=1)
-    allowed = np.concatenate([np.ones_like(tx, dtype=bool), usable, crossing], axis=1)
+    cand_x = [tx, line_x, corner_x]
+    cand_y = [ty, line_y, corner_y]
+    allowed = [np.ones_like(tx, dtype=bool), usable, crossing]
+    if polygon is not None:
+        near_x, near_y = _onto_polygon(tx, ty, sides, apothem)
+        cand_x.append(near_x)
+        cand_y.append(near_y)
+        allowed.append(np.ones_like(tx, dtype=bool))
+    cand_x = np.concatenate(cand_x, axis=1)
+    cand_y = np.concatenate(cand_y, axis=1)
+    allowed = np.concatenate(allowed, axis=1)
+    if polygon is not None:
+        support = _polygon_support(cand_x, cand_y, sides)
+        allowed &= support <= apothem + _CANDIDATE_SLACK * (1.0 + apothem)
     limit = bounds + _CANDIDATE_SLACK * (1.0 + np.abs(np.where(valid, bounds, 0.0)))
-    lhs = cand_x[:, :, None] * gx[:, None, :]
-    lhs += cand_y[:, :, None] * gy[:, None, :]
-    allowed &= (lhs <= limit[:, None, :]).all(axis=2)
+    # Rows by candidates, reduced over the rows: a stacked product and a reduction across
+    # contiguous rows of candidates are several times faster than broadcasting over a short
+    # last axis of rows.
+    lhs = np.stack([gx, gy], axis=2) @ np.stack([cand_x, cand_y], axis=1)
+    allowed &= (lhs <= limit[:, :, None]).all(axis=1)
     distance2 = (cand_x - tx) ** 2 + (cand_y - ty) ** 2
     distance2 = np.where(allowed, distance2, np.inf)
     best = np.argmin(distance2, axis=1)

@@ -80,6 +80,7 @@ from ._safety_geometry import (
     next_step_violations,
     pair_redundant,
     project_onto_halfplanes,
+    project_onto_halfplanes_in_polygon,
     segment_geometry,
 )
 from ._safety_osqp import OSQP_INFINITY, FixedPatternQP
@@ -692,9 +693,12 @@ class SafetyFilter:
 
         Slot columns that no robot uses (slots fill nearest first, so usually most of them)
         are cut before the candidate enumeration, whose cost grows with the square of the
-        row count.
+        row count. For the same reason the polygon's faces are not rows:
+        :func:`project_onto_halfplanes_in_polygon` takes the polygon whole, with candidates
+        that do not grow with its sides (a 16-gon's faces as rows took 1.7 times as long at 50
+        robots). The box's 4 faces are cheaper as rows (by about 20%) than as a polygon.
         """
-        n = self.n_robots
+        n, cfg = self.n_robots, self.config
         used = rows.pair_used
         width = _used_width(used)
         normals = [-2.0 * rows.pair_offsets[:, :width]]
@@ -706,18 +710,21 @@ class SafetyFilter:
             normals.append(-2.0 * obstacles.offsets[:, :width])
             bounds.append(obstacles.budget[:, :width])
             valid.append(obstacles.valid[:, :width])
-        if self.config.v_max is not None:
+        if cfg.speed_set == "box" and cfg.v_max is not None:
             faces = self._speed_faces
-            face = self.config.v_max * self._speed_apothem
             normals.append(np.broadcast_to(faces, (n, len(faces), 2)))
-            bounds.append(np.full((n, len(faces)), float(face)))
+            bounds.append(np.full((n, len(faces)), float(cfg.v_max)))
             valid.append(np.ones((n, len(faces)), dtype=bool))
-        return project_onto_halfplanes(
+        halfplanes = (
             u_nom,
             np.concatenate(normals, axis=1),
             np.concatenate(bounds, axis=1),
             np.concatenate(valid, axis=1),
         )
+        if cfg.speed_set == "polygon":
+            apothem = cfg.v_max * self._speed_apothem
+            return project_onto_halfplanes_in_polygon(*halfplanes, cfg.speed_sides, apothem)
+        return project_onto_halfplanes(*halfplanes)
 
     def _neighbour_slots(self, pairs: _Pairs) -> tuple[np.ndarray, np.ndarray, int]:
         """Mutual nearest bindable neighbours per robot: ``partners (n, slots)``, ``valid``.

@@ -11,13 +11,19 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from teamdfa.policies._safety_geometry import project_onto_halfplanes, segment_geometry
+from teamdfa.policies import safety as safety_module
+from teamdfa.policies._safety_geometry import (
+    project_onto_halfplanes,
+    project_onto_halfplanes_in_polygon,
+    segment_geometry,
+)
 from teamdfa.policies.safety import (
     SafetyConfig,
     SafetyError,
     SafetyFilter,
     SafetyResult,
     cvxpy_reference,
+    polygon_normals,
 )
 
 RADIUS = 0.1
@@ -291,6 +297,86 @@ def test_polygon_projection_is_the_closest_point_of_the_polygon(points, v_max, s
         assert ((vertices - p) @ (w - p) <= 1e-9 * max(1.0, np.abs(w).max())).all()
         if np.linalg.norm(w) <= v_max * np.cos(np.pi / sides):
             np.testing.assert_array_equal(p, w)
+
+
+def _polygon_as_rows(targets, normals, bounds, valid, sides, apothem):
+    """The reference for the polygon solver: its faces appended as rows of the enumeration."""
+    n = len(targets)
+    faces = np.broadcast_to(polygon_normals(sides), (n, sides, 2))
+    return project_onto_halfplanes(
+        targets,
+        np.concatenate([normals, faces], axis=1),
+        np.concatenate([bounds, np.full((n, sides), apothem)], axis=1),
+        np.concatenate([valid, np.ones((n, sides), dtype=bool)], axis=1),
+    )
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n_rows=st.integers(0, 8),
+    seed=st.integers(0, 2**31 - 1),
+    sides=st.sampled_from([4, 8, 16, 32]),
+    scale=st.sampled_from([1e-3, 1.0, 1e3]),
+    reach=st.sampled_from([0.1, 1.0, 1e3]),
+)
+def test_polygon_solver_agrees_with_its_faces_as_rows(n_rows, seed, sides, scale, reach):
+    """The polygon solver against the full enumeration with the polygon's faces as rows: the
+    same optimum and the same verdict, 32 robots per example. Rows are random, or copies of
+    a face (as a wall along it gives), some on the face itself; targets reach far outside the
+    polygon; about a third of the robots are infeasible."""
+    rng = np.random.default_rng(seed)
+    n = 32
+    apothem = rng.uniform(0.1, 2.0)
+    normals = scale * rng.normal(size=(n, n_rows, 2))
+    bounds = scale * apothem * rng.normal(0.3, 1.0, (n, n_rows))
+    copies = rng.random((n, n_rows)) < 0.2
+    face = polygon_normals(sides)[rng.integers(0, sides, (n, n_rows))]
+    normals = np.where(copies[..., None], scale * face, normals)
+    bounds = np.where(copies & (rng.random((n, n_rows)) < 0.5), scale * apothem, bounds)
+    valid = rng.random((n, n_rows)) < 0.8
+    targets = reach * rng.normal(size=(n, 2))
+    u, feasible = project_onto_halfplanes_in_polygon(
+        targets, normals, bounds, valid, sides, apothem
+    )
+    expected_u, expected_feasible = _polygon_as_rows(
+        targets, normals, bounds, valid, sides, apothem
+    )
+    np.testing.assert_array_equal(feasible, expected_feasible)
+    np.testing.assert_allclose(u, expected_u, rtol=0, atol=1e-7)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    scene=dense_scenes(),
+    kind=st.sampled_from(["center", "swap", "wall", "random"]),
+    with_walls=st.booleans(),
+    with_discs=st.booleans(),
+    sides=st.sampled_from([4, 8, 16, 32]),
+)
+def test_decentralized_polygon_filter_agrees_with_the_faces_as_rows(
+    scene, kind, with_walls, with_discs, sides
+):
+    """Along a dense trajectory the decentralized filter's polygon solver gives the commands,
+    statuses and stops of the enumeration with the faces as rows (patched in)."""
+    positions, seed = scene
+    rng = np.random.default_rng(seed)
+    n = len(positions)
+    walls = _box_walls(ARENA) if with_walls else None
+    keep_out = _discs_near(positions, rng, 3) if with_discs else None
+    config = dataclasses.replace(
+        CONFIG, mode="decentralized", speed_set="polygon", speed_sides=sides
+    )
+    fast, reference = SafetyFilter(n, config), SafetyFilter(n, config)
+    for step in range(30):
+        u_nom = _adversarial_command(kind, positions, rng, step)
+        result = fast.solve(positions, u_nom, walls, keep_out)
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(safety_module, "project_onto_halfplanes_in_polygon", _polygon_as_rows)
+            expected = reference.solve(positions, u_nom, walls, keep_out)
+        assert result.status == expected.status, step
+        np.testing.assert_array_equal(result.stopped, expected.stopped)
+        np.testing.assert_allclose(result.u, expected.u, rtol=0, atol=1e-7)
+        positions = positions + result.u * config.dt
 
 
 @pytest.mark.parametrize("speed", SPEED_SETS)
