@@ -118,7 +118,11 @@ class RelayAggregator:
     it (events fire once) and waits for good; the search-and-rescue policy spent most of its
     failed episodes so. Several events learned in one step reach the GRU in the order they
     fired (:attr:`times`), not in alphabet order, so a late report cannot fake an order
-    violation. An occurrence repeated while a robot was away reaches it once.
+    violation. An occurrence repeated while a robot was away reaches it once. A delivery
+    that never reached the GRU (an event bit dropped, :attr:`TeamReasoner.event_drop`) is
+    taken back with :meth:`withdraw`: the robot's record stays older, so the event is
+    offered again every step a neighbour that holds it stays in range, as robots that
+    rebroadcast their records every loop would.
 
     ``hops > 1`` also forwards a record over up to ``hops`` links within a step (a
     multi-hop radio network; ``n_agents - 1`` floods each connected component).
@@ -147,6 +151,7 @@ class RelayAggregator:
         self.times: np.ndarray | None = None
         """``(B, N, E)`` int64: for the events delivered by the last call, when they fired."""
         self._clock = 0
+        self._before: np.ndarray | None = None
 
     def reset(self, env_ids: np.ndarray | None = None) -> None:
         """Forget everything (``env_ids`` None) or what the copies ``env_ids`` knew."""
@@ -171,8 +176,27 @@ class RelayAggregator:
             merged = update
         heard = merged > self.known
         self.times = np.where(heard, merged, -1)
-        self.known = merged
+        self._before, self.known = self.known, merged
         return heard
+
+    def withdraw(self, undelivered: np.ndarray) -> None:
+        """Take back the deliveries ``undelivered`` (``(B, N, E)`` bool, a subset of what
+        the last call returned): those records go back to what each robot knew before it.
+
+        Examples:
+            >>> relay = RelayAggregator()
+            >>> fired = np.ones((1, 2, 1), dtype=bool)
+            >>> pair = np.ones((1, 2, 2), dtype=bool)
+            >>> relay(fired, pair)[0, :, 0].tolist()
+            [True, True]
+            >>> relay.withdraw(np.array([[[False], [True]]]))  # robot 1 never got it
+            >>> relay(np.zeros_like(fired), pair)[0, :, 0].tolist()  # robot 0 offers it again
+            [False, True]
+        """
+        undelivered = np.asarray(undelivered, dtype=bool)
+        if self._before is None or undelivered.shape != self.known.shape:
+            raise RolloutError("withdraw takes the bits of the relay's last delivery")
+        self.known = np.where(undelivered, self._before, self.known)
 
 
 class EventRelay:
@@ -239,8 +263,9 @@ class TeamReasoner:
             alphabet by name (columns the GRU does not know are ignored).
         aggregate: ``"or"``, ``"own"``, ``"relay"`` (a new :class:`RelayAggregator`), or a
             function (see the module docstring); an object with a ``reset(env_ids)``
-            method is reset with the copies, and one with a ``times`` array orders the
-            events it delivers in one step by it.
+            method is reset with the copies, one with a ``times`` array orders the events
+            it delivers in one step by it, and one with a ``withdraw(bits)`` method is told
+            which of them the event drop took (:meth:`RelayAggregator.withdraw`).
         event_drop: probability of dropping each set event bit before the GRU sees it.
         seed: seed of the event-drop generator.
     """
@@ -366,7 +391,14 @@ class TeamReasoner:
         bits[..., self._model_columns] = heard[..., self._env_columns]
         bits[..., self.no_event] = ~bits.any(axis=-1)
         if self.event_drop > 0:
-            bits &= self.rng.random(bits.shape) >= self.event_drop
+            kept = self.rng.random(bits.shape) >= self.event_drop
+            withdraw = getattr(self.aggregate, "withdraw", None)
+            if withdraw is not None:  # a relay offers a dropped event again
+                lost = np.zeros_like(heard)
+                columns = self._model_columns
+                lost[..., self._env_columns] = bits[..., columns] & ~kept[..., columns]
+                withdraw(lost)
+            bits &= kept
         times = getattr(self.aggregate, "times", None)
         order = None
         if times is not None:

@@ -182,6 +182,40 @@ def test_event_drop_drops_everything_at_probability_one():
         TeamReasoner(model, ("Purple",), aggregate="xor3")
 
 
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(2, 4), drop=st.sampled_from([0.2, 0.5, 0.8]), seed=st.integers(0, 999))
+def test_relay_offers_a_dropped_event_again_while_a_neighbour_holds_it(n, drop, seed):
+    """Under event drop, a relay's robot whose delivery was dropped hears the event again
+    from its neighbours (each robot's GRU steps on "Purple" exactly once, however late);
+    "or" aggregation, with no memory, loses it."""
+    task = LIBRARY["retrieve-flag/purple"]
+    model = compile_dfa(task.dfa, dtype=torch.float32)
+    events = np.zeros((1, n, 2), dtype=bool)
+    events[0, 0, 0] = True  # robot 0 sees the purple flag once
+    together = np.ones((1, n, n), dtype=bool)
+    found = {}
+    for aggregate in ("relay", "or"):
+        reasoner = TeamReasoner(
+            model, ("Purple", "No event"), aggregate, event_drop=drop, seed=seed
+        )
+        reasoner.reset(reasoner.project(np.zeros((1, n, model.config.embed_dim))))
+        delivered = np.zeros(n, dtype=int)
+        for k in range(200):
+            before = reasoner.classes()[0].clone()
+            reasoner.step(events if k == 0 else np.zeros_like(events), together)
+            delivered += (reasoner.classes()[0] != before).numpy()
+        found[aggregate] = delivered
+    # all or none: the sighting is lost only if every robot's delivery dropped at step 0
+    assert found["relay"].tolist() in ([1] * n, [0] * n)
+    assert found["or"].max() <= 1
+
+
+def test_relay_withdraw_is_checked():
+    relay = RelayAggregator()
+    with pytest.raises(RolloutError, match="last delivery"):
+        relay.withdraw(np.zeros((1, 2, 1), dtype=bool))
+
+
 @pytest.mark.parametrize("task_id", SCENARIO_TASKS)
 def test_every_library_subtask_maps_to_an_environment_reward(task_id):
     task = LIBRARY[task_id]
