@@ -146,7 +146,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     distill.add_argument("--curriculum", type=float, default=None, help="curriculum fraction")
     distill.add_argument("--warmup", type=float, default=None, help="lr warmup fraction")
     distill.add_argument("--eval-every", type=int, default=None, help="validation interval")
-    distill.add_argument("--token-dim", type=int, default=None, help="'tokens' encoder size")
+    distill.add_argument("--token-dim", type=int, default=None, help="token encoder size")
+    distill.add_argument(
+        "--token-heads", type=int, default=None, help="'attention' encoder heads (default 2)"
+    )
     distill.add_argument("--command-noise", type=float, default=None)
     distill.add_argument("--command-mix", type=float, default=None, help="mixing probability")
     distill.add_argument("--seed", type=int, default=None)
@@ -166,8 +169,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "quantize the fine-tuned model)",
     )  # fmt: skip
     distill.add_argument(
-        "--encoder", choices=["mlp", "tokens"], default=None,
-        help="command encoder (default: 'tokens' when the dataset has token embeddings)",
+        "--encoder", choices=["mlp", "tokens", "attention"], default=None,  # model.COMMAND_ENCODERS
+        help="command encoder (default: 'tokens' when the dataset has token embeddings; "
+        "'attention' reads long commands faster)",
     )  # fmt: skip
     distill.add_argument("--plot", default=None, help="write the rollout figure (PNG)")
     distill.add_argument("--no-progress", action="store_true")
@@ -309,6 +313,7 @@ def _distill(args: argparse.Namespace) -> int:
                 "command_dim": args.command_dim,
                 "command_encoder": args.encoder,
                 "token_dim": args.token_dim,
+                "token_heads": args.token_heads,
                 "state_levels": args.state_levels,
             }
             shape = {k: v for k, v in shape.items() if v is not None}

@@ -66,7 +66,7 @@ def cmd_extract(args: argparse.Namespace) -> int:
     embedder = _embedder(args.embedder, model.config.embed_dim)
     command = np.asarray(embedder.embed([args.command])[0], dtype=np.float64)
     tokens = mask = None
-    if model.config.command_encoder == "tokens":
+    if model.config.reads_tokens:
         token_embeddings = embedder.embed_tokens([args.command])
         tokens, mask = token_embeddings.vectors[0], token_embeddings.mask[0]
     alphabet = None

@@ -393,7 +393,7 @@ class TrainResult:
 
 
 #: Parameter-name prefixes of the command encoder (see ``TrainConfig.freeze_command``).
-_COMMAND_ENCODER = ("token_projection.", "token_gru.", "command_mlp.")
+_COMMAND_ENCODER = ("token_projection.", "token_gru.", "token_attention.", "command_mlp.")
 
 
 def model_config_for(data: Dataset, **shape: Any) -> DistillerConfig:
@@ -1606,8 +1606,10 @@ def _check_vocabulary(config: DistillerConfig, data: Dataset) -> None:
         raise CheckpointError(
             "<model>", f"model embed_dim {config.embed_dim} != dataset {data.embed_dim}"
         )
-    if config.command_encoder == "tokens" and data.command_tokens is None:
-        raise CheckpointError("<model>", "the 'tokens' encoder needs a dataset with tokens")
+    if config.reads_tokens and data.command_tokens is None:
+        raise CheckpointError(
+            "<model>", f"the {config.command_encoder!r} encoder needs a dataset with tokens"
+        )
 
 
 def _optional(array, device):

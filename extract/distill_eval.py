@@ -158,7 +158,7 @@ def predict(
     device = model.decoder.weight.device
     commands = torch.as_tensor(data.command_embeddings, dtype=dtype, device=device)
     tokens = mask = None
-    if data.command_tokens is not None and model.config.command_encoder == "tokens":
+    if data.command_tokens is not None and model.config.reads_tokens:
         # kept in their storage dtype (float16: no float32 copy of the whole table); the
         # encoder converts the rows of each pass
         tokens = torch.as_tensor(data.command_tokens, device=device)

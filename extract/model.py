@@ -24,7 +24,11 @@ Command encoders (``DistillerConfig.command_encoder``):
 * ``"tokens"``: an order-aware encoder over token-level embeddings: tokens are projected,
   run through a small bidirectional GRU (on the real tokens only: padding-invariant),
   mean-pooled, concatenated with the pooled embedding and fed to the same MLP (word order
-  survives, which pooling nearly erases).
+  survives, which pooling nearly erases);
+* ``"attention"``: the same, with one pre-norm self-attention block (sinusoidal positions,
+  ``token_heads`` heads, a feed-forward layer) in place of the bidirectional GRU and
+  mean- and max-pooling over the real tokens. Every token is read at once instead of one
+  after another, so long commands cost less (3x less than the GRU at 126 tokens).
 
 Examples:
     >>> import torch
@@ -40,12 +44,19 @@ Examples:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-__all__ = ["Distiller", "DistillerConfig", "round_to_grid"]
+__all__ = ["COMMAND_ENCODERS", "Distiller", "DistillerConfig", "round_to_grid"]
+
+#: The command encoders of :attr:`DistillerConfig.command_encoder`.
+COMMAND_ENCODERS = ("mlp", "tokens", "attention")
+
+#: Longest command the ``"attention"`` encoder's position table covers (MiniLM reads 256).
+MAX_TOKENS = 512
 
 
 def round_to_grid(hidden: torch.Tensor, levels: int) -> torch.Tensor:
@@ -73,9 +84,12 @@ class DistillerConfig:
     command_dim: int = 32
     """Size of the projected command c fed to the GRU at every step."""
     command_encoder: str = "mlp"
-    """``"mlp"`` (pooled embedding) or ``"tokens"`` (order-aware, over token embeddings)."""
+    """``"mlp"`` (pooled embedding), ``"tokens"`` or ``"attention"`` (order-aware, over
+    token embeddings)."""
     token_dim: int = 32
-    """``"tokens"`` encoder: projection size of each token and of each GRU direction."""
+    """Token encoders: projection size of each token (and of each GRU direction)."""
+    token_heads: int = 2
+    """``"attention"`` encoder: attention heads (``token_dim`` must divide by it)."""
     learn_initial_state: bool = True
     """Whether ``x_init`` is learned (else fixed at zero)."""
     state_levels: int = 0
@@ -86,15 +100,27 @@ class DistillerConfig:
         object.__setattr__(self, "events", tuple(self.events))
         object.__setattr__(self, "subtasks", tuple(self.subtasks))
         object.__setattr__(self, "command_hidden", tuple(int(h) for h in self.command_hidden))
-        if self.command_encoder not in ("mlp", "tokens"):
+        if self.command_encoder not in COMMAND_ENCODERS:
             raise ValueError(
-                f"command_encoder must be 'mlp' or 'tokens', got {self.command_encoder!r}"
+                f"command_encoder must be one of {', '.join(COMMAND_ENCODERS)}, "
+                f"got {self.command_encoder!r}"
+            )
+        if self.command_encoder == "attention" and (
+            self.token_heads < 1 or self.token_dim % self.token_heads
+        ):
+            raise ValueError(
+                f"token_dim {self.token_dim} must divide into token_heads {self.token_heads}"
             )
         if not self.events or not self.subtasks:
             raise ValueError("a distiller needs at least one event and one sub-task")
         levels = self.state_levels
         if not isinstance(levels, int) or levels < 0 or (levels & (levels - 1)):
             raise ValueError(f"state_levels must be 0 or a power of two, got {levels!r}")
+
+    @property
+    def reads_tokens(self) -> bool:
+        """Whether the command encoder reads token embeddings (besides the pooled one)."""
+        return self.command_encoder != "mlp"
 
     @property
     def n_events(self) -> int:
@@ -117,6 +143,10 @@ class Distiller(nn.Module):
             self.token_gru = nn.GRU(
                 config.token_dim, config.token_dim, batch_first=True, bidirectional=True
             )
+            mlp_in += 2 * config.token_dim
+        elif config.command_encoder == "attention":
+            self.token_projection = nn.Linear(config.embed_dim, config.token_dim)
+            self.token_attention = TokenAttention(config.token_dim, config.token_heads)
             mlp_in += 2 * config.token_dim
         layers: list[nn.Module] = []
         for width in config.command_hidden:
@@ -147,9 +177,12 @@ class Distiller(nn.Module):
         distinct row, not once per batch row (a training batch repeats few commands).
         """
         features = command
-        if self.config.command_encoder == "tokens":
+        if self.config.reads_tokens:
             if tokens is None or token_mask is None:
-                raise ValueError("the 'tokens' command encoder needs tokens and token_mask")
+                raise ValueError(
+                    f"the {self.config.command_encoder!r} command encoder needs tokens and "
+                    "token_mask"
+                )
             if rows is None:
                 pooled = self.pool_tokens(tokens, token_mask)
             else:
@@ -159,22 +192,24 @@ class Distiller(nn.Module):
         return self.command_mlp(features)
 
     def pool_tokens(self, tokens: torch.Tensor, token_mask: torch.Tensor) -> torch.Tensor:
-        """The ``"tokens"`` encoder's order-aware features: ``tokens (B, T, embed_dim)``,
+        """The token encoder's order-aware features: ``tokens (B, T, embed_dim)``,
         ``token_mask (B, T)`` bool (real tokens first) -> ``(B, 2 * token_dim)``.
 
-        The bidirectional GRU runs on each command's real tokens only (packed), so the
-        result does not depend on how much padding follows them: a command padded to 32
-        tokens in a dataset and the same command embedded alone (as the verifier does)
-        give the same features.
+        Both encoders read each command's real tokens only (the GRU packed, the attention
+        masked), so the result does not depend on how much padding follows them: a command
+        padded to 32 tokens in a dataset and the same command embedded alone (as the
+        verifier does) give the same features.
         """
-        lengths = token_mask.sum(1).clamp_min(1)
-        # No slicing to the longest command: a Python int taken from the data would be
-        # frozen into an exported (traced) graph; padding costs little at these lengths.
-        steps = tokens.shape[1]
         weight = self.token_projection.weight
         if tokens.dtype != weight.dtype:  # stored as float16 (DatasetConfig.token_dtype)
             tokens = tokens.to(weight.dtype)
         projected = torch.tanh(self.token_projection(tokens))
+        if self.config.command_encoder == "attention":
+            return self.token_attention(projected, token_mask)
+        lengths = token_mask.sum(1).clamp_min(1)
+        # No slicing to the longest command: a Python int taken from the data would be
+        # frozen into an exported (traced) graph; padding costs little at these lengths.
+        steps = tokens.shape[1]
         packed = nn.utils.rnn.pack_padded_sequence(
             projected, lengths.cpu(), batch_first=True, enforce_sorted=False
         )
@@ -267,3 +302,56 @@ class Distiller(nn.Module):
         """``(B, T)`` event indices -> ``(B, T, n_events)`` one-hot in the model's dtype."""
         dtype = self.decoder.weight.dtype
         return nn.functional.one_hot(event_indices.long(), self.config.n_events).to(dtype)
+
+
+class TokenAttention(nn.Module):
+    """The ``"attention"`` encoder's block: ``(B, T, d)`` projected tokens and ``(B, T)``
+    mask -> ``(B, 2 d)``, the mean and the max over the real tokens of one pre-norm
+    transformer layer (self-attention, then a feed-forward layer, each residual).
+
+    Word order enters through fixed sinusoidal positions added to the tokens (a command's
+    first real token is position 0). Padding never enters: it is masked out of every key
+    and of both pools. Written with plain operations (no ``nn.MultiheadAttention`` fast
+    path), so it runs in float64 for the verifier and exports to ONNX as it is.
+    """
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.attention_norm = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.out = nn.Linear(dim, dim)
+        self.feed_forward_norm = nn.LayerNorm(dim)
+        self.feed_forward = nn.Sequential(
+            nn.Linear(dim, 2 * dim), nn.ReLU(), nn.Linear(2 * dim, dim)
+        )
+        position = torch.arange(MAX_TOKENS, dtype=torch.float64)[:, None]
+        frequency = 10_000.0 ** (-torch.arange(0, dim, 2, dtype=torch.float64) / dim)
+        table = torch.zeros(MAX_TOKENS, dim, dtype=torch.float64)
+        table[:, 0::2] = torch.sin(position * frequency)
+        table[:, 1::2] = torch.cos(position * frequency)[:, : dim // 2]
+        # Not saved with the weights: a function of the shape alone.
+        self.register_buffer("positions", table.float(), persistent=False)
+
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        batch, steps, dim = tokens.shape
+        if steps > MAX_TOKENS:
+            raise ValueError(f"a command of {steps} tokens is longer than {MAX_TOKENS}")
+        x = tokens + self.positions[:steps].to(tokens.dtype)
+        # A command with no real token (never in a dataset) reads its first slot, as the
+        # GRU encoder does, so no softmax row is empty.
+        first = torch.zeros_like(mask)
+        first[:, 0] = True
+        mask = mask | (first & ~mask.any(1, keepdim=True))
+        heads, width = self.heads, dim // self.heads
+        q, k, v = self.qkv(self.attention_norm(x)).chunk(3, dim=-1)
+        q, k, v = (t.reshape(batch, steps, heads, width).transpose(1, 2) for t in (q, k, v))
+        scores = q @ k.transpose(-1, -2) / math.sqrt(width)
+        scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
+        mixed = torch.softmax(scores, dim=-1) @ v
+        x = x + self.out(mixed.transpose(1, 2).reshape(batch, steps, dim))
+        x = x + self.feed_forward(self.feed_forward_norm(x))
+        weights = mask.to(x.dtype).unsqueeze(-1)
+        mean = (x * weights).sum(1) / weights.sum(1)
+        peak = x.masked_fill(~mask.unsqueeze(-1), float("-inf")).amax(1)
+        return torch.cat([mean, peak], dim=-1)

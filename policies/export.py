@@ -631,7 +631,7 @@ def _graph_specs(model, policy, config: ExportConfig) -> dict[str, dict]:
     H, E, C, D, S = cfg.hidden, cfg.n_events, cfg.command_dim, cfg.embed_dim, cfg.n_subtasks
     f32 = "float32"
     command_inputs = {"embedding": (["batch", D], f32)}
-    if cfg.command_encoder == "tokens":
+    if cfg.reads_tokens:
         command_inputs["tokens"] = (["batch", "tokens", D], f32)
         command_inputs["token_mask"] = (["batch", "tokens"], "bool")
     step_inputs = {

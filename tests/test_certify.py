@@ -441,7 +441,8 @@ def test_certify_for_cli(tmp_path):
     assert check_certificate(next(iter(report.written.values())), model, spec=SPEC).valid
 
 
-def test_token_features_are_the_models_own_encoder():
+@pytest.mark.parametrize("encoder", ["tokens", "attention"])
+def test_token_features_are_the_models_own_encoder(encoder):
     """The command features the certificate bounds are what the model computes, padding
     included (a private copy of the encoder once drifted from it)."""
     import torch
@@ -451,7 +452,7 @@ def test_token_features_are_the_models_own_encoder():
     torch.manual_seed(0)
     config = DistillerConfig(events=("a", "No event"), subtasks=("s0", "s1"), embed_dim=6,
                              hidden=8, command_hidden=(8,), command_dim=4,
-                             command_encoder="tokens", token_dim=3)  # fmt: skip
+                             command_encoder=encoder, token_dim=4)  # fmt: skip
     model = Distiller(config).to(torch.float64)
     rng = np.random.default_rng(0)
     embedding, tokens = rng.normal(size=6), rng.normal(size=(7, 6))

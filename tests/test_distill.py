@@ -283,7 +283,7 @@ def test_cli_subprocess_smoke():
 
 
 # ------------------------------------------------------------------ second distiller pass
-def _token_model(seed=0):
+def _token_model(seed=0, encoder="tokens"):
     from teamdfa.extract.model import Distiller, DistillerConfig
 
     torch.manual_seed(seed)
@@ -294,16 +294,17 @@ def _token_model(seed=0):
         hidden=10,
         command_hidden=(8,),
         command_dim=4,
-        command_encoder="tokens",
-        token_dim=5,
+        command_encoder=encoder,
+        token_dim=6,
     )
     return Distiller(cfg).double()
 
 
+@pytest.mark.parametrize("encoder", ["tokens", "attention"])
 @pytest.mark.parametrize("padding", [0, 1, 7])
-def test_token_encoder_ignores_padding(padding):
+def test_token_encoder_ignores_padding(padding, encoder):
     """A command padded (as in a dataset) and alone (as the verifier embeds it) encode alike."""
-    model = _token_model()
+    model = _token_model(encoder=encoder)
     rng = np.random.default_rng(padding)
     lengths = [3, 5, 1]
     real = [torch.as_tensor(rng.standard_normal((n, 6))) for n in lengths]
@@ -318,6 +319,38 @@ def test_token_encoder_ignores_padding(padding):
     for i, t in enumerate(real):
         alone = model.encode_command(command[i : i + 1], t[None], torch.ones(1, len(t), dtype=bool))
         torch.testing.assert_close(batched[i : i + 1], alone, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("encoder", ["tokens", "attention"])
+def test_token_encoders_read_word_order(encoder):
+    """Two commands with the same tokens in another order encode apart (a pooled sentence
+    embedding nearly cannot tell "red then blue" from "blue then red")."""
+    model = _token_model(encoder=encoder)
+    tokens = torch.as_tensor(np.random.default_rng(0).standard_normal((1, 5, 6)))
+    swapped = tokens[:, [0, 3, 2, 1, 4]]
+    mask = torch.ones(1, 5, dtype=torch.bool)
+    command = torch.zeros(1, 6, dtype=torch.float64)
+    a, b = model.encode_command(command, tokens, mask), model.encode_command(command, swapped, mask)
+    assert (a - b).abs().max() > 1e-4
+
+
+def test_attention_encoder_config_is_checked():
+    from teamdfa.extract.model import COMMAND_ENCODERS, DistillerConfig
+
+    with pytest.raises(ValueError, match="token_heads"):
+        DistillerConfig(events=("a",), subtasks=("s",), command_encoder="attention",
+                        token_dim=6, token_heads=4)  # fmt: skip
+    with pytest.raises(ValueError, match="command_encoder must be one of mlp, tokens, attention"):
+        DistillerConfig(events=("a",), subtasks=("s",), command_encoder="lstm")
+    import argparse
+
+    from teamdfa.extract.cli import register
+
+    commands = argparse.ArgumentParser().add_subparsers()
+    register(commands)
+    distill = commands.choices["distill"]
+    choices = next(a.choices for a in distill._actions if a.dest == "encoder")
+    assert tuple(choices) == COMMAND_ENCODERS  # the CLI lists them without importing torch
 
 
 def test_float16_token_storage_trains_and_predicts_like_float32(tmp_path):
@@ -1056,10 +1089,10 @@ def test_package_pretrained_records_the_datasets_hash_and_each_tasks_first_comma
         package_pretrained(tmp_path / "m", folder, tmp_path / "pkg2", origin={})
 
 
-@pytest.mark.parametrize("encoder", ["mlp", "tokens"])
+@pytest.mark.parametrize("encoder", ["mlp", "tokens", "attention"])
 def test_command_pretraining_trains_only_the_encoder_to_tell_the_tasks_apart(encoder):
     cfg = DatasetConfig(sequences_per_task=60, length=10, heldout_per_task=10, seed=1,
-                        token_embeddings=encoder == "tokens")  # fmt: skip
+                        token_embeddings=encoder != "mlp")  # fmt: skip
     data = build_dataset(TASKS, cfg, embedder=HashingEmbedder(dim=32))
     shape = model_config_for(data, command_encoder=encoder, **SHAPE)
     none = dataclasses.replace(FAST, steps=0)
@@ -1072,7 +1105,7 @@ def test_command_pretraining_trains_only_the_encoder_to_tell_the_tasks_apart(enc
     assert fresh.command_pretrain is None
     report = pretrained.command_pretrain
     assert report["steps"] == 60 and report["task_accuracy"] == 1.0
-    encoder_names = ("token_projection.", "token_gru.", "command_mlp.")
+    encoder_names = ("token_projection.", "token_gru.", "token_attention.", "command_mlp.")
     before = fresh.model.state_dict()
     for name, value in pretrained.model.state_dict().items():
         # the same seeded initialisation: only the encoder moved

@@ -62,7 +62,7 @@ def _distiller(encoder: str = "mlp", seed: int = 0) -> Distiller:
         command_hidden=(16,),
         command_dim=6,
         command_encoder=encoder,
-        token_dim=5,
+        token_dim=6,
     )
     model = Distiller(config).eval()
     with torch.no_grad():
@@ -316,8 +316,9 @@ def test_every_policy_variant_exports_and_decomposes(tmp_path, cond_dim, gnn):
     )
 
 
-def test_gru_only_export_with_token_encoder_matches_torch(tmp_path):
-    model = _distiller("tokens")
+@pytest.mark.parametrize("encoder", ["tokens", "attention"])
+def test_gru_only_export_with_token_encoder_matches_torch(tmp_path, encoder):
+    model = _distiller(encoder)
     result = export_onnx(model, None, tmp_path, ExportConfig(check_token_length=9))
     assert set(result.max_abs_diff) == {"command", "gru_step", "onboard"}
     assert max(result.max_abs_diff.values()) <= 1e-5

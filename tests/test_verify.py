@@ -399,7 +399,8 @@ def test_under_trained_model_on_a_mutated_spec_caught():
     assert len(verdict.robustness.paraphrases) == len(task.held_out)
 
 
-def test_verify_library_with_a_token_encoder_and_progress_bar():
+@pytest.mark.parametrize("encoder", ["tokens", "attention"])
+def test_verify_library_with_a_token_encoder_and_progress_bar(encoder):
     """The library entry embeds each task's command (and tokens for an order-aware encoder),
     shows a progress bar, and replays counterexamples with the same tokens."""
     from teamdfa.extract.embed import HashingEmbedder
@@ -413,7 +414,7 @@ def test_verify_library_with_a_token_encoder_and_progress_bar():
         hidden=12,
         command_hidden=(8,),
         command_dim=4,
-        command_encoder="tokens",
+        command_encoder=encoder,
         token_dim=4,
     )
     torch.manual_seed(1)

@@ -1320,10 +1320,10 @@ def _mlp_features(model, embedding, tokens, token_mask):
     import torch
 
     embedding = np.asarray(embedding, dtype=np.float64)
-    if getattr(model.config, "command_encoder", "mlp") != "tokens":
+    if getattr(model.config, "command_encoder", "mlp") == "mlp":
         return embedding, np.zeros_like(embedding)
     if tokens is None or token_mask is None:
-        raise CertificateError("a 'tokens' command encoder needs the command's token embeddings")
+        raise CertificateError("a token command encoder needs the command's token embeddings")
     model64 = model if next(model.parameters()).dtype == torch.float64 else None
     if model64 is None:
         import copy

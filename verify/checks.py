@@ -870,7 +870,7 @@ def verify_library(
                         f"'description' in its spec"
                     )
                 embedding = np.asarray(embedder.embed([command])[0], dtype=np.float64)
-                uses_tokens = getattr(model.config, "command_encoder", "mlp") == "tokens"
+                uses_tokens = getattr(model.config, "command_encoder", "mlp") != "mlp"
                 if uses_tokens:
                     token_batch = embedder.embed_tokens([command])
                     tokens, mask = token_batch.vectors[0], token_batch.mask[0]

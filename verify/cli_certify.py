@@ -238,7 +238,7 @@ def certify_for_cli(args: argparse.Namespace, model, tasks, *, embedder=None) ->
         embedding = tokens = mask = None
         if embedder is not None and command is not None:
             embedding = np.asarray(embedder.embed([command])[0], dtype=np.float64)
-            if model.config.command_encoder == "tokens":
+            if model.config.reads_tokens:
                 batch = embedder.embed_tokens([command])
                 tokens, mask = batch.vectors[0], batch.mask[0]
         result = certify_task(model, task, embedding, cfg, task_id=task_id, command=command,
