@@ -22,7 +22,9 @@ __all__ = [
     "check_walls",
     "max_binding_distance",
     "next_step_violations",
+    "onto_polygon",
     "pair_redundant",
+    "polygon_normals",
     "project_onto_halfplanes",
     "project_onto_halfplanes_in_polygon",
     "segment_geometry",
@@ -223,7 +225,7 @@ def project_onto_halfplanes_in_polygon(
     """:func:`project_onto_halfplanes` with every robot's half-planes cut by one regular polygon.
 
     The polygon is ``{u : n_k . u <= apothem}`` with the unit face normals ``n_k`` at angles
-    ``2 pi k / sides`` (those of :func:`~teamdfa.policies.safety.polygon_normals`; ``sides=4``
+    ``2 pi k / sides`` (those of :func:`polygon_normals`; ``sides=4``
     and ``apothem=v`` is the box ``|u|_inf <= v``). Its faces are not enumerated as rows: with
     them the candidates grow with ``(K + sides)^2`` and each is checked against ``K + sides``
     rows (a 16-gon's faces as rows took 1.7 times as long at 50 robots). The active set at
@@ -287,11 +289,15 @@ def _line_pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @functools.lru_cache(maxsize=8)
-def _face_normals(sides: int) -> tuple[np.ndarray, np.ndarray]:
-    """``x`` and ``y`` components of the regular polygon's face normals (angles ``2 pi k /
-    sides``), cached as :func:`_line_pairs` is."""
+def polygon_normals(sides: int) -> np.ndarray:
+    """``(sides, 2)`` outward unit normals of the faces of the regular ``sides``-gon inscribed
+    in the unit circle with vertices at ``pi/sides + 2 pi k/sides`` (a face normal on the x
+    axis); its faces lie at distance ``cos(pi / sides)``. Read-only, made once per ``sides``
+    (the filter's unconstrained path projects onto the polygon every step)."""
     angles = 2 * np.pi * np.arange(sides) / sides
-    return np.cos(angles), np.sin(angles)
+    normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    normals.setflags(write=False)
+    return normals
 
 
 def _polygon_support(x: np.ndarray, y: np.ndarray, sides: int) -> np.ndarray:
@@ -304,7 +310,7 @@ def _polygon_support(x: np.ndarray, y: np.ndarray, sides: int) -> np.ndarray:
     return np.hypot(x, y) * np.cos((turns - np.rint(turns)) * (2 * np.pi / sides))
 
 
-def _onto_polygon(tx: np.ndarray, ty: np.ndarray, sides: int, apothem: float):
+def onto_polygon(tx: np.ndarray, ty: np.ndarray, sides: int, apothem: float):
     """Projection of the points ``(tx, ty)`` onto the regular polygon.
 
     A point outside projects onto the segment of the face whose normal is nearest to it in
@@ -332,7 +338,8 @@ def _nearest_on_chords(tx, ty, gx, gy, bounds, norm2, usable, sides, apothem):
     line is outside it, every point of the line fails the polygon check. Where the polygon
     misses the line, ``lower > upper`` and the point (at ``upper``) fails it too.
     """
-    face_x, face_y = _face_normals(sides)
+    faces = polygon_normals(sides)
+    face_x, face_y = faces[:, 0], faces[:, 1]
     gx3, gy3 = gx[..., None], gy[..., None]
     b = np.where(usable, bounds, 0.0)
     det = gx3 * face_y - gy3 * face_x  # n_k . d
@@ -377,7 +384,7 @@ def _project_chunk(targets, normals, bounds, valid, first, second, polygon):
     cand_y = [ty, line_y, corner_y]
     allowed = [np.ones_like(tx, dtype=bool), usable, crossing]
     if polygon is not None:
-        near_x, near_y = _onto_polygon(tx, ty, sides, apothem)
+        near_x, near_y = onto_polygon(tx, ty, sides, apothem)
         cand_x.append(near_x)
         cand_y.append(near_y)
         allowed.append(np.ones_like(tx, dtype=bool))

@@ -65,7 +65,6 @@ stop).
 
 from __future__ import annotations
 
-import functools
 import math
 import time
 from dataclasses import dataclass
@@ -78,7 +77,9 @@ from ._safety_geometry import (
     check_walls,
     max_binding_distance,
     next_step_violations,
+    onto_polygon,
     pair_redundant,
+    polygon_normals,
     project_onto_halfplanes,
     project_onto_halfplanes_in_polygon,
     segment_geometry,
@@ -104,18 +105,6 @@ _ROW_TOLERANCE = 1e-4
 
 _BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 """Rows of the velocity box ``|u|_inf <= v_max`` of one robot."""
-
-
-@functools.lru_cache(maxsize=8)
-def polygon_normals(sides: int) -> np.ndarray:
-    """``(sides, 2)`` outward unit normals of the faces of the regular ``sides``-gon inscribed
-    in the unit circle with vertices at ``pi/sides + 2 pi k/sides`` (a face normal on the x
-    axis); its faces lie at distance ``cos(pi / sides)``. Read-only, made once per ``sides``
-    (the filter's unconstrained path projects onto the polygon every step)."""
-    angles = 2 * np.pi * np.arange(sides) / sides
-    normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    normals.setflags(write=False)
-    return normals
 
 
 class SafetyError(ValueError):
@@ -1109,17 +1098,10 @@ def project_onto_polygon(u: np.ndarray, v_max: float, sides: int) -> np.ndarray:
         >>> project_onto_polygon(np.array([[0.1, 0.0], [3.0, 0.0]]), 1.0, 4).round(4).tolist()
         [[0.1, 0.0], [0.7071, 0.0]]
     """
-    normals = polygon_normals(sides)
     face = v_max * math.cos(math.pi / sides)
-    outside = (u @ normals.T > face).any(axis=1)
-    if not outside.any():
-        return u.copy()
+    outside = (u @ polygon_normals(sides).T > face).any(axis=1)
     out = u.copy()
-    w = u[outside]
-    half = v_max * math.sin(math.pi / sides)  # half a face's length
-    tangents = np.stack([-normals[:, 1], normals[:, 0]], axis=1)
-    along = np.clip(w @ tangents.T, -half, half)  # (m, sides)
-    points = face * normals[None] + along[..., None] * tangents[None]  # (m, sides, 2)
-    nearest = np.argmin(((points - w[:, None]) ** 2).sum(axis=2), axis=1)
-    out[outside] = points[np.arange(len(w)), nearest]
+    if outside.any():
+        w = u[outside]
+        out[outside] = np.concatenate(onto_polygon(w[:, :1], w[:, 1:], sides, face), axis=1)
     return out
