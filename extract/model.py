@@ -109,7 +109,7 @@ class DistillerConfig:
             self.token_heads < 1 or self.token_dim % self.token_heads
         ):
             raise ValueError(
-                f"token_dim {self.token_dim} must divide into token_heads {self.token_heads}"
+                f"token_dim {self.token_dim} must be a multiple of token_heads {self.token_heads}"
             )
         if not self.events or not self.subtasks:
             raise ValueError("a distiller needs at least one event and one sub-task")
