@@ -7,6 +7,8 @@ re-solves the *same* sequence of (positions, nominal commands):
 
 * ``ours-central``: :class:`teamdfa.policies.safety.SafetyFilter`, centralized, OSQP set up
   once (neighbour list) and warm-started; time of the whole ``solve`` call.
+* ``ours-central-16gon`` / ``-all``: the same with the 16-gon velocity set, its rows 2 face
+  pairs per robot (``speed_slots``, the default) or all 8.
 * ``ours-decentral``: the decentralized mode (one 2-variable QP per robot, each solved
   exactly, vectorised over the team); total time and time per robot.
 * ``cvxpy-param``: the peer, the same QP in cvxpy with Parameters (DPP, built once,
@@ -134,6 +136,10 @@ def run(
             "ours-decentral": decentral.solve,
             # The velocity set of speed-limited robots (what the scenarios' rollouts use).
             "ours-central-16gon": SafetyFilter(n, polygon).solve,
+            # Every face pair of the 16-gon as a row (no speed slots).
+            "ours-central-16gon-all": SafetyFilter(
+                n, dataclasses.replace(polygon, speed_slots=None)
+            ).solve,
             "ours-decentral-16gon": SafetyFilter(
                 n, dataclasses.replace(polygon, mode="decentralized")
             ).solve,

@@ -30,7 +30,10 @@ bounds and linear term are updated, warm-started, and the status checked.
   list: the pattern holds every pair within the largest binding distance plus ``skin`` and is
   rebuilt only when a bindable pair is missing from it (molecular-dynamics Verlet lists). A
   rebuild carries the last primal and the duals of the pairs it keeps over as the warm start,
-  and sets OSQP up with that step's data (one factorisation).
+  and sets OSQP up with that step's data (one factorisation). The polygon's rows are
+  ``speed_slots`` face pairs per robot, whose normals change with the values each step (the
+  pattern stays): those nearest the robot's last command, and after a solution that crosses
+  another face, that face's (solved again until none is crossed).
 * ``mode="decentralized"``: each robot solves for its own 2 velocities with its
   ``max_neighbors`` nearest bindable neighbours, taking half of each pair's budget
   (``-2 d_ij . u_i <= gamma h_ij / 2``), as in the Robotarium's decentralized certificate; the
@@ -67,7 +70,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -102,6 +105,9 @@ SpeedSet = Literal["box", "polygon"]
 
 _ROW_TOLERANCE = 1e-4
 """Slack (in barrier-rate units) under which a constraint counts as satisfied / active."""
+
+_SLOT_ROUNDS = 8
+"""Most repeated solves per step when a solution crosses a face outside the speed slots."""
 
 _BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 """Rows of the velocity box ``|u|_inf <= v_max`` of one robot."""
@@ -138,6 +144,13 @@ class SafetyConfig:
     speed_sides: int = 16
     """Faces of the ``"polygon"`` speed set (even, >= 4): it reaches ``cos(pi / sides)`` of
     ``v_max`` in every direction (8: 92.4%, 16: 98.1%) for ``sides / 2`` rows per robot."""
+    speed_slots: int | None = 2
+    """Centralized ``"polygon"``: velocity rows per robot in the OSQP problem (>= 2; ``None``
+    or ``>= speed_sides / 2``: every face pair). Each step a robot's slots hold the face pairs
+    nearest its previous command's direction (its nominal one's after a stop); a solution
+    that leaves the polygon is solved again with the faces it crosses, until none is
+    crossed, so the answer is the whole polygon's. A 16-gon's 8 rows per robot were 80% of
+    the rows at 50 robots, and every ADMM iteration pays for them (``bench/safety.py``)."""
     margin: float = 1e-3
     """Added to both distances inside the QP, so solver tolerance never eats the real ones."""
     neighbor_radius: float | None = None
@@ -210,6 +223,13 @@ class SafetyConfig:
         sides = self.speed_sides
         if isinstance(sides, bool) or not isinstance(sides, int) or sides < 4 or sides % 2:
             raise SafetyError(f"SafetyConfig.speed_sides must be an even int >= 4, got {sides!r}")
+        slots = self.speed_slots
+        if slots is not None and (
+            isinstance(slots, bool) or not isinstance(slots, int) or slots < 2
+        ):
+            raise SafetyError(
+                f"SafetyConfig.speed_slots must be None or an int >= 2, got {slots!r}"
+            )
         if self.speed_set == "polygon" and self.v_max is None:
             raise SafetyError("SafetyConfig.speed_set='polygon' needs a finite v_max")
         if self.fallback not in ("stop_all", "stop_component"):
@@ -274,6 +294,9 @@ class SafetyResult:
     given for the first time, or neighbour list outgrown in centralized mode)."""
     n_dropped: int
     """Decentralized mode: bindable pairs that found no slot (``max_neighbors`` too small)."""
+    n_resolves: int = 0
+    """Centralized polygon with ``speed_slots``: solves repeated because the solution crossed
+    a face its slots did not hold (their iterations are in ``iterations``)."""
 
 
 class SafetyFilter:
@@ -383,6 +406,7 @@ class SafetyFilter:
         disc_slots = self._disc_geometry(positions, keep_out)
         rows: _Rows | None = None
         solver_status, iterations, solver_time, rebuilt, n_dropped = "skipped", 0, 0.0, False, 0
+        n_resolves = 0
         if not (
             pairs.bindable.any()
             or (wall_slots is not None and wall_slots.valid.any())
@@ -392,6 +416,8 @@ class SafetyFilter:
             u, solved = self._clip(u_nom), True
         else:
             if self.config.mode == "centralized":
+                if self._slot_axes is not None:
+                    self._choose_slots(self._slot_reference(u_nom))
                 rows, rebuilt = self._centralized_rows(pairs, wall_slots, disc_slots)
             else:
                 obstacles = _join_slots((wall_slots, disc_slots))
@@ -402,7 +428,10 @@ class SafetyFilter:
                 # meets every row: it is the exact optimum, no solve (and no solver error).
                 u, solved = nominal, True
             elif rows.centralized:
-                outcome = self._qp.solve(rows.values, -u_nom.ravel(), self._lower, rows.upper)
+                outcome, values, n_resolves = self._solve_centralized(
+                    rows.values, self._lower, rows.upper, u_nom
+                )
+                rows = replace(rows, values=values)
                 # Within OSQP's tolerance of the velocity set: put it inside exactly (the
                 # next-step check below still judges the distances).
                 u = self._clip(outcome.x.reshape(self.n_robots, 2))
@@ -424,8 +453,8 @@ class SafetyFilter:
             stopped = np.zeros(self.n_robots, dtype=bool)
             n_active = 0 if rows is None else rows.active_count(u)
             if self._n_box_rows:
-                lhs = np.abs(self._speed_lhs(u))
-                n_active += int(np.count_nonzero(lhs >= self._box_upper - _ROW_TOLERANCE))
+                lhs = np.abs(u @ self._speed_axes.T)
+                n_active += int(np.count_nonzero(lhs >= self._speed_bound - _ROW_TOLERANCE))
         else:
             infeasible = status == "fallback_infeasible"
             u, stopped = self._fallback(
@@ -445,6 +474,7 @@ class SafetyFilter:
             solver_time_s=solver_time,
             rebuilt=rebuilt,
             n_dropped=n_dropped,
+            n_resolves=n_resolves,
         )
         self.last_result = result
         return result
@@ -787,39 +817,104 @@ class SafetyFilter:
 
     def _set_speed_rows(self) -> None:
         """The velocity-set rows per robot (robot-major, after the barrier rows): the box's
-        ``u_x, u_y``, or one row ``n_k . u`` per pair of opposite faces of the polygon; their
-        pattern ``(rows, cols)`` relative to the first, entries and bounds."""
+        ``u_x, u_y``, or rows ``n_k . u`` of the polygon, one per pair of opposite faces (all
+        of them, or ``speed_slots`` whose normals :meth:`_choose_slots` sets); their pattern
+        ``(rows, cols)`` relative to the first, entries and bounds."""
         n, cfg = self.n_robots, self.config
         self._speed_faces, self._speed_apothem = _BOX_NORMALS, 1.0
+        self._slot_axes: np.ndarray | None = None
         if cfg.v_max is None:
-            normals = np.zeros((0, 2))
-            rows = cols = np.zeros(0, dtype=np.intp)
-            values = np.zeros(0)
+            axes = np.zeros((0, 2))
+            per = 0
         elif cfg.speed_set == "box":
-            normals = np.eye(2)  # one entry per row: the identity
-            rows, cols = np.arange(2 * n), np.arange(2 * n)
-            values = np.ones(2 * n)
+            axes, per = np.eye(2), 2
         else:
             self._speed_faces = polygon_normals(cfg.speed_sides)
             self._speed_apothem = math.cos(math.pi / cfg.speed_sides)
-            normals = self._speed_faces[: cfg.speed_sides // 2]
-            rows = np.repeat(np.arange(len(normals) * n), 2)  # two entries (x, y) per row
-            cols = (2 * np.arange(n)[:, None] + np.tile([0, 1], len(normals))).ravel()
-            values = np.tile(normals.ravel(), n)
-        per = len(normals)
-        self._speed_rows = normals
-        """``(per, 2)``: robot ``i``'s velocity-set rows read ``normals @ u_i``."""
+            axes = self._speed_faces[: cfg.speed_sides // 2]
+            per = len(axes)
+            slots = cfg.speed_slots
+            if cfg.mode == "centralized" and slots is not None and slots < per:
+                per = slots
+                self._slot_offsets = np.arange(per)
+                self._slot_axes = np.tile(self._slot_offsets, (n, 1))
+                self._slot_tolerance = 2.0 * (cfg.eps_abs + cfg.eps_rel * cfg.v_max)
+        self._speed_axes = axes
+        """``(k, 2)``: robot ``i``'s velocity set is ``|axes @ u_i| <= speed_bound``."""
+        self._speed_bound = (cfg.v_max or 0.0) * self._speed_apothem
+        if cfg.speed_set == "box":
+            rows, cols = np.arange(2 * n), np.arange(2 * n)  # one entry per row: the identity
+            self._box_values = np.ones(2 * n)
+        else:
+            rows = np.repeat(np.arange(per * n), 2)  # two entries (x, y) per row
+            cols = (2 * np.arange(n)[:, None] + np.tile([0, 1], per)).ravel()
+            self._box_values = np.tile(axes[:per].ravel(), n)
         self._speed_per_robot = per
         self._box_pattern = (rows, cols)
-        self._box_values = values
-        self._box_upper = np.full(per * n, (cfg.v_max or 0.0) * self._speed_apothem)
+        self._box_upper = np.full(per * n, self._speed_bound)
         self._box_lower = -self._box_upper
         self._n_box_rows = per * n
         self._box_robots = np.repeat(np.arange(n), per)
 
-    def _speed_lhs(self, u: np.ndarray) -> np.ndarray:
-        """``(n_box_rows,)`` left-hand sides of the velocity-set rows at ``u``."""
-        return (u @ self._speed_rows.T).ravel()
+    def _slot_reference(self, u_nom: np.ndarray) -> np.ndarray:
+        """The directions the speed slots are chosen for: each robot's previous command, or
+        its nominal one where that command was under half the speed bound."""
+        last = self.last_result
+        if last is None:
+            return u_nom
+        slow = np.einsum("rk,rk->r", last.u, last.u) < (0.5 * self._speed_bound) ** 2
+        return np.where(slow[:, None], u_nom, last.u)
+
+    def _choose_slots(self, directions: np.ndarray, which: np.ndarray | None = None) -> None:
+        """Give robots (``which``, default all) the face pairs whose normals are nearest their
+        ``directions (n, 2)``: the faces a command in that direction reaches first.
+
+        The axes lie at angles ``j pi / k`` (``k`` face pairs), so the ``S`` nearest to the
+        angle ``t pi / k`` are the run of ``S`` consecutive ones centred on ``t``, modulo
+        ``k`` (an axis and its opposite are one row)."""
+        k, per = len(self._speed_axes), self._speed_per_robot
+        turns = np.arctan2(directions[:, 1], directions[:, 0]) * (k / math.pi)
+        first = np.floor(turns - 0.5 * (per - 1) + 0.5).astype(np.intp)
+        nearest = (first[:, None] + self._slot_offsets) % k
+        if which is None:
+            self._slot_axes = nearest
+        else:
+            self._slot_axes[which] = nearest[which]
+        self._box_values = self._speed_axes[self._slot_axes].ravel()
+
+    def _solve_centralized(
+        self, values: np.ndarray, lower: np.ndarray, upper: np.ndarray, u_nom: np.ndarray
+    ):
+        """OSQP's solve; with speed slots, solved again while the solution crosses a face the
+        slots do not hold (those robots' slots move to the faces it crosses).
+
+        Returns the outcome (iterations and solver time summed over the solves), the entry
+        values of the last solve and the number of repeats. A solution of the slots' QP that
+        meets every face is the optimum of the whole polygon's (its feasible set is a subset
+        of the slots' one). The repeats are capped at ``_SLOT_ROUNDS``; a solution that still
+        crosses a face is clipped into the polygon and judged by the next-step check.
+        """
+        outcome = self._qp.solve(values, -u_nom.ravel(), lower, upper)
+        if self._slot_axes is None:
+            return outcome, values, 0
+        iterations, solver_time, rounds = outcome.iterations, outcome.solver_time_s, 0
+        speed = slice(len(values) - len(self._box_values), len(values))
+        while outcome.solved and rounds < _SLOT_ROUNDS:
+            x = outcome.x.reshape(self.n_robots, 2)
+            crossing = np.abs(x @ self._speed_axes.T).max(axis=1) > (
+                self._speed_bound + self._slot_tolerance
+            )
+            if not crossing.any():
+                break
+            self._choose_slots(x, crossing)
+            values = values.copy()
+            values[speed] = self._box_values
+            outcome = self._qp.solve(values, -u_nom.ravel(), lower, upper)
+            iterations += outcome.iterations
+            solver_time += outcome.solver_time_s
+            rounds += 1
+        outcome = replace(outcome, iterations=iterations, solver_time_s=solver_time)
+        return outcome, values, rounds
 
     def _clip(self, u: np.ndarray) -> np.ndarray:
         """The closest command in the velocity set (its Euclidean projection)."""
@@ -904,10 +999,10 @@ class SafetyFilter:
         upper[-box_count:] = np.where(fixed, 0.0, self._box_upper)
         lower = self._lower.copy()
         lower[-box_count:] = np.where(fixed, 0.0, self._box_lower)
-        outcome = self._qp.solve(rows.values, -u_nom.ravel(), lower, upper)
+        outcome, _, _ = self._solve_centralized(rows.values, lower, upper, u_nom)
         if not outcome.solved:
             return stop_all
-        kept = outcome.x.reshape(n, 2).copy()
+        kept = self._clip(outcome.x.reshape(n, 2))
         kept[stopped] = 0.0
         if self._unsafe(positions, kept, pairs, walls, keep_out).any():
             return stop_all

@@ -9,7 +9,13 @@ def test_quick_benchmark_runs_and_reports_every_variant(capsys):
     bench = load_bench("safety")
     assert bench.main(["--quick", "--steps", "8"]) == 0
     out = capsys.readouterr().out
-    variants = ("ours-central", "ours-decentral", "ours-central-16gon", "ours-decentral-16gon")
+    variants = (
+        "ours-central",
+        "ours-decentral",
+        "ours-central-16gon",
+        "ours-central-16gon-all",
+        "ours-decentral-16gon",
+    )
     for variant in (*variants, "cvxpy-param", "osqp-rebuild"):
         assert variant in out
     rows = bench.run(sizes=(3,), steps=5, peers=False)

@@ -181,6 +181,48 @@ def test_osqp_agrees_with_cvxpy_reference(scene, mode, with_walls, speed):
     np.testing.assert_allclose(result.u, expected, atol=1e-3)
 
 
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scene=dense_scenes(max_robots=9, spread=0.8), slots=st.sampled_from([2, 3]))
+def test_speed_slots_give_the_whole_polygons_answer(scene, slots):
+    """Centralized 16-gon with a few face pairs per robot as rows: nominal commands turn to a
+    new random direction every step, so the slots (chosen from the last command) often miss
+    the face that binds; the answer still agrees with cvxpy's whole polygon at every step."""
+    positions, seed = scene
+    rng = np.random.default_rng(seed)
+    n = len(positions)
+    config = dataclasses.replace(
+        CONFIG, eps_abs=1e-7, eps_rel=1e-7, speed_set="polygon", speed_slots=slots
+    )
+    safety = SafetyFilter(n, config)
+    reference = cvxpy_reference(n, config)
+    for _ in range(6):
+        u_nom = rng.uniform(-2 * config.v_max, 2 * config.v_max, (n, 2))
+        result = safety.solve(positions, u_nom)
+        assert result.status in ("solved", "unconstrained")
+        np.testing.assert_allclose(result.u, reference.filter(positions, u_nom), atol=1e-3)
+        positions = positions + result.u * config.dt
+
+
+def test_a_solution_across_a_face_outside_the_slots_is_solved_again():
+    """Two robots that drove along x now head along y while closing in along x: their slots
+    hold the faces near x, the barrier's answer leaves the polygon along y, and the repeat
+    solve puts it on the polygon, where the filter with every face pair as a row puts it."""
+    config = dataclasses.replace(CONFIG, speed_set="polygon", eps_abs=1e-7, eps_rel=1e-7)
+    whole = dataclasses.replace(config, speed_slots=None)
+    positions = np.array([[0.0, 0.0], [0.25, 0.0]])
+    along_x = np.array([[1.0, 0.0], [1.0, 0.0]])
+    closing = np.array([[1.0, 2.0], [-1.0, 2.0]])
+    slotted, everything = SafetyFilter(2, config), SafetyFilter(2, whole)
+    for safety in (slotted, everything):
+        safety.solve(positions * 20.0, along_x)
+    result = slotted.solve(positions, closing)
+    assert result.status == "solved" and result.n_resolves >= 1
+    assert everything.solve(positions, closing).n_resolves == 0
+    np.testing.assert_allclose(result.u, everything.last_result.u, atol=1e-5)
+    reference = cvxpy_reference(2, config).filter(positions, closing)
+    np.testing.assert_allclose(result.u, reference, atol=1e-4)
+
+
 def test_reference_agrees_along_a_trajectory_with_rebuilds():
     """Warm starts and neighbour-list rebuilds do not change the solution."""
     n = 8
@@ -493,6 +535,7 @@ def test_walls_stop_a_robot_at_the_wall_distance():
         ("max_neighbors", 0, "max_neighbors"),
         ("v_max", float("inf"), "v_max"),
         ("speed_set", "disc", "speed_set"),
+        ("speed_slots", 1, "speed_slots must be None or an int >= 2"),
     ],
 )
 def test_bad_config_names_the_field(field, value, match):
