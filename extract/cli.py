@@ -46,6 +46,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "never a held-out paraphrase; default 0)",
     )  # fmt: skip
     build.add_argument(
+        "--val-paraphrases", type=int, default=None, metavar="K",
+        help="set K of each task's commands apart as validation paraphrases: the val split "
+        "(early stopping) is paired with them and training never sees them (default 0)",
+    )  # fmt: skip
+    build.add_argument(
         "--max-tokens", type=int, default=None,
         help="pad token embeddings to this many (default: the longest command; a longer "
         "command is an error, never cut)",
@@ -200,6 +205,7 @@ def _dataset_build(args: argparse.Namespace) -> int:
         "max_tokens": args.max_tokens,
         "token_dtype": args.token_dtype,
         "paraphrases": args.paraphrases,
+        "val_paraphrases": args.val_paraphrases,
     }
     config = DatasetConfig(
         **{k: v for k, v in overrides.items() if v is not None}, token_embeddings=args.tokens
@@ -223,6 +229,7 @@ def _dataset_build(args: argparse.Namespace) -> int:
         "subtasks": data.n_subtasks,
         "commands": len(data.command_texts),
         "paraphrases": sum(t["n_paraphrases"] for t in data.manifest["tasks"]),
+        "val_paraphrases": sum(t["n_val_paraphrases"] for t in data.manifest["tasks"]),
         "counts": data.split_counts(),
         "embedder": data.manifest["embedder"],
     }

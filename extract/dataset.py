@@ -19,6 +19,11 @@ Conventions (shared with :mod:`teamdfa.extract.model`):
 
 Splits: train / val (early stopping) / test (judged once, fresh) partition the sequences
 paired with *training* commands; ``heldout`` sequences are paired with held-out paraphrases.
+With :attr:`DatasetConfig.val_paraphrases` ``> 0`` the val sequences are paired instead with
+validation paraphrases: commands of each task set apart from its training ones (no training
+row, pre-training or augmentation sees them), so that early stopping and the choice between
+runs judge unseen wording without spending the held-out paraphrases, which are then judged
+once.
 
 On disk: ``DIR/dataset.safetensors`` (arrays) + ``DIR/manifest.json`` (task ids, alphabets,
 spec hashes, seeds, commands, config, a sha256 of the tensor file).
@@ -128,6 +133,12 @@ class DatasetConfig:
     They join the task's training commands after its own (the first command stays the
     canonical one); no variant equals a held-out paraphrase or any task's own command.
     0: none (the datasets built before 2026-12-24 are reproduced bit for bit)."""
+    val_paraphrases: int = 0
+    """Validation paraphrases per task: this many of the task's own commands (never its
+    first, the canonical one) are set apart from training, and the val split's sequences
+    are paired with them. No synonym variant is made from them or equals one. 0: the val
+    split reuses training commands (the datasets built before are reproduced bit for
+    bit)."""
 
 
 @dataclass(frozen=True)
@@ -206,6 +217,8 @@ class Dataset:
         split: ``(N,)`` int8 index into :data:`SPLITS`.
         command_embeddings: ``(n_commands, dim)`` float32 (E).
         command_task: ``(n_commands,)`` int32; ``command_heldout``: ``(n_commands,)`` bool.
+        command_val: optional ``(n_commands,)`` bool, the validation paraphrases
+            (:attr:`DatasetConfig.val_paraphrases`); None: there are none.
         subtask_embeddings: ``(n_subtasks, dim)`` float32 (e_k by class).
         walk: every task's automaton over the global alphabet, for fresh walks.
         command_tokens / command_token_mask: optional ``(n_commands, T, dim)`` float32 (or
@@ -230,6 +243,7 @@ class Dataset:
     manifest: dict[str, Any]
     command_tokens: np.ndarray | None = None
     command_token_mask: np.ndarray | None = None
+    command_val: np.ndarray | None = None
     source: tuple[str, str] | None = field(default=None, init=False, compare=False, repr=False)
     """``(folder, sha256 of its tensor file)`` of a dataset read by :func:`load_dataset`.
     Such a dataset pickles as that reference, and unpickling reads the folder again
@@ -281,8 +295,20 @@ class Dataset:
         return self.subtask_embeddings[self.subtasks[row]]
 
     def train_commands(self, task: int | None = None) -> np.ndarray:
-        """Indices of training (non-held-out) commands, optionally of one task."""
+        """Indices of training commands (neither held out nor validation paraphrases),
+        optionally of one task."""
         keep = ~self.command_heldout
+        if self.command_val is not None:
+            keep &= ~self.command_val
+        if task is not None:
+            keep &= self.command_task == task
+        return np.flatnonzero(keep)
+
+    def val_commands(self, task: int | None = None) -> np.ndarray:
+        """Indices of the validation paraphrases, optionally of one task (empty: none)."""
+        if self.command_val is None:
+            return np.zeros(0, dtype=np.int64)
+        keep = self.command_val.copy()
         if task is not None:
             keep &= self.command_task == task
         return np.flatnonzero(keep)
@@ -431,16 +457,22 @@ def build_dataset(
 
     command_texts: list[str] = []
     command_task: list[int] = []
-    command_heldout: list[bool] = []
-    variants = _paraphrases(specs, config)
+    command_role: list[int] = []  # 0 training, 1 validation paraphrase, 2 held out
+    training, validation = _set_validation_apart(specs, config)
+    variants = _paraphrases(specs, config, training)
     for t, spec in enumerate(specs):
-        rows = [(c, False) for c in (*spec.commands, *variants[t])]
-        for text, held in rows + [(c, True) for c in spec.held_out]:
+        rows = [(c, 0) for c in (*training[t], *variants[t])]
+        rows += [(c, 1) for c in validation[t]] + [(c, 2) for c in spec.held_out]
+        for text, role in rows:
             command_texts.append(text)
             command_task.append(t)
-            command_heldout.append(held)
+            command_role.append(role)
     command_task_arr = np.array(command_task, dtype=np.int32)
-    command_heldout_arr = np.array(command_heldout, dtype=bool)
+    command_role_arr = np.array(command_role, dtype=np.int8)
+    command_heldout_arr = command_role_arr == 2
+    command_val_arr = command_role_arr == 1
+    # The validation rows' commands draw from their own stream, as the choice of them does.
+    val_rng = np.random.default_rng([config.seed, 0x7A1, 1])
 
     n_main, n_held = config.sequences_per_task, config.heldout_per_task
     rows_events, rows_task, rows_command, rows_split = [], [], [], []
@@ -455,8 +487,9 @@ def build_dataset(
             rng=rng,
             relevant_fraction=config.relevant_fraction,
         )
-        train_cmd = np.flatnonzero((command_task_arr == t) & ~command_heldout_arr)
+        train_cmd = np.flatnonzero((command_task_arr == t) & (command_role_arr == 0))
         held_cmd = np.flatnonzero((command_task_arr == t) & command_heldout_arr)
+        val_cmd = np.flatnonzero((command_task_arr == t) & command_val_arr)
         # Cycle through the commands so each appears about equally often.
         commands = np.concatenate(
             [
@@ -471,6 +504,8 @@ def build_dataset(
         split[order[:n_val]] = 1
         split[order[n_val : n_val + n_test]] = 2
         split[n_main:] = 3
+        if len(val_cmd) and n_val:
+            commands[order[:n_val]] = val_cmd[val_rng.permutation(n_val) % len(val_cmd)]
         rows_events.append(walks)
         rows_task.append(np.full(n_rows, t, dtype=np.int32))
         rows_command.append(commands)
@@ -508,8 +543,9 @@ def build_dataset(
                 "events": list(spec.dfa.events),
                 "n_states": spec.dfa.n_states,
                 "spec_hash": spec_hash(spec.dfa),
-                "n_commands": len(spec.commands),
+                "n_commands": len(training[t]),
                 "n_paraphrases": len(variants[t]),
+                "n_val_paraphrases": len(validation[t]),
                 "n_held_out": len(spec.held_out),
             }
             for t, spec in enumerate(specs)
@@ -524,6 +560,7 @@ def build_dataset(
         command_embeddings=np.stack([vector_of[c] for c in command_texts]),
         command_task=command_task_arr,
         command_heldout=command_heldout_arr,
+        command_val=command_val_arr if command_val_arr.any() else None,
         subtask_embeddings=np.stack([vector_of[s] for s in subtask_names]),
         walk=walk,
         event_names=event_names,
@@ -536,9 +573,31 @@ def build_dataset(
     )
 
 
-def _paraphrases(specs: Sequence[TaskSpec], config: DatasetConfig) -> list[tuple[str, ...]]:
-    """Each task's synonym variants of its training commands (own seed: the walks, the
-    pairing and the splits draw the same numbers with and without them)."""
+def _set_validation_apart(
+    specs: Sequence[TaskSpec], config: DatasetConfig
+) -> tuple[list[tuple[str, ...]], list[tuple[str, ...]]]:
+    """Each task's ``(training commands, validation paraphrases)``: the latter are
+    :attr:`DatasetConfig.val_paraphrases` of its commands after the first, drawn with their
+    own seed (so the walks, the pairing and the splits draw the same numbers as without
+    them); the training ones keep their order."""
+    k = config.val_paraphrases
+    if k <= 0:
+        return [tuple(spec.commands) for spec in specs], [() for _ in specs]
+    rng = np.random.default_rng([config.seed, 0x7A1])
+    training, validation = [], []
+    for spec in specs:
+        chosen = set((1 + rng.permutation(len(spec.commands) - 1)[:k]).tolist())
+        training.append(tuple(c for i, c in enumerate(spec.commands) if i not in chosen))
+        validation.append(tuple(spec.commands[i] for i in sorted(chosen)))
+    return training, validation
+
+
+def _paraphrases(
+    specs: Sequence[TaskSpec], config: DatasetConfig, training: Sequence[Sequence[str]]
+) -> list[tuple[str, ...]]:
+    """Each task's synonym variants of its ``training`` commands (own seed: the walks, the
+    pairing and the splits draw the same numbers with and without them); no variant equals
+    any task's command, validation paraphrase or held-out paraphrase."""
     if config.paraphrases <= 0:
         return [() for _ in specs]
     from .paraphrase import SynonymError, check_groups, normalize, synonym_variants
@@ -546,13 +605,13 @@ def _paraphrases(specs: Sequence[TaskSpec], config: DatasetConfig) -> list[tuple
     rng = np.random.default_rng([config.seed, 0x5A4E])
     taken = {normalize(c) for spec in specs for c in (*spec.commands, *spec.held_out)}
     out = []
-    for spec in specs:
+    for spec, commands in zip(specs, training, strict=True):
         try:
             groups = check_groups(spec.synonyms)
         except SynonymError as err:
             raise DatasetError(f"task {spec.id!r}: {err}") from None
         made: list[str] = []
-        for command in spec.commands:
+        for command in commands:
             new = synonym_variants(command, groups, config.paraphrases, rng, exclude=taken)
             taken.update(normalize(c) for c in new)
             made.extend(new)
@@ -565,6 +624,9 @@ def _validate(specs: Sequence[TaskSpec], config: DatasetConfig) -> None:
         raise DatasetError("length and sequences_per_task must be positive")
     if config.paraphrases < 0:
         raise DatasetError(f"paraphrases must be >= 0, got {config.paraphrases}")
+    k = config.val_paraphrases
+    if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+        raise DatasetError(f"val_paraphrases must be an int >= 0, got {k!r}")
     if config.token_dtype not in ("float32", "float16"):
         raise DatasetError(
             f"token_dtype must be 'float32' or 'float16', got {config.token_dtype!r}"
@@ -578,6 +640,11 @@ def _validate(specs: Sequence[TaskSpec], config: DatasetConfig) -> None:
         seen.add(spec.id)
         if not spec.commands:
             raise DatasetError(f"task {spec.id!r} has no training commands")
+        if k and len(spec.commands) < k + 2:
+            raise DatasetError(
+                f"task {spec.id!r} has {len(spec.commands)} commands: val_paraphrases={k} "
+                f"needs at least {k + 2} (the canonical one and one more stay for training)"
+            )
 
 
 def _token_embeddings(
@@ -666,6 +733,8 @@ def save_dataset(data: Dataset, directory: str | os.PathLike) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     tensors = {name: np.ascontiguousarray(getattr(data, name)) for name in _ARRAYS}
     tensors["command_heldout"] = tensors["command_heldout"].astype(np.uint8)
+    if data.command_val is not None:
+        tensors["command_val"] = data.command_val.astype(np.uint8)
     tensors["walk_table"] = data.walk.table
     tensors["walk_state_class"] = data.walk.state_class
     tensors["walk_initial"] = data.walk.initial
@@ -739,8 +808,11 @@ def load_dataset(directory: str | os.PathLike) -> Dataset:
         command_token_mask=(
             arrays["command_token_mask"].astype(bool) if "command_token_mask" in arrays else None
         ),
+        command_val=arrays["command_val"].astype(bool) if "command_val" in arrays else None,
     )
     object.__setattr__(data, "source", (str(directory.resolve()), manifest["tensor_sha256"]))
+    if data.command_val is not None and data.command_val.shape != data.command_task.shape:
+        raise DatasetError(f"{tensor_path}: command_val does not match the commands")
     if data.events.shape[1] != config.get("length", data.events.shape[1]):
         raise DatasetError(f"{tensor_path}: sequence length differs from the manifest's config")
     return data

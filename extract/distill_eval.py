@@ -113,8 +113,9 @@ class EvalReport:
             f"{'drop p=' + str(d['p']):<12} {d['step_acc']:.5f}  {d['seq_acc']:.5f}  {d['n']}"
         )
         i = self.initial
+        val = f", validation {i['val_commands']:.4f}" if "val_commands" in i else ""
         lines.append(
-            f"initial sub-task from the command alone: train {i['train_commands']:.4f}, "
+            f"initial sub-task from the command alone: train {i['train_commands']:.4f}{val}, "
             f"held-out {i['heldout_commands']:.4f}"
         )
         for pair in self.confusable[:12]:
@@ -299,15 +300,20 @@ def _initial(model: Distiller, data: Dataset, cfg: EvalConfig) -> dict[str, Any]
     truth = data.walk.run(data.command_task, events)[1][:, 0]
     correct = pred == truth
     held = data.command_heldout
+    val = np.zeros_like(held) if data.command_val is None else data.command_val
+    train = ~held & ~val
     misses = [
         {"task": data.task_ids[data.command_task[c]], "command": data.command_texts[c]}
         for c in np.flatnonzero(~correct)
     ]
-    return {
-        "train_commands": float(correct[~held].mean()) if (~held).any() else 1.0,
+    scores = {
+        "train_commands": float(correct[train].mean()) if train.any() else 1.0,
         "heldout_commands": float(correct[held].mean()) if held.any() else 1.0,
         "misses": misses,
     }
+    if val.any():
+        scores["val_commands"] = float(correct[val].mean())
+    return scores
 
 
 def _confusable(data: Dataset, test: dict | None, threshold: float) -> list[dict[str, Any]]:

@@ -248,3 +248,66 @@ def test_walk_tables_follow_each_dfa(machines, seed):
                 full.append(q)
             assert list(trace) == full
             assert dfa.run(kept)[-1] == trace[-1]
+
+
+def _many_commands(n: int) -> list[TaskSpec]:
+    """The two test tasks with ``n`` training commands each."""
+    return [
+        dataclasses.replace(spec, commands=tuple(f"{spec.commands[0]} ({i})" for i in range(n)))
+        for spec in TASKS
+    ]
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    k=st.integers(1, 3),
+    extra=st.integers(0, 3),
+    seed=st.integers(0, 2**16),
+)
+def test_validation_paraphrases_are_apart_from_training(k, extra, seed):
+    """The val split is paired with each task's validation paraphrases only, training rows
+    and every training-command table never with them; the walks, their ground truth and
+    the splits are the ones the dataset has without them."""
+    specs = _many_commands(k + 2 + extra)
+    config = dataclasses.replace(CONFIG, seed=seed)
+    plain = build_dataset(specs, config, embedder=HashingEmbedder(dim=8))
+    apart = build_dataset(
+        specs, dataclasses.replace(config, val_paraphrases=k), embedder=HashingEmbedder(dim=8)
+    )
+    for name in ("events", "subtasks", "task", "split"):
+        assert np.array_equal(getattr(plain, name), getattr(apart, name)), name
+    assert plain.command_val is None and apart.command_val.sum() == k * len(specs)
+    for t, spec in enumerate(specs):
+        train, val = apart.train_commands(t), apart.val_commands(t)
+        assert len(val) == k and not set(train) & set(val)
+        assert apart.command_texts[train[0]] == spec.commands[0]  # the canonical one stays
+        texts = {apart.command_texts[i] for i in (*train, *val)}
+        assert texts == set(spec.commands)
+        rows = apart.task == t
+        val_rows = rows & (apart.split == 1)
+        assert set(apart.command[val_rows]) <= set(val)
+        assert set(apart.command[rows & np.isin(apart.split, (0, 2))]) == set(train)
+    assert not apart.command_heldout[apart.val_commands()].any()
+
+
+def test_validation_paraphrases_round_trip_and_are_checked(tmp_path):
+    specs = _many_commands(4)
+    data = build_dataset(
+        specs, dataclasses.replace(CONFIG, val_paraphrases=2), embedder=HashingEmbedder(dim=8)
+    )
+    save_dataset(data, tmp_path / "apart")
+    again = load_dataset(tmp_path / "apart")
+    assert np.array_equal(again.command_val, data.command_val)
+    assert [t["n_val_paraphrases"] for t in again.manifest["tasks"]] == [2, 2]
+    assert [t["n_commands"] for t in again.manifest["tasks"]] == [2, 2]
+    plain = build_dataset(specs, CONFIG, embedder=HashingEmbedder(dim=8))
+    save_dataset(plain, tmp_path / "plain")
+    assert load_dataset(tmp_path / "plain").command_val is None
+    with pytest.raises(DatasetError, match="task 'flag' has 4 commands: val_paraphrases=3"):
+        build_dataset(
+            specs, dataclasses.replace(CONFIG, val_paraphrases=3), embedder=HashingEmbedder(dim=8)
+        )
+    with pytest.raises(DatasetError, match="val_paraphrases must be an int >= 0"):
+        build_dataset(
+            specs, dataclasses.replace(CONFIG, val_paraphrases=-1), embedder=HashingEmbedder(dim=8)
+        )

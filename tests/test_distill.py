@@ -171,29 +171,32 @@ def test_plot_and_cli(tmp_path, data, trained):
 
 
 def test_dataset_build_cli(tmp_path, capsys):
-    code = main(
-        [
-            "dataset",
-            "build",
-            "--embedder",
-            "hashing",
-            "--cache",
-            "",
-            "--sequences",
-            "10",
-            "--length",
-            "5",
-            "--heldout",
-            "2",
-            "-o",
-            str(tmp_path / "d"),
-            "--no-progress",
-            "--json",
-        ]
-    )
+    args = [
+        "dataset",
+        "build",
+        "--embedder",
+        "hashing",
+        "--cache",
+        "",
+        "--sequences",
+        "10",
+        "--length",
+        "5",
+        "--heldout",
+        "2",
+        "--no-progress",
+        "-o",
+        str(tmp_path / "d"),
+        "--json",
+    ]
+    code = main(args)
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert out["tasks"] >= 17 and out["counts"]["heldout"] == 2 * out["tasks"]
+    assert out["val_paraphrases"] == 0
+    apart = [*args[:-3], "--val-paraphrases", "3", "-o", str(tmp_path / "v"), "--json"]
+    assert main(apart) == 0
+    assert json.loads(capsys.readouterr().out)["val_paraphrases"] == 3 * out["tasks"]
     assert main(["dataset", "build", "--library", "nonsense"]) == 2
 
 
@@ -1262,3 +1265,30 @@ def test_a_step_command_pool_trains_every_command_to_100_percent(data, trained):
     report = evaluate(pooled.model, data, EvalConfig(long_factors=(3,), threads=1))
     assert report.splits["test"]["seq_acc"] == 1.0
     assert report.initial["train_commands"] == 1.0
+
+
+def test_validation_paraphrases_judge_early_stopping_and_never_train():
+    """With validation paraphrases the early-stopping batch is paired with them, every
+    training-command table leaves them out, and the report scores them apart."""
+    from teamdfa.extract.distill import _command_table, _validation_batches
+
+    specs = [
+        dataclasses.replace(s, commands=(*s.commands, f"{s.commands[0]}, please", f"go: {s.id}"))
+        for s in TASKS
+    ]
+    config = DatasetConfig(
+        sequences_per_task=40, length=8, heldout_per_task=6, seed=1, val_paraphrases=1
+    )
+    data = build_dataset(specs, config, embedder=HashingEmbedder(dim=16))
+    cfg = dataclasses.replace(FAST, steps=20, eval_every=10)
+    val_commands = data.val_commands()
+    assert len(val_commands) == len(specs)
+    batches = _validation_batches(cfg, data)
+    assert set(batches["val"][2]) <= set(val_commands)
+    assert not set(batches["val_long"][2]) & set(val_commands)  # long walks: training ones
+    table, counts = _command_table(data)
+    used = {int(table[t, i]) for t in range(data.n_tasks) for i in range(counts[t])}
+    assert used == set(data.train_commands()) and not used & set(val_commands)
+    model = train(cfg, data, model_config=model_config_for(data, **SHAPE)).model
+    report = evaluate(model, data, EvalConfig(long_factors=(2,), long_per_task=2))
+    assert "val_commands" in report.initial and report.splits["val"]["n"] == 4 * len(specs)
