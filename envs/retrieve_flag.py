@@ -13,7 +13,10 @@ sends every carried flag back to its place: scheduled (``flag_lost_steps``), ran
 (``flag_lost_prob`` per step) or injected (:meth:`RetrieveFlag.inject_flag_lost`).
 
 Events (per robot): ``"<Colour>"`` when it comes within ``pick_radius`` of that
-flag (wherever the flag is: at its place or with a teammate), ``"Switch"`` when it
+flag (wherever the flag is: at its place or with a teammate; a carried flag sits at its
+carrier's centre, so with the default 0.2 m a teammate's centre would have to come closer
+than the safety filter's 2 robot radii plus clearance allow: behind the filter only the
+carrier sees a carried flag, and teammates learn of it from the carrier), ``"Switch"`` when it
 delivers a flag, or enters the switch region (or, inside it, finds a flag lying
 there) once a flag was delivered, ``"Flag lost"`` (every robot of the copy, in the
 step of the disruption), ``"Goal"``, ``"No event"``. Sub-tasks: ``"find <Colour>"``
