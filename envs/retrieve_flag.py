@@ -81,6 +81,13 @@ class RetrieveFlagConfig(ArenaConfig):
     """Episode steps at which carried flags are lost (scheduled disruptions)."""
     flag_lost_prob: float = 0.0
     """Per-step probability that carried flags are lost (random disruptions)."""
+    switch_reward: str = "own"
+    """The ``go to switch`` sub-task's reward for a robot that carries no task flag while a
+    teammate carries one: ``"own"``, its own distance to the switch and entering it (every
+    robot runs for the switch); ``"team"``, the carrier's distance and the delivery (it
+    gains only what the carrier gains, so a crowd at the switch that keeps the carrier
+    out earns nothing). Otherwise, and for the carrier, both are the own distance. The
+    shaping of a robot whose measure changes in a step is zero in that step."""
 
     def validate(self) -> None:
         """Raise :class:`EnvConfigError` naming the first invalid field."""
@@ -113,6 +120,10 @@ class RetrieveFlagConfig(ArenaConfig):
             if isinstance(step, bool) or not isinstance(step, int) or step < 1:
                 raise EnvConfigError(f"flag_lost_steps entry {step!r} must be an int >= 1")
         _check_probability(self, "flag_lost_prob")
+        if self.switch_reward not in ("own", "team"):
+            raise EnvConfigError(
+                f"switch_reward must be 'own' or 'team', got {self.switch_reward!r}"
+            )
 
 
 class RetrieveFlag(Scenario):
@@ -178,6 +189,9 @@ class RetrieveFlag(Scenario):
         self._at_switch = np.zeros((E, N), dtype=bool)
         self._switch_on = np.zeros(E, dtype=bool)
         self._switch_entered = np.zeros((E, N), dtype=bool)
+        self._delivered_now = np.zeros(E, dtype=bool)
+        self._escorting = np.zeros((E, N), dtype=bool)  # measured by the carrier (team)
+        self._was_escorting = np.zeros((E, N), dtype=bool)  # ... before the last step
         self._in_goal = np.zeros((E, N), dtype=bool)
         self._task = np.array([cfg.flags.index(f) for f in cfg.task_flags])
         self._is_task = np.isin(np.arange(F), self._task)
@@ -390,6 +404,7 @@ class RetrieveFlag(Scenario):
         # The "go to switch" sub-task is done on entering the switch region, with or
         # without a flag (the "Switch" event needs a delivery).
         self._switch_entered = entered
+        self._delivered_now = delivered_by.any(axis=1)
         self._at_switch = at_switch
         self._switch_on = switch_on
         lost = self._inject.copy()
@@ -457,13 +472,35 @@ class RetrieveFlag(Scenario):
         outside = self.physics.pos[..., 0] < self.wall_x
         via_door = self.point_dist[..., F + 1] + self._goal_tail
         phi[..., F + 1] = np.where(outside, via_door, self._goal_dist)
+        if self.config.switch_reward == "team":
+            self._team_switch_potential(phi[..., F])
         return phi
+
+    def _team_switch_potential(self, switch: np.ndarray) -> None:
+        """``switch_reward="team"``: robots without a task flag while a teammate carries one
+        take the nearest carrier's distance to the switch (in place, ``(E, N)``)."""
+        F, N = len(self.config.flags), self.n_agents
+        carried = (self.flag_state == FLAG_CARRIED) & self._is_task  # (E, F)
+        carrying = np.zeros((self.n_envs, N), dtype=bool)
+        e, f = np.nonzero(carried)
+        carrying[e, self.flag_carrier[e, f]] = True
+        distance = self.point_dist[..., F]
+        nearest = np.where(carrying, distance, np.inf).min(axis=1)  # inf: nobody carries
+        escorting = ~carrying & np.isfinite(nearest)[:, None]
+        changed = escorting != self._escorting
+        np.copyto(switch, np.broadcast_to(nearest[:, None], switch.shape), where=escorting)
+        if changed.any():  # a new measure: no shaping across the switch of measures
+            self._phi[..., F][changed] = switch[changed]
+        self._was_escorting, self._escorting = self._escorting, escorting
 
     def _reached(self):
         F = len(self.config.flags)
         flags = self.events[..., :F]
         goal = self.events[..., F + 2 : F + 3]
-        return np.concatenate([flags, self._switch_entered[..., None], goal], axis=-1)
+        switch = self._switch_entered
+        if self.config.switch_reward == "team":  # an escort's goal is the delivery
+            switch = np.where(self._was_escorting, self._delivered_now[:, None], switch)
+        return np.concatenate([flags, switch[..., None], goal], axis=-1)
 
     def _progress(self):
         if len(self._task) == 1:  # milestones picked, delivered: the flag state itself

@@ -891,6 +891,43 @@ def test_retrieve_flag_vectorized_bookkeeping_matches_per_flag_reference():
                 assert carrying == float(s == FLAG_CARRIED and r == i)
 
 
+def test_team_switch_reward_pays_escorts_for_the_carriers_progress_only():
+    """``switch_reward="team"``: while robot 0 carries the task flag to the switch, a
+    teammate that runs there too and one that stands still both earn exactly the
+    carrier's shaping, nothing for entering the switch first, and the delivery's bonus;
+    ``"own"`` pays the runner its own approach."""
+    runs = {}
+    for mode in ("own", "team"):
+        core = make_scenario(
+            "retrieve_flag", n_envs=1, seed=3, n_robots=3, task_flags=("Red",),
+            switch_reward=mode,
+        )  # fmt: skip
+        F = len(core.config.flags)
+        core.stage_flags([0], np.array([[FLAG_CARRIED, 0, 0, 0]]), np.zeros((1, F), int))
+        column = core.subtasks.index("go to switch")
+        rewards, delivered = [], None
+        for k in range(400):
+            toward = core.switch_pos[0] - core.pos[0]
+            action = np.zeros((1, 3, 2))
+            action[0, :2] = toward[:2] / np.linalg.norm(toward[:2], axis=1, keepdims=True)
+            core.step(action, autoreset=False)
+            rewards.append(core.subtask_rewards()[0, :, column].copy())
+            if core.flag_state[0, 0] == FLAG_DELIVERED:
+                delivered = k
+                break
+        assert delivered is not None
+        runs[mode] = np.array(rewards)
+    team, own = runs["team"], runs["own"]
+    before = slice(0, len(team) - 1)
+    np.testing.assert_allclose(team[before, 1], team[before, 0], atol=1e-12)
+    np.testing.assert_allclose(team[before, 2], team[before, 0], atol=1e-12)
+    assert team[-1, 1] == team[-1, 2] == 1.0  # the delivery: no shaping across measures
+    assert own[before, 2] == pytest.approx(0.0, abs=1e-9)  # standing still earns nothing
+    assert own[:, 1].sum() > 1.0  # the runner is paid its own approach and entry
+    with pytest.raises(EnvConfigError, match="switch_reward must be 'own' or 'team'"):
+        make_scenario("retrieve_flag", n_envs=1, switch_reward="crowd")
+
+
 def test_autoreset_returns_final_obs_and_fresh_episode():
     core = make_scenario("multi_room", n_envs=3, seed=0, max_steps=5)
     for _ in range(4):
