@@ -890,9 +890,11 @@ class SafetyFilter:
 
         Returns the outcome (iterations and solver time summed over the solves), the entry
         values of the last solve and the number of repeats. A solution of the slots' QP that
-        meets every face is the optimum of the whole polygon's (its feasible set is a subset
-        of the slots' one). The repeats are capped at ``_SLOT_ROUNDS``; a solution that still
-        crosses a face is clipped into the polygon and judged by the next-step check.
+        meets every face is the optimum of the whole polygon's QP too, whose feasible set
+        lies inside the slots' one. The most crossed face is the one whose normal is nearest
+        the solution's direction, so each repeat takes it in; the repeats are capped at
+        ``_SLOT_ROUNDS``, and a solution that still crosses a face is clipped into the
+        polygon and judged by the next-step check.
         """
         outcome = self._qp.solve(values, -u_nom.ravel(), lower, upper)
         if self._slot_axes is None:
