@@ -192,7 +192,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 # ---------------------------------------------------------------------- handlers
 def _dataset_build(args: argparse.Namespace) -> int:
-    from teamdfa.verify.cli import CommandError, emit
+    from teamdfa.verify.cli import CommandError, emit, progress_bar
 
     from .dataset import DatasetConfig, build_dataset, save_dataset, task_specs_from_library
 
@@ -211,7 +211,7 @@ def _dataset_build(args: argparse.Namespace) -> int:
         **{k: v for k, v in overrides.items() if v is not None}, token_embeddings=args.tokens
     )
     embedder = _embedder(args.embedder, args.cache)
-    bar = _bar("dataset", len(tasks), enabled=not args.no_progress)
+    bar = progress_bar("dataset", len(tasks), enabled=not args.no_progress)
     try:
         data = build_dataset(
             task_specs_from_library(tasks),
@@ -469,37 +469,3 @@ def _stop_reason(result) -> str:
     if result.interrupted:
         return "interrupted; continue with --resume"
     return "time limit" if result.steps < result.max_steps else "step limit"
-
-
-class _NoBar:
-    def update(self, done: int) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _bar(label: str, total: int, *, enabled: bool):
-    if not enabled:
-        return _NoBar()
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-    progress = Progress(
-        label,
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        console=Console(stderr=True),
-    )
-    progress.start()
-    task = progress.add_task(label, total=total)
-
-    class Bar:
-        def update(self, done: int) -> None:
-            progress.update(task, completed=done)
-
-        def close(self) -> None:
-            progress.stop()
-
-    return Bar()

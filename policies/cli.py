@@ -102,6 +102,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "the task automaton says is fatal (enforced by the safety filter)",
     )
     _add_set(evaluate, "scenario settings over the checkpoint's, e.g. event_trigger=level")
+    evaluate.add_argument("--no-progress", action="store_true")
     evaluate.set_defaults(handler=_eval)
 
     rollout = subparsers.add_parser("rollout", help="run a policy from a natural-language command")
@@ -283,7 +284,7 @@ def _train_seeds(args: argparse.Namespace, cfg) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from teamdfa.verify.cli import emit
+    from teamdfa.verify.cli import emit, progress_bar
 
     from .evaluate import (
         REPORTS,
@@ -318,7 +319,19 @@ def _eval(args: argparse.Namespace) -> int:
     reports, markdowns = {}, []
     for label, item in zip(labels, loaded, strict=True):
         folder = output if len(loaded) == 1 else output / label
-        reports[label] = REPORTS[scenario](item, **kwargs)
+        bars = []
+
+        def progress(done: int, total: int, label: str = label, bars: list = bars) -> None:
+            if not bars:
+                quiet = args.no_progress or args.json
+                bars.append(progress_bar(f"eval {label}", total, enabled=not quiet))
+            bars[0].update(done)
+
+        try:
+            reports[label] = REPORTS[scenario](item, **kwargs, progress=progress)
+        finally:
+            for bar in bars:
+                bar.close()
         markdowns.append(write_report(reports[label], folder, scenario))
     runs = {
         label: c

@@ -35,7 +35,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -126,6 +126,7 @@ def evaluate_tasks(
     seed: int = 0,
     setting: str = "",
     shield: bool = False,
+    progress: Callable[[], None] | None = None,
 ) -> list[EvalRow]:
     """One :class:`EvalRow` per task: ``episodes`` episodes of the loaded checkpoint.
 
@@ -133,6 +134,7 @@ def evaluate_tasks(
     command of the room it starts in); the canonical command for a compiled GRU, which is
     exact on the canonical embeddings only. ``shield``: the :class:`TaskShield` too, where
     the filter is on and the task has a team automaton (the row's ``shield`` says).
+    ``progress()`` is called after each row.
     """
     cfg = loaded.config
     library = load_library()
@@ -197,6 +199,8 @@ def evaluate_tasks(
                 shield=shielded,
             )
         )
+        if progress is not None:
+            progress()
     return rows
 
 
@@ -338,12 +342,18 @@ class OracleRescue:
 
 
 def oracle_rows(
-    loaded, task_ids: Sequence[str], *, episodes: int = 20, max_steps: int = 800, seed: int = 0
+    loaded,
+    task_ids: Sequence[str],
+    *,
+    episodes: int = 20,
+    max_steps: int = 800,
+    seed: int = 0,
+    progress: Callable[[], None] | None = None,
 ) -> list[EvalRow]:
     """:class:`OracleRescue` in the episodes :func:`evaluate_tasks` runs (same scenario
     settings and seeds, safety filter on): one row per search-and-rescue family, setting
     ``"oracle"``. Success of a team that knows where the hidden targets are bounds what a
-    budget allows in this scenario's geometry."""
+    budget allows in this scenario's geometry. ``progress()`` is called after each row."""
     cfg = loaded.config
     library = load_library()
     rows = []
@@ -378,6 +388,8 @@ def oracle_rows(
                 aggregate="true state",
             )
         )
+        if progress is not None:
+            progress()
     return rows
 
 
@@ -404,103 +416,102 @@ def _robot_tasks(env, task_id: str, library) -> list[list[str]]:
 
 
 # ------------------------------------------------------------------ family reports
-def retrieve_flag_report(
-    loaded, *, episodes: int = 20, seed: int = 0, shield: bool = False
+#: Progress of a report: ``progress(rows done, rows in all)`` after each row.
+Progress = Callable[[int, int], None]
+
+#: One part of a report section: the row function, its task ids, its keyword arguments.
+_Part = tuple[Callable[..., list[EvalRow]], Sequence[str], dict]
+
+
+def _run_report(
+    loaded, sections: dict[str, list[_Part]], progress: Progress | None
 ) -> dict[str, list[EvalRow]]:
-    """Retrieve-the-flag tables (see the module docstring)."""
-    tasks = list(loaded.task_ids)
-    report = {
-        "success": evaluate_tasks(loaded, tasks, episodes=episodes, seed=seed, shield=shield),
-        "event_drop": evaluate_tasks(
-            loaded, tasks, episodes=episodes, event_drop=0.2, seed=seed, shield=shield
-        ),
-        "flag_lost": evaluate_tasks(
-            loaded,
-            tasks,
-            episodes=episodes,
-            seed=seed,
-            shield=shield,
-            env_overrides={"flag_lost_prob": 0.02},
-            setting="flag_lost_prob=0.02",
-        ),
-        "no_filter": evaluate_tasks(
-            loaded, tasks, episodes=episodes, safety=False, seed=seed, shield=shield
-        ),
-    }
-    if loaded.config.distiller is not None:  # a compiled GRU knows the canonical commands only
-        report["held_out"] = evaluate_tasks(
-            loaded, tasks, episodes=episodes, split="held_out", seed=seed, shield=shield
-        )
-    scaling = []
-    for n in (3, 6, 9, 12):
-        scaling += evaluate_tasks(
-            loaded,
-            tasks[:1],
-            episodes=episodes,
-            n_robots=n,
-            seed=seed,
-            shield=shield,
-            setting=f"N={n}",
-        )
-    report["scaling"] = scaling
+    """Run every part of every section in order (one row per task id), reporting progress."""
+    total = sum(len(tasks) for parts in sections.values() for _, tasks, _ in parts)
+    done = 0
+
+    def tick() -> None:
+        nonlocal done
+        done += 1
+        progress(done, total)
+
+    report = {}
+    for name, parts in sections.items():
+        rows: list[EvalRow] = []
+        for rows_of, tasks, kwargs in parts:
+            rows += rows_of(loaded, tasks, **kwargs, progress=None if progress is None else tick)
+        report[name] = rows
     return report
 
 
+def retrieve_flag_report(
+    loaded,
+    *,
+    episodes: int = 20,
+    seed: int = 0,
+    shield: bool = False,
+    progress: Progress | None = None,
+) -> dict[str, list[EvalRow]]:
+    """Retrieve-the-flag tables (see the module docstring)."""
+    tasks = list(loaded.task_ids)
+    common = {"episodes": episodes, "seed": seed, "shield": shield}
+    lost = {"env_overrides": {"flag_lost_prob": 0.02}, "setting": "flag_lost_prob=0.02"}
+    sections = {
+        "success": [(evaluate_tasks, tasks, common)],
+        "event_drop": [(evaluate_tasks, tasks, common | {"event_drop": 0.2})],
+        "flag_lost": [(evaluate_tasks, tasks, common | lost)],
+        "no_filter": [(evaluate_tasks, tasks, common | {"safety": False})],
+    }
+    if loaded.config.distiller is not None:  # a compiled GRU knows the canonical commands only
+        sections["held_out"] = [(evaluate_tasks, tasks, common | {"split": "held_out"})]
+    sections["scaling"] = [
+        (evaluate_tasks, tasks[:1], common | {"n_robots": n, "setting": f"N={n}"})
+        for n in (3, 6, 9, 12)
+    ]
+    return _run_report(loaded, sections, progress)
+
+
 def search_rescue_report(
-    loaded, *, episodes: int = 20, seed: int = 0, shield: bool = False
+    loaded,
+    *,
+    episodes: int = 20,
+    seed: int = 0,
+    shield: bool = False,
+    progress: Progress | None = None,
 ) -> dict[str, list[EvalRow]]:
     """Paper Tables I and II for the search-and-rescue families."""
     families = [f"sar/{f}" for f in SAR_FAMILIES]
-    return {
-        "table1_800": evaluate_tasks(
-            loaded, families, episodes=episodes, max_steps=800, seed=seed, shield=shield
-        ),
-        "table1_250": evaluate_tasks(
-            loaded, families, episodes=episodes, max_steps=250, seed=seed, shield=shield
-        ),
-        "table2_held_out": evaluate_tasks(
-            loaded,
-            families,
-            episodes=episodes,
-            max_steps=250,
-            split="held_out",
-            seed=seed,
-            shield=shield,
-        ),
-        "table2_event_drop": evaluate_tasks(
-            loaded,
-            families,
-            episodes=episodes,
-            max_steps=250,
-            event_drop=0.2,
-            seed=seed,
-            shield=shield,
-        ),
+    common = {"episodes": episodes, "seed": seed, "shield": shield}
+    short = common | {"max_steps": 250}
+    sections = {
+        "table1_800": [(evaluate_tasks, families, common | {"max_steps": 800})],
+        "table1_250": [(evaluate_tasks, families, short)],
+        "table2_held_out": [(evaluate_tasks, families, short | {"split": "held_out"})],
+        "table2_event_drop": [(evaluate_tasks, families, short | {"event_drop": 0.2})],
         # The ceiling of each budget in this geometry: a scripted team on the true state.
         "oracle": [
-            row
+            (oracle_rows, families, {"episodes": episodes, "max_steps": budget, "seed": seed})
             for budget in (800, 250)
-            for row in oracle_rows(loaded, families, episodes=episodes, max_steps=budget, seed=seed)
         ],
     }
+    return _run_report(loaded, sections, progress)
 
 
 def multi_room_report(
-    loaded, *, episodes: int = 500, seed: int = 0, shield: bool = False
+    loaded,
+    *,
+    episodes: int = 500,
+    seed: int = 0,
+    shield: bool = False,
+    progress: Progress | None = None,
 ) -> dict[str, list[EvalRow]]:
     """Success in each of the six initial configurations of the multi-room scenario."""
-    rows = []
-    for start in MULTI_ROOM_STARTS:
-        rows += evaluate_tasks(
-            loaded,
-            ["multi-room"],
-            episodes=episodes,
-            seed=seed,
-            shield=shield,
-            env_overrides={"start": start},
-            setting=start,
-        )
-    return {"configurations": rows}
+    common = {"episodes": episodes, "seed": seed, "shield": shield}
+    parts = [
+        (evaluate_tasks, ["multi-room"], common | {"env_overrides": {"start": s}, "setting": s})
+        for s in MULTI_ROOM_STARTS
+    ]
+    return _run_report(loaded, {"configurations": parts}, progress)
 
 
 REPORTS = {

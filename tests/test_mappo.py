@@ -261,6 +261,20 @@ def test_cli_eval_compares_methods_side_by_side(tmp_path, capsys):
     capsys.readouterr()
     assert main([*argv, "--set", "event_trigger=pulse"]) == 2
     assert "event_trigger must be 'edge' or 'level'" in capsys.readouterr().err
+    # A report counts its rows as it goes (the CLI's bar), with the same rows.
+    from teamdfa.policies.evaluate import multi_room_report
+    from teamdfa.policies.mappo import load_policy
+
+    loaded, calls = load_policy(runs[0]), []
+    counted = multi_room_report(loaded, episodes=1, progress=lambda *c: calls.append(c))
+    assert calls == [(k, 6) for k in range(1, 7)]
+    plain = multi_room_report(loaded, episodes=1)["configurations"]
+    assert [r.success for r in counted["configurations"]] == [r.success for r in plain]
+    capsys.readouterr()
+    assert main(["eval", runs[0], "--episodes", "1", "-o", str(report / "b")]) == 0
+    assert "eval ours" in capsys.readouterr().err
+    assert main(["eval", runs[0], "--episodes", "1", "-o", str(report / "q"), "--no-progress"]) == 0
+    assert "eval ours" not in capsys.readouterr().err
     assert main([*argv, "--set", "colour=red"]) == 2
 
 

@@ -82,6 +82,44 @@ def emit(args: argparse.Namespace, text: str | Callable[[], str], data: Any) -> 
         sys.stdout.write((text() if callable(text) else text).rstrip("\n") + "\n")
 
 
+class _NoBar:
+    def update(self, done: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def progress_bar(label: str, total: int, *, enabled: bool = True):
+    """A bar on stderr with done / total and the time left; ``update(done)``, ``close()``.
+
+    ``enabled=False`` (``--no-progress``, ``--json``) gives one that does nothing.
+    """
+    if not enabled:
+        return _NoBar()
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    progress = Progress(
+        label,
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+    )
+    progress.start()
+    task = progress.add_task(label, total=total)
+
+    class Bar:
+        def update(self, done: int) -> None:
+            progress.update(task, completed=done)
+
+        def close(self) -> None:
+            progress.stop()
+
+    return Bar()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="teamdfa",
