@@ -882,6 +882,25 @@ class SafetyFilter:
             self._slot_axes[which] = nearest[which]
         self._box_values = self._speed_axes[self._slot_axes].ravel()
 
+    def _take_in_crossed(self, x: np.ndarray, robots: np.ndarray) -> bool:
+        """Each of ``robots`` swaps the held face pair that ``x`` lies farthest inside for the
+        one it crosses most (whose normal is nearest ``x``'s direction), so the faces it
+        presses on stay: an optimum on a vertex needs both of its faces, and re-choosing
+        every slot from ``x``'s direction alone can alternate between the two sides of it.
+        Returns whether any slot changed."""
+        reach = np.abs(x[robots] @ self._speed_axes.T)  # (m, k)
+        crossed = reach.argmax(axis=1)
+        held = self._slot_axes[robots]
+        new = ~(held == crossed[:, None]).any(axis=1)
+        if not new.any():
+            return False
+        robots, crossed, held, reach = robots[new], crossed[new], held[new], reach[new]
+        slack = np.take_along_axis(reach, held, axis=1).argmin(axis=1)
+        held[np.arange(len(robots)), slack] = crossed
+        self._slot_axes[robots] = held
+        self._box_values = self._speed_axes[self._slot_axes].ravel()
+        return True
+
     def _solve_centralized(
         self, values: np.ndarray, lower: np.ndarray, upper: np.ndarray, u_nom: np.ndarray
     ):
@@ -891,10 +910,10 @@ class SafetyFilter:
         Returns the outcome (iterations and solver time summed over the solves), the entry
         values of the last solve and the number of repeats. A solution of the slots' QP that
         meets every face is the optimum of the whole polygon's QP too, whose feasible set
-        lies inside the slots' one. The most crossed face is the one whose normal is nearest
-        the solution's direction, so each repeat takes it in; the repeats are capped at
-        ``_SLOT_ROUNDS``, and a solution that still crosses a face is clipped into the
-        polygon and judged by the next-step check.
+        lies inside the slots' one. Each repeat takes the most crossed face in
+        (:meth:`_take_in_crossed`); the repeats are capped at ``_SLOT_ROUNDS``, and a
+        solution that still crosses a face is clipped into the polygon and judged by the
+        next-step check.
         """
         outcome = self._qp.solve(values, -u_nom.ravel(), lower, upper)
         if self._slot_axes is None:
@@ -906,9 +925,8 @@ class SafetyFilter:
             crossing = np.abs(x @ self._speed_axes.T).max(axis=1) > (
                 self._speed_bound + self._slot_tolerance
             )
-            if not crossing.any():
+            if not (crossing.any() and self._take_in_crossed(x, np.flatnonzero(crossing))):
                 break
-            self._choose_slots(x, crossing)
             values = values.copy()
             values[speed] = self._box_values
             outcome = self._qp.solve(values, -u_nom.ravel(), lower, upper)

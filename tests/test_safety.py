@@ -9,7 +9,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from teamdfa.policies import safety as safety_module
 from teamdfa.policies._safety_geometry import (
@@ -181,8 +181,20 @@ def test_osqp_agrees_with_cvxpy_reference(scene, mode, with_walls, speed):
     np.testing.assert_allclose(result.u, expected, atol=1e-3)
 
 
+#: A scene whose fifth step has its optimum on a vertex: re-choosing both slots from the
+#: solution's direction alternated between the vertex's two sides until the repeat cap.
+_VERTEX_SCENE = (
+    np.array(
+        [[0.59914288, -0.7361772], [0.61963182, 0.18320887], [0.2680478, 0.43103038],
+         [0.76979179, 0.35632896], [-0.4477126, 0.12929173], [-0.18934507, 0.2492337]]
+    ),
+    835208,
+)  # fmt: skip
+
+
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(scene=dense_scenes(max_robots=9, spread=0.8), slots=st.sampled_from([2, 3]))
+@example(scene=_VERTEX_SCENE, slots=2)
 def test_speed_slots_give_the_whole_polygons_answer(scene, slots):
     """Centralized 16-gon with a few face pairs per robot as rows: nominal commands turn to a
     new random direction every step, so the slots (chosen from the last command) often miss
