@@ -146,7 +146,7 @@ class SafetyConfig:
     ``v_max`` in every direction (8: 92.4%, 16: 98.1%) for ``sides / 2`` rows per robot."""
     speed_slots: int | None = 2
     """Centralized ``"polygon"``: velocity rows per robot in the OSQP problem (>= 2; ``None``
-    or ``>= speed_sides / 2``: every face pair). Each step a robot's slots hold the face pairs
+    or ``>= speed_sides / 2``: every face pair). At each solve a robot's slots hold the face pairs
     nearest its previous command's direction (its nominal one's after a stop); a solution
     that leaves the polygon is solved again with the faces it crosses, until none is
     crossed, so the answer is the whole polygon's. A 16-gon's 8 rows per robot were 80% of
@@ -416,8 +416,6 @@ class SafetyFilter:
             u, solved = self._clip(u_nom), True
         else:
             if self.config.mode == "centralized":
-                if self._slot_axes is not None:
-                    self._choose_slots(self._slot_reference(u_nom))
                 rows, rebuilt = self._centralized_rows(pairs, wall_slots, disc_slots)
             else:
                 obstacles = _join_slots((wall_slots, disc_slots))
@@ -428,8 +426,12 @@ class SafetyFilter:
                 # meets every row: it is the exact optimum, no solve (and no solver error).
                 u, solved = nominal, True
             elif rows.centralized:
+                values = rows.values
+                if self._slot_axes is not None:  # only a solve reads the slots
+                    self._choose_slots(self._slot_reference(u_nom))
+                    values = self._with_slot_entries(values)
                 outcome, values, n_resolves = self._solve_centralized(
-                    rows.values, self._lower, rows.upper, u_nom
+                    values, self._lower, rows.upper, u_nom
                 )
                 rows = replace(rows, values=values)
                 # Within OSQP's tolerance of the velocity set: put it inside exactly (the
@@ -865,9 +867,9 @@ class SafetyFilter:
         slow = np.einsum("rk,rk->r", last.u, last.u) < (0.5 * self._speed_bound) ** 2
         return np.where(slow[:, None], u_nom, last.u)
 
-    def _choose_slots(self, directions: np.ndarray, which: np.ndarray | None = None) -> None:
-        """Give robots (``which``, default all) the face pairs whose normals are nearest their
-        ``directions (n, 2)``: the faces a command in that direction reaches first.
+    def _choose_slots(self, directions: np.ndarray) -> None:
+        """Give each robot the face pairs whose normals are nearest its ``directions (n, 2)``
+        row: the faces a command in that direction reaches first.
 
         The axes lie at angles ``j pi / k`` (``k`` face pairs), so the ``S`` nearest to the
         angle ``t pi / k`` are the run of ``S`` consecutive ones centred on ``t``, modulo
@@ -875,12 +877,14 @@ class SafetyFilter:
         k, per = len(self._speed_axes), self._speed_per_robot
         turns = np.arctan2(directions[:, 1], directions[:, 0]) * (k / math.pi)
         first = np.floor(turns - 0.5 * (per - 1) + 0.5).astype(np.intp)
-        nearest = (first[:, None] + self._slot_offsets) % k
-        if which is None:
-            self._slot_axes = nearest
-        else:
-            self._slot_axes[which] = nearest[which]
+        self._slot_axes = (first[:, None] + self._slot_offsets) % k
         self._box_values = self._speed_axes[self._slot_axes].ravel()
+
+    def _with_slot_entries(self, values: np.ndarray) -> np.ndarray:
+        """A copy of the pattern's entry ``values`` whose velocity rows are the slots' now."""
+        values = values.copy()
+        values[len(values) - len(self._box_values) :] = self._box_values
+        return values
 
     def _take_in_crossed(self, x: np.ndarray, robots: np.ndarray) -> bool:
         """Each of ``robots`` swaps the held face pair that ``x`` lies farthest inside for the
@@ -919,7 +923,6 @@ class SafetyFilter:
         if self._slot_axes is None:
             return outcome, values, 0
         iterations, solver_time, rounds = outcome.iterations, outcome.solver_time_s, 0
-        speed = slice(len(values) - len(self._box_values), len(values))
         while outcome.solved and rounds < _SLOT_ROUNDS:
             x = outcome.x.reshape(self.n_robots, 2)
             crossing = np.abs(x @ self._speed_axes.T).max(axis=1) > (
@@ -927,8 +930,7 @@ class SafetyFilter:
             )
             if not (crossing.any() and self._take_in_crossed(x, np.flatnonzero(crossing))):
                 break
-            values = values.copy()
-            values[speed] = self._box_values
+            values = self._with_slot_entries(values)
             outcome = self._qp.solve(values, -u_nom.ravel(), lower, upper)
             iterations += outcome.iterations
             solver_time += outcome.solver_time_s
