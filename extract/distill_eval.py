@@ -45,6 +45,9 @@ __all__ = ["EvalConfig", "EvalReport", "evaluate", "plot_rollouts", "predict", "
 #: otherwise ask for tens of GB at once.
 _LOGIT_BUDGET = 1 << 26
 
+#: Commands whose similarities to all the others :func:`_confusable` holds at once.
+_SIMILARITY_ROWS = 1024
+
 
 def rows_per_pass(model: Distiller, steps: int, batch_size: int = 1024) -> int:
     """Rows of ``steps`` steps one forward pass may take within the logit budget (at
@@ -320,13 +323,17 @@ def _confusable(data: Dataset, test: dict | None, threshold: float) -> list[dict
     vectors = data.command_embeddings / np.maximum(
         np.linalg.norm(data.command_embeddings, axis=1, keepdims=True), 1e-12
     )
-    similarity = vectors @ vectors.T
     owner = data.command_task
     pairs: dict[tuple[int, int], float] = {}
-    for a, b in zip(*np.nonzero(similarity >= threshold), strict=True):
-        if owner[a] < owner[b]:
-            key = (int(owner[a]), int(owner[b]))
-            pairs[key] = max(pairs.get(key, -1.0), float(similarity[a, b]))
+    # _SIMILARITY_ROWS commands against all at a time: the whole matrix of a 1,000-task
+    # library's 26,000 commands would be 2.7 GB
+    for lo in range(0, len(vectors), _SIMILARITY_ROWS):
+        similarity = vectors[lo : lo + _SIMILARITY_ROWS] @ vectors.T
+        a, b = np.nonzero(similarity >= threshold)
+        across = owner[a + lo] < owner[b]
+        for i, j in zip(a[across], b[across], strict=True):
+            key = (int(owner[i + lo]), int(owner[j]))
+            pairs[key] = max(pairs.get(key, -1.0), float(similarity[i, j]))
     per_task = (test or {}).get("per_task", {})
     out = []
     for (a, b), cosine in sorted(pairs.items(), key=lambda item: -item[1]):

@@ -58,6 +58,10 @@ COMMAND_ENCODERS = ("mlp", "tokens", "attention")
 #: Longest command the ``"attention"`` encoder's position table covers (MiniLM reads 256).
 MAX_TOKENS = 512
 
+#: Most commands one pass of the token encoder reads: every command of a 1,000-task
+#: table at once (20,000 x 126 tokens, float32 copies and attention scores) took 11 GB.
+TOKEN_PASS = 512
+
 
 def round_to_grid(hidden: torch.Tensor, levels: int) -> torch.Tensor:
     """``round(levels * hidden) / levels`` (half to even), the quantized state of
@@ -184,12 +188,29 @@ class Distiller(nn.Module):
                     "token_mask"
                 )
             if rows is None:
-                pooled = self.pool_tokens(tokens, token_mask)
+                pooled = self._pool_in_passes(tokens, token_mask, None)
             else:
                 distinct, inverse = torch.unique(rows, return_inverse=True)
-                pooled = self.pool_tokens(tokens[distinct], token_mask[distinct])[inverse]
+                pooled = self._pool_in_passes(tokens, token_mask, distinct)[inverse]
             features = torch.cat([command, pooled], dim=-1)
         return self.command_mlp(features)
+
+    def _pool_in_passes(
+        self, tokens: torch.Tensor, token_mask: torch.Tensor, index: torch.Tensor | None
+    ) -> torch.Tensor:
+        """:meth:`pool_tokens` of the table rows ``index`` (all rows if None), at most
+        :data:`TOKEN_PASS` commands at a time (each command's features depend on its own
+        tokens only)."""
+        n = len(tokens) if index is None else len(index)
+        if n <= TOKEN_PASS:  # one pass (and no loop in a traced graph)
+            if index is None:
+                return self.pool_tokens(tokens, token_mask)
+            return self.pool_tokens(tokens[index], token_mask[index])
+        parts = []
+        for lo in range(0, n, TOKEN_PASS):
+            rows = slice(lo, lo + TOKEN_PASS) if index is None else index[lo : lo + TOKEN_PASS]
+            parts.append(self.pool_tokens(tokens[rows], token_mask[rows]))
+        return torch.cat(parts)
 
     def pool_tokens(self, tokens: torch.Tensor, token_mask: torch.Tensor) -> torch.Tensor:
         """The token encoder's order-aware features: ``tokens (B, T, embed_dim)``,

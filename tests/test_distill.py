@@ -325,6 +325,66 @@ def test_token_encoder_ignores_padding(padding, encoder):
 
 
 @pytest.mark.parametrize("encoder", ["tokens", "attention"])
+def test_token_encoder_in_passes_matches_one_pass(monkeypatch, encoder):
+    """A table larger than one pass (`TOKEN_PASS` commands) encodes in passes, with and
+    without `rows=`, to what one pass gives, gradients included: a 1,000-task table read
+    at once took 11 GB."""
+    from teamdfa.extract import model as model_module
+
+    model = _token_model(encoder=encoder)
+    rng = np.random.default_rng(3)
+    lengths = rng.integers(1, 8, size=11)
+    tokens = torch.as_tensor(rng.standard_normal((11, 8, 6)))
+    mask = torch.as_tensor(np.arange(8)[None] < lengths[:, None])
+    command = torch.as_tensor(rng.standard_normal((11, 6)))
+    rows = torch.as_tensor([4, 0, 10, 4, 7, 2, 2, 9, 1, 3, 5, 6, 8, 0])
+
+    def encode():
+        model.zero_grad()
+        whole = model.encode_command(command, tokens, mask)
+        picked = model.encode_command(command[rows], tokens, mask, rows=rows)
+        (whole.sum() + picked.square().sum()).backward()
+        return whole, picked, [p.grad.clone() for p in model.token_projection.parameters()]
+
+    once = encode()
+    monkeypatch.setattr(model_module, "TOKEN_PASS", 3)
+    passes = encode()
+    for a, b in zip(once[:2] + tuple(once[2]), passes[:2] + tuple(passes[2]), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_confusable_pairs_in_blocks_match_the_whole_matrix(monkeypatch):
+    """`_confusable` compares commands a block of rows at a time (the whole matrix of a
+    1,000-task library is 2.7 GB) and finds the same task pairs and cosines."""
+    import types
+
+    from teamdfa.extract import distill_eval
+
+    rng = np.random.default_rng(0)
+    centers = rng.standard_normal((6, 8))
+    owner = np.repeat(np.arange(6), 5)
+    vectors = centers[owner] + 0.02 * rng.standard_normal((30, 8))
+    vectors[7] = vectors[21] + 1e-3  # task 1 and task 4 share a command
+    data = types.SimpleNamespace(
+        command_embeddings=vectors, command_task=owner, task_ids=[f"t{i}" for i in range(6)]
+    )
+    unit = vectors / np.linalg.norm(vectors, axis=1, keepdims=True)
+    similarity = unit @ unit.T
+    expected = {}
+    for a in range(30):
+        for b in range(30):
+            if owner[a] < owner[b] and similarity[a, b] >= 0.98:
+                key = (f"t{owner[a]}", f"t{owner[b]}")
+                expected[key] = max(expected.get(key, -1.0), similarity[a, b])
+    assert ("t1", "t4") in expected
+    for rows in (1024, 4, 1):
+        monkeypatch.setattr(distill_eval, "_SIMILARITY_ROWS", rows)
+        got = {p["tasks"]: p["max_cosine"] for p in distill_eval._confusable(data, None, 0.98)}
+        assert got.keys() == expected.keys()
+        assert all(abs(got[k] - expected[k]) < 1e-12 for k in got)
+
+
+@pytest.mark.parametrize("encoder", ["tokens", "attention"])
 def test_token_encoders_read_word_order(encoder):
     """Two commands with the same tokens in another order encode apart (a pooled sentence
     embedding nearly cannot tell "red then blue" from "blue then red")."""
