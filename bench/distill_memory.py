@@ -12,7 +12,7 @@ process's own baseline, ``ru_maxrss``), on a synthetic float16 token table shape
   ``ours``: 1,024 rows against all at a time; the peer ``whole-matrix``: the N x N
   similarities at once.
 
-The ratio is the peer's extra memory over ours. Both variants must give the same result
+The ratio is the peer's extra memory over ours (each at least 10 MB). Both variants must give the same result
 (a checksum of the features, the pairs found): a row whose result differs is an error.
 
     python bench/distill_memory.py            # N = 20,000 commands (a minute, 14 GB)
@@ -146,7 +146,8 @@ def run(argv: list[str] | None = None) -> list[dict]:
             rows.append({"kind": kind, "variant": variant, "commands": n, "extra_gb": extra,
                          "peak_gb": m["peak_gb"], "s": m["s"]})  # fmt: skip
         ours_row, peer_row = rows[-2], rows[-1]
-        ours_row["ratio"] = peer_row["extra_gb"] / max(ours_row["extra_gb"], 1e-3)
+        # below 10 MB the peaks are page noise: both floored there (tiny N gives 1.0)
+        ours_row["ratio"] = max(peer_row["extra_gb"], 0.01) / max(ours_row["extra_gb"], 0.01)
         peer_row["ratio"] = 1.0
     if args.json:
         print(json.dumps(rows, indent=2))
