@@ -1,7 +1,8 @@
 """Benchmark the distiller's memory at the 1,000-task scale: encoding and comparing commands.
 
-Two measurements, each variant in a fresh subprocess (peak resident memory above the
-process's own baseline, ``ru_maxrss``), on a synthetic float16 token table shaped like a
+Two measurements, each variant in a fresh subprocess that builds its inputs first and
+then measures the call alone (its time, and its peak resident memory, ``ru_maxrss``,
+above what was resident before it), on a synthetic float16 token table shaped like a
 ``procedural:1000`` dataset's (N commands x 126 MiniLM tokens x 384):
 
 * ``encode``: the attention command encoder over every command of the table, as the
@@ -12,8 +13,9 @@ process's own baseline, ``ru_maxrss``), on a synthetic float16 token table shape
   ``ours``: 1,024 rows against all at a time; the peer ``whole-matrix``: the N x N
   similarities at once.
 
-The ratio is the peer's extra memory over ours (each at least 10 MB). Both variants must give the same result
-(a checksum of the features, the pairs found): a row whose result differs is an error.
+The ratio is the peer's extra memory over ours (each at least 10 MB). Both variants must
+give the same result (a checksum of the features, the pairs found): a run whose results
+differ is an error.
 
     python bench/distill_memory.py            # N = 20,000 commands (a minute, 14 GB)
     python bench/distill_memory.py --quick    # N = 1,200 (seconds)
@@ -38,8 +40,8 @@ TOKENS, DIM = 126, 384
 def _table(n: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     tokens = torch.empty((n, TOKENS, DIM), dtype=torch.float16)
-    for lo in range(0, n, 1000):
-        size = min(1000, n - lo)
+    for lo in range(0, n, 100):  # small float32 chunks: little transient memory
+        size = min(100, n - lo)
         tokens[lo : lo + size] = torch.from_numpy(
             rng.standard_normal((size, TOKENS, DIM), dtype=np.float32)
         )
@@ -49,7 +51,8 @@ def _table(n: int, seed: int = 0):
     return commands, tokens, mask
 
 
-def _encode(n: int, variant: str) -> tuple[float, float]:
+def _encode(n: int, variant: str):
+    """The inputs built; returns the call to measure (its result: a feature checksum)."""
     from teamdfa.extract import model as model_module
     from teamdfa.extract.model import Distiller, DistillerConfig
 
@@ -64,12 +67,17 @@ def _encode(n: int, variant: str) -> tuple[float, float]:
     model = Distiller(config).eval()
     commands, tokens, mask = _table(n)
     rows = torch.arange(n)
-    with torch.no_grad():
-        out = model.encode_command(commands, tokens, mask, rows=rows)
-    return float(out.double().sum()), 0.0
+
+    def call():
+        with torch.no_grad():
+            out = model.encode_command(commands, tokens, mask, rows=rows)
+        return (float(out.double().sum()),)
+
+    return call
 
 
-def _similar(n: int, variant: str) -> tuple[float, float]:
+def _similar(n: int, variant: str):
+    """The inputs built; returns the call to measure (its result: pairs and cosine sum)."""
     from teamdfa.extract import distill_eval
 
     if variant == "whole-matrix":
@@ -83,29 +91,34 @@ def _similar(n: int, variant: str) -> tuple[float, float]:
     data = types.SimpleNamespace(
         command_embeddings=vectors, command_task=owner, task_ids=[f"t{i}" for i in range(tasks)]
     )
-    pairs = distill_eval._confusable(data, None, 0.98)
-    return float(len(pairs)), float(sum(p["max_cosine"] for p in pairs))
+
+    def call():
+        pairs = distill_eval._confusable(data, None, 0.98)
+        return float(len(pairs)), float(sum(p["max_cosine"] for p in pairs))
+
+    return call
+
+
+def _resident_bytes() -> int:
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * resource.getpagesize()
 
 
 def _child(kind: str, n: int, variant: str) -> dict:
+    """Build the inputs, then measure the call alone: its time and its peak above the
+    memory resident before it (inputs, model, imports)."""
     torch.set_num_threads(1)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    # the synthetic inputs are part of the baseline: build them, then measure the call
+    call = (_encode if kind == "encode" else _similar)(n, variant)
+    before = _resident_bytes()
     started = time.perf_counter()
-    result = (_encode if kind == "encode" else _similar)(n, variant)
+    result = call()
     seconds = time.perf_counter() - started
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return {"peak_gb": peak / 1e6, "baseline_gb": before / 1e6, "s": seconds, "result": result}
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+    return {"peak_gb": peak / 1e9, "extra_gb": max(0, peak - before) / 1e9, "s": seconds,
+            "result": result}  # fmt: skip
 
 
 VARIANTS = {"encode": ("ours", "one-pass"), "similar": ("ours", "whole-matrix")}
-
-
-def _inputs_gb(kind: str, n: int) -> float:
-    """Resident size of the synthetic inputs (so the extra memory is the call's)."""
-    if kind == "encode":
-        return n * (TOKENS * DIM * 2 + TOKENS + DIM * 4) / 1e9
-    return n * DIM * 4 * 2 / 1e9  # the vectors and their unit copy
 
 
 def run(argv: list[str] | None = None) -> list[dict]:
@@ -142,9 +155,8 @@ def run(argv: list[str] | None = None) -> list[dict]:
             )
         for variant in variants:
             m = measured[variant]
-            extra = max(0.0, m["peak_gb"] - m["baseline_gb"] - _inputs_gb(kind, n))
-            rows.append({"kind": kind, "variant": variant, "commands": n, "extra_gb": extra,
-                         "peak_gb": m["peak_gb"], "s": m["s"]})  # fmt: skip
+            rows.append({"kind": kind, "variant": variant, "commands": n,
+                         "extra_gb": m["extra_gb"], "peak_gb": m["peak_gb"], "s": m["s"]})  # fmt: skip
         ours_row, peer_row = rows[-2], rows[-1]
         # below 10 MB the peaks are page noise: both floored there (tiny N gives 1.0)
         ours_row["ratio"] = max(peer_row["extra_gb"], 0.01) / max(ours_row["extra_gb"], 0.01)
@@ -157,7 +169,9 @@ def run(argv: list[str] | None = None) -> list[dict]:
         for r in rows:
             print(f"{r['kind']:<8} {r['variant']:<13} {r['commands']:>8} {r['extra_gb']:>9.2f} "
                   f"{r['peak_gb']:>8.2f} {r['s']:>6.1f} {r['ratio']:>6.1f}")  # fmt: skip
-        print("ratio: the peer's extra memory over ours (peak above the inputs)")
+        print(
+            "ratio: the peer's extra memory over ours (the call's peak above what was resident before it)"
+        )
     return rows
 
 
