@@ -9,6 +9,8 @@ re-solves the *same* sequence of (positions, nominal commands):
   once (neighbour list) and warm-started; time of the whole ``solve`` call.
 * ``ours-central-16gon`` / ``-all``: the same with the 16-gon velocity set, its rows 2 face
   pairs per robot (``speed_slots``, the default) or all 8.
+* ``ours-central-16gon-w``: the 16-gon with right of way (``weights``: every third robot
+  100, the others 1), the objective's Hessian set once and kept.
 * ``ours-decentral``: the decentralized mode (one 2-variable QP per robot, each solved
   exactly, vectorised over the team); total time and time per robot.
 * ``cvxpy-param``: the peer, the same QP in cvxpy with Parameters (DPP, built once,
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -75,6 +78,11 @@ def _time_steps(solve, frames, clock) -> np.ndarray:
         solve(positions, u_nom)
         times[k] = clock() - start
     return times * 1e3
+
+
+def _right_of_way(n_robots: int) -> np.ndarray:
+    """Weights of the ``-w`` variant: 100 for every third robot, 1 for the others."""
+    return np.where(np.arange(n_robots) % 3 == 0, 100.0, 1.0)
 
 
 def _rebuild_osqp(n_robots: int):
@@ -143,6 +151,10 @@ def run(
             "ours-decentral-16gon": SafetyFilter(
                 n, dataclasses.replace(polygon, mode="decentralized")
             ).solve,
+            # Right of way: every third robot weighs 100 (a carrier among teammates).
+            "ours-central-16gon-w": functools.partial(
+                SafetyFilter(n, polygon).solve, weights=_right_of_way(n)
+            ),
         }
         if peers:
             reference = cvxpy_reference(n, CONFIG, solver="OSQP")

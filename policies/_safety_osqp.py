@@ -1,4 +1,7 @@
-"""A fixed-pattern OSQP problem ``min 1/2 ||u||^2 + q.u  s.t.  l <= A u <= h``, set up once.
+"""A fixed-pattern OSQP problem ``min 1/2 u.W u + q.u  s.t.  l <= A u <= h``, set up once.
+
+``W`` is diagonal and positive: the identity unless :meth:`FixedPatternQP.solve` is given
+weights (then only its values are updated, the pattern stays).
 
 The sparsity pattern of ``A`` is given once as (row, column) lists in a fixed *entry order*;
 each step supplies the entry values in that order plus ``q``, ``l``, ``h``, and the problem is
@@ -39,7 +42,8 @@ class SolveOutcome:
 
 
 class FixedPatternQP:
-    """OSQP problem with identity Hessian and a fixed sparsity pattern of ``A``.
+    """OSQP problem with a diagonal Hessian (the identity by default) and a fixed sparsity
+    pattern of ``A``.
 
     Args:
         n_variables: number of variables.
@@ -91,6 +95,7 @@ class FixedPatternQP:
             (np.ones(n_variables), diagonal, np.arange(n_variables + 1, dtype=np.int32)),
             shape=(n_variables, n_variables),
         )
+        self._hessian = np.ones(n_variables)
         self._order = order
         self.n_variables = n_variables
         self.n_rows = n_rows
@@ -133,11 +138,26 @@ class FixedPatternQP:
         return np.array(solution.x), np.array(solution.y)
 
     def solve(
-        self, values: np.ndarray, q: np.ndarray, lower: np.ndarray, upper: np.ndarray
+        self,
+        values: np.ndarray,
+        q: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        hessian: np.ndarray | None = None,
     ) -> SolveOutcome:
-        """Update ``A``'s entries (pattern order), ``q`` and the bounds, then solve warm-started."""
+        """Update ``A``'s entries (pattern order), ``q`` and the bounds, then solve warm-started.
+
+        ``hessian``: the diagonal of ``W`` ``(n_variables,)``, positive; ``None`` = ones. It is
+        sent to OSQP only when it differs from the previous solve's.
+        """
         ax = values[self._order]
         self._solved_once = True
+        hessian_x = None
+        if hessian is None:
+            hessian = self._identity.data
+        if not np.array_equal(hessian, self._hessian):
+            self._hessian = np.array(hessian, dtype=float)
+            hessian_x = self._hessian
         start = time.perf_counter()
         if self._pending_setup:
             self._setup(ax, q, lower, upper)
@@ -148,14 +168,15 @@ class FixedPatternQP:
         if compiled is not None:
             if not updated:
                 compiled.update_data_vec(q=q, l=lower, u=upper)
-                compiled.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
+                compiled.update_data_mat(P_x=hessian_x, P_i=None, A_x=ax, A_i=None)
             compiled.solve()
             info = compiled.info
             x = np.array(compiled.solution.x)
             status, status_val, iterations = info.status, info.status_val, info.iter
         else:
             if not updated:
-                self._solver.update(q=q, l=lower, u=upper, Ax=ax)
+                extra = {} if hessian_x is None else {"Px": hessian_x}
+                self._solver.update(q=q, l=lower, u=upper, Ax=ax, **extra)
             result = self._solver.solve(raise_error=False)
             x = np.array(result.x)
             info = result.info
@@ -173,7 +194,9 @@ class FixedPatternQP:
         """Set OSQP up on the pending pattern with this step's data, then warm-start it."""
         constraints = self._pattern.copy()
         constraints.data = np.ascontiguousarray(ax, dtype=float)
-        self._solver.setup(self._identity, q, constraints, lower, upper, **self._settings)
+        hessian = self._identity.copy()
+        hessian.data = self._hessian.copy()
+        self._solver.setup(hessian, q, constraints, lower, upper, **self._settings)
         self._pending_setup = False
         compiled = getattr(self._solver, "_solver", None)
         needed = ("update_data_vec", "update_data_mat", "solve", "info", "solution")

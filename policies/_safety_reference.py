@@ -51,10 +51,14 @@ class CvxpySafetyFilter:
         u_nom: np.ndarray,
         walls: np.ndarray | None = None,
         keep_out: np.ndarray | None = None,
+        weights: np.ndarray | None = None,
     ) -> np.ndarray:
         """Filtered commands ``(n_robots, 2)``; a failed solve returns zeros (stop all).
 
-        ``walls`` and ``keep_out`` as in :meth:`teamdfa.policies.safety.SafetyFilter.solve`.
+        ``walls``, ``keep_out`` and ``weights`` as in
+        :meth:`teamdfa.policies.safety.SafetyFilter.solve` (weights: the objective
+        ``sum_i w_i ||u_i - u_nom,i||^2``, decentralized the budget shares ``w_i / (w_i +
+        w_j)``).
         """
         cfg = self.config
         positions = np.asarray(positions, dtype=float)
@@ -62,10 +66,19 @@ class CvxpySafetyFilter:
         keep_out = None if keep_out is None else check_keep_out(keep_out, self.n_robots)
         n_walls = 0 if walls is None else walls.shape[0]
         n_discs = 0 if keep_out is None else keep_out.shape[1]
-        problem, u, parameters = self._problem(n_walls, n_discs)
+        weighted = weights is not None
+        problem, u, parameters = self._problem(n_walls, n_discs, weighted)
         offsets = positions[self._first] - positions[self._second]
         share = 1.0 if cfg.mode == "centralized" else 0.5
-        parameters["u_nom"].value = np.asarray(u_nom, dtype=float)
+        u_nom = np.asarray(u_nom, dtype=float)
+        if weighted:
+            w = np.asarray(weights, dtype=float)
+            if cfg.mode == "decentralized":
+                share = w[self._first] / (w[self._first] + w[self._second])
+            parameters["weight"].value = np.repeat(w[:, None], 2, axis=1)
+            parameters["weighted_nominal"].value = w[:, None] * u_nom
+        else:
+            parameters["u_nom"].value = u_nom
         parameters["pair_gradient"].value = -2.0 * offsets
         parameters["pair_budget"].value = share * self._budget(
             (offsets**2).sum(axis=1), cfg.safe_distance
@@ -99,16 +112,27 @@ class CvxpySafetyFilter:
             distance2 - inflated**2, np.minimum(distance2 - distance**2, 0.0)
         )
 
-    def _problem(self, n_walls: int, n_discs: int) -> tuple:
-        if (n_walls, n_discs) in self._problems:
-            return self._problems[n_walls, n_discs]
+    def _problem(self, n_walls: int, n_discs: int, weighted: bool = False) -> tuple:
+        key = (n_walls, n_discs, weighted)
+        if key in self._problems:
+            return self._problems[key]
         n, cfg = self.n_robots, self.config
         u = cp.Variable((n, 2))
         parameters = {
-            "u_nom": cp.Parameter((n, 2)),
             "pair_gradient": cp.Parameter((len(self._first), 2)),
             "pair_budget": cp.Parameter(len(self._first)),
         }
+        if weighted:
+            # sum_i w_i ||u_i - u_nom,i||^2 up to a constant, in DPP form (a parameter times
+            # a parameter-free expression): sum w u^2 - 2 sum (w u_nom) u.
+            parameters["weight"] = cp.Parameter((n, 2), nonneg=True)
+            parameters["weighted_nominal"] = cp.Parameter((n, 2))
+            objective = cp.sum(cp.multiply(parameters["weight"], cp.square(u))) - 2 * cp.sum(
+                cp.multiply(parameters["weighted_nominal"], u)
+            )
+        else:
+            parameters["u_nom"] = cp.Parameter((n, 2))
+            objective = cp.sum_squares(u - parameters["u_nom"])
         if cfg.mode == "centralized":
             moved = u[self._first] - u[self._second]
         else:
@@ -135,8 +159,8 @@ class CvxpySafetyFilter:
             constraints.append(u @ normals <= cfg.v_max * np.cos(np.pi / sides))
         elif cfg.v_max is not None:
             constraints += [u <= cfg.v_max, u >= -cfg.v_max]
-        problem = cp.Problem(cp.Minimize(cp.sum_squares(u - parameters["u_nom"])), constraints)
+        problem = cp.Problem(cp.Minimize(objective), constraints)
         if not problem.is_dpp():  # pragma: no cover - guards the formulation
             raise RuntimeError("the reference safety QP is not DPP: it would be re-canonicalized")
-        self._problems[n_walls, n_discs] = (problem, u, parameters)
-        return self._problems[n_walls, n_discs]
+        self._problems[key] = (problem, u, parameters)
+        return problem, u, parameters

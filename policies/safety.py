@@ -48,6 +48,15 @@ bounds and linear term are updated, warm-started, and the status checked.
   the median step took 160 ADMM iterations, and some steps with feasible QPs hit the
   iteration limit and stopped the team.)
 
+Right of way (``weights``): with per-robot weights ``w_i`` the objective is ``sum_i w_i ||u_i -
+u_nom,i||^2`` (centralized: the QP's diagonal Hessian, updated in place), and decentralized
+each robot takes the share ``w_i / (w_i + w_j)`` of a pair's budget. Where robots must give
+way, the heavier one keeps more of its command: a carrier that teammates crowd at its
+destination is let through (in retrieve-the-flag, 12 robots: 87.5% -> 100% success).
+Equal weights are the unweighted QP. Centralized, a heavy robot can push lighter ones aside
+(they move away so that it can keep its command); decentralized it only keeps the larger
+share, and a lighter robot in its way must not close in on it but need not leave.
+
 Walls and keep-out discs are obstacles of one robot each: per robot, its ``max_walls`` nearest
 bindable walls and ``max_keep_out`` nearest bindable discs get obstacle slot rows (pruned like
 the pairs). The centralized wall slots join the pattern the first time walls are given, the
@@ -351,6 +360,7 @@ class SafetyFilter:
         self._infeasible_robots = np.zeros(self.n_robots, dtype=bool)
         self._pattern_row = np.full(len(self._upper_i), -1, dtype=np.intp)
         self._pattern_pairs = np.zeros(0, dtype=np.intp)
+        self._weights: np.ndarray | None = None  # this call's right of way (None: equal)
         self.n_rebuilds = 0
         """How many times the OSQP problem was set up."""
         self.last_result: SafetyResult | None = None
@@ -363,13 +373,15 @@ class SafetyFilter:
         u_nom: np.ndarray,
         walls: np.ndarray | None = None,
         keep_out: np.ndarray | None = None,
+        weights: np.ndarray | None = None,
     ) -> np.ndarray:
         """Safe commands ``(n_robots, 2)`` for ``positions (n_robots, 2)`` and ``u_nom``.
 
         ``walls``: optional ``(n_walls, 2, 2)`` segment endpoints; ``keep_out``: optional
-        ``(n_robots, K, 3)`` discs per robot. See :meth:`solve`.
+        ``(n_robots, K, 3)`` discs per robot; ``weights``: optional ``(n_robots,)`` right of
+        way. See :meth:`solve`.
         """
-        return self.solve(positions, u_nom, walls, keep_out).u
+        return self.solve(positions, u_nom, walls, keep_out, weights).u
 
     def solve(
         self,
@@ -377,6 +389,7 @@ class SafetyFilter:
         u_nom: np.ndarray,
         walls: np.ndarray | None = None,
         keep_out: np.ndarray | None = None,
+        weights: np.ndarray | None = None,
     ) -> SafetyResult:
         """Filter ``u_nom`` and return the command with its statistics.
 
@@ -391,16 +404,25 @@ class SafetyFilter:
                 The barrier is ``||p_i - c||^2 - (radius + margin)^2`` with the walls' margin
                 band. A robot already inside a disc may not approach its centre (any
                 command that does not is allowed: the row is always feasible).
+            weights: optional ``(n_robots,)`` positive right of way: the objective becomes
+                ``sum_i w_i ||u_i - u_nom,i||^2``, so where robots must give way the ones
+                with the larger weight change their command less (a flag carrier that
+                its teammates make way for). Centralized: the QP's Hessian. Decentralized
+                (no joint objective): robot ``i`` takes the share ``w_i / (w_i + w_j)`` of
+                the pair's budget instead of half, so the two shares still add up to the
+                centralized constraint. ``None``: all equal (the unweighted QP).
 
         Returns:
             A :class:`SafetyResult`; never raises for an unsafe or infeasible state.
 
         Raises:
             SafetyError: for malformed input (shape, non-finite values; for ``keep_out`` a
-                wrong shape, or a used disc with a non-finite centre or radius).
+                wrong shape, or a used disc with a non-finite centre or radius; weights
+                that are not positive and finite).
         """
         start = time.perf_counter()
         positions, u_nom, walls, keep_out = self._check_input(positions, u_nom, walls, keep_out)
+        self._weights = self._check_weights(weights)
         pairs = self._pair_geometry(positions)
         wall_slots = self._wall_geometry(positions, walls)
         disc_slots = self._disc_geometry(positions, keep_out)
@@ -511,6 +533,21 @@ class SafetyFilter:
                 raise SafetyError(str(error)) from None
         return arrays[0], arrays[1], walls, keep_out
 
+    def _check_weights(self, weights: object) -> np.ndarray | None:
+        """``(n,)`` float weights, or ``None`` when not given or all equal (the same QP)."""
+        if weights is None:
+            return None
+        array = np.asarray(weights, dtype=float)
+        if array.shape != (self.n_robots,):
+            raise SafetyError(f"weights must have shape ({self.n_robots},), got {array.shape}")
+        bad = ~(np.isfinite(array) & (array > 0))
+        if bad.any():
+            robot = int(np.flatnonzero(bad)[0])
+            raise SafetyError(f"weights[{robot}] must be positive and finite, got {array[robot]}")
+        if (array == array[0]).all():
+            return None
+        return array
+
     def _pair_geometry(self, positions: np.ndarray) -> _Pairs:
         cfg = self.config
         offsets = positions.take(self._upper_i, axis=0) - positions.take(self._upper_j, axis=0)
@@ -522,7 +559,14 @@ class SafetyFilter:
         else:
             absolute = np.abs(offsets)
             gradient_l1 = 2.0 * (absolute[:, 0] + absolute[:, 1])
-            bindable = ~pair_redundant(budget, gradient_l1, self._pair_reach)
+            tested = budget
+            if self._weights is not None and cfg.mode == "decentralized":
+                # A robot's row holds its share of the budget, each robot's velocity half of
+                # the reach: redundant when the smaller share is, i.e. budget x 2 min share.
+                first = self._weights.take(self._upper_i)
+                share = first / (first + self._weights.take(self._upper_j))
+                tested = budget * (2.0 * np.minimum(share, 1.0 - share))
+            bindable = ~pair_redundant(tested, gradient_l1, self._pair_reach)
         if cfg.neighbor_radius is not None:
             bindable &= distance2 <= cfg.neighbor_radius**2
         return _Pairs(offsets=offsets, distance2=distance2, budget=budget, bindable=bindable)
@@ -691,7 +735,12 @@ class SafetyFilter:
         offsets = positions[:, None, :] - positions[partners]  # (n, slots, 2)
         distance2 = np.einsum("rsk,rsk->rs", offsets, offsets)
         budget = self._budget(distance2, self._distance, self.config.safe_distance)
-        pair_upper = np.where(valid, 0.5 * budget, OSQP_INFINITY)
+        if self._weights is None:
+            share = 0.5
+        else:
+            own = self._weights[:, None]
+            share = own / (own + self._weights[partners])
+        pair_upper = np.where(valid, share * budget, OSQP_INFINITY)
         rows = _Rows(
             centralized=False,
             first=np.broadcast_to(np.arange(n)[:, None], partners.shape),
@@ -919,7 +968,12 @@ class SafetyFilter:
         solution that still crosses a face is clipped into the polygon and judged by the
         next-step check.
         """
-        outcome = self._qp.solve(values, -u_nom.ravel(), lower, upper)
+        weights, hessian = self._weights, None
+        q = -u_nom.ravel()
+        if weights is not None:
+            hessian = np.repeat(weights, 2)
+            q = q * hessian
+        outcome = self._qp.solve(values, q, lower, upper, hessian)
         if self._slot_axes is None:
             return outcome, values, 0
         iterations, solver_time, rounds = outcome.iterations, outcome.solver_time_s, 0
@@ -931,7 +985,7 @@ class SafetyFilter:
             if not (crossing.any() and self._take_in_crossed(x, np.flatnonzero(crossing))):
                 break
             values = self._with_slot_entries(values)
-            outcome = self._qp.solve(values, -u_nom.ravel(), lower, upper)
+            outcome = self._qp.solve(values, q, lower, upper, hessian)
             iterations += outcome.iterations
             solver_time += outcome.solver_time_s
             rounds += 1

@@ -15,6 +15,7 @@ def test_quick_benchmark_runs_and_reports_every_variant(capsys):
         "ours-central-16gon",
         "ours-central-16gon-all",
         "ours-decentral-16gon",
+        "ours-central-16gon-w",
     )
     for variant in (*variants, "cvxpy-param", "osqp-rebuild"):
         assert variant in out

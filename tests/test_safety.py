@@ -810,3 +810,113 @@ def test_next_step_check_catches_a_disc_the_slots_left_out(mode):
     assert result.status == "fallback_unsafe"
     np.testing.assert_array_equal(result.stopped, [True, False, False])
     np.testing.assert_allclose(result.u[1:], u_nom[1:], atol=1e-4)
+
+
+# ---------------------------------------------------------------------- right of way
+def _weights(draw_seed: int, n: int, equal: bool) -> np.ndarray:
+    """Log-uniform weights in [1, 100] (or all 3.0): a few heavy robots among light ones."""
+    if equal:
+        return np.full(n, 3.0)
+    return 10.0 ** np.random.default_rng(draw_seed).uniform(0.0, 2.0, n)
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    scene=dense_scenes(max_robots=9, spread=0.8),
+    mode=st.sampled_from(MODES),
+    with_walls=st.booleans(),
+    speed=st.sampled_from(SPEED_SETS),
+    equal=st.booleans(),
+)
+def test_weighted_osqp_agrees_with_the_weighted_cvxpy_reference(
+    scene, mode, with_walls, speed, equal
+):
+    positions, seed = scene
+    rng = np.random.default_rng(seed)
+    n = len(positions)
+    config = dataclasses.replace(
+        CONFIG, mode=mode, eps_abs=1e-8, eps_rel=1e-8, max_neighbors=11, speed_set=speed
+    )
+    walls = _box_walls(0.9) if with_walls else None
+    u_nom = rng.uniform(-2 * config.v_max, 2 * config.v_max, (n, 2))
+    weights = _weights(seed, n, equal)
+    result = SafetyFilter(n, config).solve(positions, u_nom, walls, weights=weights)
+    reference = cvxpy_reference(n, config)
+    expected = reference.filter(positions, u_nom, walls, weights=weights)
+    assert reference.status == "optimal"
+    assert result.status in ("solved", "unconstrained") and result.n_dropped == 0
+    np.testing.assert_allclose(result.u, expected, atol=1e-3)
+    if equal:  # the weighted reference's objective form is the unweighted QP's
+        np.testing.assert_allclose(expected, reference.filter(positions, u_nom, walls), atol=1e-4)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    scene=dense_scenes(),
+    kind=st.sampled_from(["center", "swap", "random"]),
+    mode=st.sampled_from(MODES),
+)
+def test_no_collision_ever_with_changing_weights(scene, kind, mode):
+    """Weights that change every few steps (the Hessian updated in place) keep every gap."""
+    positions, seed = scene
+    rng = np.random.default_rng(seed)
+    n = len(positions)
+    walls = _box_walls(ARENA)
+    config = dataclasses.replace(CONFIG, mode=mode, speed_set="polygon")
+    safety = SafetyFilter(n, config)
+    for step in range(50):
+        weights = _weights(seed + step // 7, n, equal=step % 21 >= 14)
+        u_nom = _adversarial_command(kind, positions, rng, step)
+        result = safety.solve(positions, u_nom, walls, weights=weights)
+        positions = positions + result.u * config.dt
+        assert _min_pair_distance(positions) >= 2 * RADIUS - 1e-6, (step, result.status)
+        _, wall2 = segment_geometry(positions, walls)
+        assert np.sqrt(wall2.min()) >= RADIUS - 1e-6, (step, result.status)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_the_heavier_robot_keeps_more_of_its_command(mode):
+    """A robot driving at a standing one: with the right of way it is slowed far less."""
+    positions = np.array([[0.0, 0.0], [0.22, 0.0]])
+    u_nom = np.array([[0.5, 0.0], [0.0, 0.0]])
+    config = dataclasses.replace(CONFIG, mode=mode, eps_abs=1e-8, eps_rel=1e-8)
+    plain = SafetyFilter(2, config).filter(positions, u_nom)
+    heavy = SafetyFilter(2, config).filter(positions, u_nom, weights=np.array([100.0, 1.0]))
+    assert heavy[0, 0] > plain[0, 0] + 0.05  # it keeps more of its speed
+    if mode == "centralized":  # the light robot moves out of the way
+        assert heavy[1, 0] > 0.1 and heavy[0, 0] > 0.45
+    else:  # it only keeps the larger share: the light one need not leave
+        np.testing.assert_allclose(heavy[1], 0.0, atol=1e-9)
+    light = SafetyFilter(2, config).filter(positions, u_nom, weights=np.array([1.0, 100.0]))
+    assert light[0, 0] < plain[0, 0] - 0.05  # without the right of way it gives way
+
+
+def test_public_osqp_wrapper_path_updates_the_weights_too():
+    positions = np.array([[0.0, 0.0], [0.25, 0.0], [0.1, 0.22]])
+    u_nom = np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, -0.5]])
+    config = dataclasses.replace(CONFIG, eps_abs=1e-7, eps_rel=1e-7)
+    fast, slow = SafetyFilter(3, config), SafetyFilter(3, config)
+    slow.solve(positions, u_nom)
+    slow._qp.use_public_api()
+    for weights in (np.array([20.0, 1.0, 1.0]), None, np.array([1.0, 1.0, 50.0])):
+        np.testing.assert_allclose(
+            fast.filter(positions, u_nom, weights=weights),
+            slow.filter(positions, u_nom, weights=weights),
+            atol=1e-5,
+        )
+
+
+@pytest.mark.parametrize(
+    "weights, match",
+    [
+        (np.ones(3), r"weights must have shape \(2,\)"),
+        (np.array([1.0, 0.0]), r"weights\[1\] must be positive and finite"),
+        (np.array([np.nan, 1.0]), r"weights\[0\] must be positive and finite"),
+        (np.array([1.0, -np.inf]), r"weights\[1\] must be positive and finite"),
+    ],
+)
+def test_bad_weights_name_the_problem(weights, match):
+    with pytest.raises(SafetyError, match=match):
+        SafetyFilter(2, CONFIG).solve(
+            np.array([[0.0, 0.0], [0.3, 0.0]]), np.zeros((2, 2)), weights=weights
+        )
