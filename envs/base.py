@@ -486,6 +486,16 @@ class Scenario:
         """
         return np.zeros(0, dtype=np.int64)
 
+    def right_of_way(self) -> np.ndarray | None:
+        """Per-robot weights for the safety filter's objective, ``(n_envs, n_agents)``.
+
+        A robot with a larger weight changes its command less where robots must give way
+        (:meth:`teamdfa.policies.safety.SafetyFilter.solve`'s ``weights``): e.g. one
+        carrying a payload through teammates. ``None``, as in this base scenario: every
+        robot alike.
+        """
+        return None
+
     def keep_out(self, fatal: np.ndarray) -> np.ndarray:
         """Discs each robot must stay out of so that its own motion fires no fatal event.
 

@@ -88,13 +88,17 @@ class RetrieveFlagConfig(ArenaConfig):
     gains only what the carrier gains, so a crowd at the switch that keeps the carrier
     out earns nothing). Otherwise, and for the carrier, both are the own distance. The
     shaping of a robot whose measure changes in a step is zero in that step."""
+    carrier_priority: float = 100.0
+    """Right of way of a robot that carries a task flag, in the safety filter
+    (:meth:`RetrieveFlag.right_of_way`): a change to its command costs this many times a
+    teammate's, so teammates crowding the switch make way for it (1: no right of way)."""
 
     def validate(self) -> None:
         """Raise :class:`EnvConfigError` naming the first invalid field."""
         super().validate()
         for name in ("width", "height", "goal_region_width", "door_width"):
             _check_positive(self, name)
-        for name in ("pick_radius", "switch_radius", "goal_radius"):
+        for name in ("pick_radius", "switch_radius", "goal_radius", "carrier_priority"):
             _check_positive(self, name)
         if self.goal_region_width >= self.width - 1.0:
             raise EnvConfigError(f"goal_region_width {self.goal_region_width} leaves no open area")
@@ -479,11 +483,8 @@ class RetrieveFlag(Scenario):
     def _team_switch_potential(self, switch: np.ndarray) -> None:
         """``switch_reward="team"``: robots without a task flag while a teammate carries one
         take the nearest carrier's distance to the switch (in place, ``(E, N)``)."""
-        F, N = len(self.config.flags), self.n_agents
-        carried = (self.flag_state == FLAG_CARRIED) & self._is_task  # (E, F)
-        carrying = np.zeros((self.n_envs, N), dtype=bool)
-        e, f = np.nonzero(carried)
-        carrying[e, self.flag_carrier[e, f]] = True
+        F = len(self.config.flags)
+        carrying = self._carriers()
         distance = self.point_dist[..., F]
         nearest = np.where(carrying, distance, np.inf).min(axis=1)  # inf: nobody carries
         escorting = ~carrying & np.isfinite(nearest)[:, None]
@@ -492,6 +493,23 @@ class RetrieveFlag(Scenario):
         if changed.any():  # a new measure: no shaping across the switch of measures
             self._phi[..., F][changed] = switch[changed]
         self._was_escorting, self._escorting = self._escorting, escorting
+
+    def _carriers(self) -> np.ndarray:
+        """``(E, N)`` bool: the robots that carry a task flag."""
+        carried = (self.flag_state == FLAG_CARRIED) & self._is_task  # (E, F)
+        carrying = np.zeros((self.n_envs, self.n_agents), dtype=bool)
+        e, f = np.nonzero(carried)
+        carrying[e, self.flag_carrier[e, f]] = True
+        return carrying
+
+    def right_of_way(self) -> np.ndarray | None:
+        """Safety-filter weights: ``carrier_priority`` for a robot carrying a task flag, 1
+        for the others (``None`` when ``carrier_priority`` is 1). Each robot knows whether
+        it carries a flag, so a decentralized filter has the weights of its neighbours by
+        the same messages that carry their positions."""
+        if self.config.carrier_priority == 1.0:
+            return None
+        return np.where(self._carriers(), self.config.carrier_priority, 1.0)
 
     def _reached(self):
         F = len(self.config.flags)

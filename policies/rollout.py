@@ -786,7 +786,8 @@ def run_team(
         seed: environment seed.
         conditioning: ``"gru"`` (policy reads ``x_r``) or ``"none"``.
         safety: a :class:`teamdfa.policies.safety.SafetyConfig` to filter every command
-            through a QP safety filter per team (None: unfiltered).
+            through a QP safety filter per team (None: unfiltered), with the scenario's
+            :meth:`~teamdfa.envs.base.Scenario.right_of_way` weights.
         deterministic: act with the policy mean.
         trace: record robot 0's decoded sub-tasks in copy 0.
         record: keep copy 0's positions, its events and a rendered frame per step (the
@@ -850,6 +851,7 @@ def run_team(
         if filters is not None:
             start = time.perf_counter()
             discs = None if task_shield is None else env.keep_out(task_shield.fatal())
+            right_of_way = env.right_of_way()
             for b in np.flatnonzero(~done):
                 open_gates = env.gate_open[b] if len(env.gates) else np.zeros(0, bool)
                 segs = walls if walls is not None else None
@@ -861,7 +863,10 @@ def run_team(
                 # The filter therefore certifies the command at the predicted positions.
                 predicted = env.pos[b] + env.vel[b] * env.config.dt
                 keep_out = None if discs is None else discs[b]
-                velocity[b] = filters[b].filter(predicted, velocity[b], segs, keep_out=keep_out)
+                weights = None if right_of_way is None else right_of_way[b]
+                velocity[b] = filters[b].filter(
+                    predicted, velocity[b], segs, keep_out=keep_out, weights=weights
+                )
             filter_s += time.perf_counter() - start
         result = env.step(velocity / env.config.max_speed, autoreset=False)
         alive = ~done

@@ -8,7 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from teamdfa.automata.library import load_library
-from teamdfa.envs import make_batched
+from teamdfa.envs import EnvConfigError, make_batched
 from teamdfa.extract.compile import compile_dfa
 from teamdfa.policies.evaluate import OracleRescue
 from teamdfa.policies.gnn import GNNConfig, TeamPolicy
@@ -397,3 +397,43 @@ def test_the_task_shield_enforces_a_users_own_mutex_in_retrieve_the_flag():
         )  # fmt: skip
         counts[shield] = stats.event_counts[:, red]
     assert (counts[False] > 0).all() and (counts[True] == 0).all()
+
+
+class _CrowdAtTheSwitch:
+    """Robot 0 fetches flag ``flag``; everyone else (and then robot 0) drives at the switch."""
+
+    def __init__(self, env, flag: int) -> None:
+        self.env, self.flag = env, flag
+
+    def act(self, obs, cond, adjacency, deterministic=True):
+        env = self.env
+        target = np.repeat(env.switch_pos[:, None], env.n_agents, axis=1)
+        fetch = env.flag_state[:, self.flag] == 0
+        target[fetch, 0] = env.flag_positions()[fetch, self.flag]
+        return torch.as_tensor(np.clip(4.0 * (target - env.pos), -1.0, 1.0))
+
+
+def test_the_flag_carrier_has_the_right_of_way_through_a_crowd_at_the_switch():
+    """Eleven robots wait on the switch while robot 0 fetches the red flag and brings it:
+    with every robot alike the filter keeps the carrier out of the crowd (no delivery in
+    300 steps); with ``carrier_priority`` the crowd is moved aside and it delivers, with
+    no contact either way."""
+    from teamdfa.envs.retrieve_flag import FLAG_CARRIED, FLAG_DELIVERED
+
+    delivered = {}
+    for priority in (1.0, 100.0):
+        env = make_batched(
+            "retrieve_flag", n_envs=3, seed=0, n_robots=12, max_steps=300,
+            task_flags=("Red",), carrier_priority=priority,
+        )  # fmt: skip
+        red = env.config.flags.index("Red")
+        stats = run_team(
+            _CrowdAtTheSwitch(env, red), None, env, np.zeros((3, 12, 1)), max_steps=300, conditioning="none",
+            safety=safety_config_for(env),
+        )  # fmt: skip
+        assert (stats.collisions == 0).all()
+        assert (env.flag_state[:, red] >= FLAG_CARRIED).all()  # the flag was picked
+        delivered[priority] = env.flag_state[:, red] == FLAG_DELIVERED
+    assert not delivered[1.0].any() and delivered[100.0].all()
+    with pytest.raises(EnvConfigError, match="carrier_priority"):
+        make_batched("retrieve_flag", n_envs=1, carrier_priority=0.0)
