@@ -45,6 +45,13 @@ def _min_pair_distance(positions: np.ndarray) -> float:
     return float(np.sqrt(((positions[i] - positions[j]) ** 2).sum(axis=1)).min())
 
 
+def _weights(draw_seed: int, n: int, equal: bool) -> np.ndarray:
+    """Log-uniform weights in [1, 100] (or all 3.0): a few heavy robots among light ones."""
+    if equal:
+        return np.full(n, 3.0)
+    return 10.0 ** np.random.default_rng(draw_seed).uniform(0.0, 2.0, n)
+
+
 @st.composite
 def dense_scenes(draw, min_robots=2, max_robots=12, spread=ARENA - 0.15):
     """Random non-overlapping positions in a square: ``(positions (n, 2), seed)``.
@@ -157,28 +164,34 @@ def test_close_but_diverging_robots_keep_their_command(mode):
 
 
 # ---------------------------------------------------------------------- cvxpy reference
-@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     scene=dense_scenes(max_robots=9, spread=0.8),
     mode=st.sampled_from(MODES),
     with_walls=st.booleans(),
     speed=st.sampled_from(SPEED_SETS),
+    weights=st.sampled_from(["none", "equal", "log-uniform"]),
 )
-def test_osqp_agrees_with_cvxpy_reference(scene, mode, with_walls, speed):
+def test_osqp_agrees_with_cvxpy_reference(scene, mode, with_walls, speed, weights):
+    """Unweighted, and with right of way: log-uniform weights in [1, 100], or all 3.0
+    (the weighted reference's objective form, which must give the unweighted QP)."""
     positions, seed = scene
     rng = np.random.default_rng(seed)
     n = len(positions)
     config = dataclasses.replace(
-        CONFIG, mode=mode, eps_abs=1e-7, eps_rel=1e-7, max_neighbors=11, speed_set=speed
+        CONFIG, mode=mode, eps_abs=1e-8, eps_rel=1e-8, max_neighbors=11, speed_set=speed
     )
     walls = _box_walls(0.9) if with_walls else None
     u_nom = rng.uniform(-2 * config.v_max, 2 * config.v_max, (n, 2))
-    result = SafetyFilter(n, config).solve(positions, u_nom, walls)
+    w = None if weights == "none" else _weights(seed, n, equal=weights == "equal")
+    result = SafetyFilter(n, config).solve(positions, u_nom, walls, weights=w)
     reference = cvxpy_reference(n, config)
-    expected = reference.filter(positions, u_nom, walls)
+    expected = reference.filter(positions, u_nom, walls, weights=w)
     assert reference.status == "optimal"
     assert result.status in ("solved", "unconstrained") and result.n_dropped == 0
     np.testing.assert_allclose(result.u, expected, atol=1e-3)
+    if weights == "equal":
+        np.testing.assert_allclose(expected, reference.filter(positions, u_nom, walls), atol=1e-4)
 
 
 #: A scene whose fifth step has its optimum on a vertex: re-choosing both slots from the
@@ -813,43 +826,6 @@ def test_next_step_check_catches_a_disc_the_slots_left_out(mode):
 
 
 # ---------------------------------------------------------------------- right of way
-def _weights(draw_seed: int, n: int, equal: bool) -> np.ndarray:
-    """Log-uniform weights in [1, 100] (or all 3.0): a few heavy robots among light ones."""
-    if equal:
-        return np.full(n, 3.0)
-    return 10.0 ** np.random.default_rng(draw_seed).uniform(0.0, 2.0, n)
-
-
-@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    scene=dense_scenes(max_robots=9, spread=0.8),
-    mode=st.sampled_from(MODES),
-    with_walls=st.booleans(),
-    speed=st.sampled_from(SPEED_SETS),
-    equal=st.booleans(),
-)
-def test_weighted_osqp_agrees_with_the_weighted_cvxpy_reference(
-    scene, mode, with_walls, speed, equal
-):
-    positions, seed = scene
-    rng = np.random.default_rng(seed)
-    n = len(positions)
-    config = dataclasses.replace(
-        CONFIG, mode=mode, eps_abs=1e-8, eps_rel=1e-8, max_neighbors=11, speed_set=speed
-    )
-    walls = _box_walls(0.9) if with_walls else None
-    u_nom = rng.uniform(-2 * config.v_max, 2 * config.v_max, (n, 2))
-    weights = _weights(seed, n, equal)
-    result = SafetyFilter(n, config).solve(positions, u_nom, walls, weights=weights)
-    reference = cvxpy_reference(n, config)
-    expected = reference.filter(positions, u_nom, walls, weights=weights)
-    assert reference.status == "optimal"
-    assert result.status in ("solved", "unconstrained") and result.n_dropped == 0
-    np.testing.assert_allclose(result.u, expected, atol=1e-3)
-    if equal:  # the weighted reference's objective form is the unweighted QP's
-        np.testing.assert_allclose(expected, reference.filter(positions, u_nom, walls), atol=1e-4)
-
-
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     scene=dense_scenes(),
