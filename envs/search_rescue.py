@@ -105,6 +105,11 @@ class SearchRescueConfig(ArenaConfig):
     themselves onto the bay can park the load short of it: when both grasped it from one
     side, the first to reach the bay stops there and the safety filter holds the other
     back (13 of 400 episodes of a policy trained in the robot frame, 2026-12-24)."""
+    carrier_priority: float = 100.0
+    """Right of way of a carrier in a lift, in the safety filter
+    (:meth:`SearchRescue.right_of_way`): a change to its command costs this many times
+    that of a robot carrying nothing, so others make way for the load (1: no right of
+    way)."""
 
     def validate(self) -> None:
         """Raise :class:`EnvConfigError` naming the first invalid field."""
@@ -115,7 +120,10 @@ class SearchRescueConfig(ArenaConfig):
         if self.scout_clearance is not None:
             _check_positive(self, "scout_clearance", allow_zero=True)
         _check_int(self, "carriers_to_lift", minimum=1)
-        for name in ("width", "height", "sensing_radius", "attach_radius", "bay_radius"):
+        for name in (
+            "width", "height", "sensing_radius", "attach_radius", "bay_radius",
+            "carrier_priority",
+        ):  # fmt: skip
             _check_positive(self, name)
         _check_positive(self, "report_radius", allow_zero=True)
         if self.n_targets > len(_TARGET_COLOURS):
@@ -438,6 +446,14 @@ class SearchRescue(Scenario):
         self._in_sense[ids] = self.point_dist[ids, :, :T] < cfg.sensing_radius
         self._restaged(ids)
         return self.obs.copy()
+
+    def right_of_way(self) -> np.ndarray | None:
+        """Safety-filter weights: ``carrier_priority`` for a carrier attached to a lifted
+        target, 1 for the other robots (``None`` when ``carrier_priority`` is 1)."""
+        if self.config.carrier_priority == 1.0:
+            return None
+        lifting = (self.attached & self.lifted[:, None, :]).any(axis=2)
+        return np.where(lifting, self.config.carrier_priority, 1.0)
 
     def keep_out(self, fatal):
         """Discs per robot (see :meth:`Scenario.keep_out`): a scout for which ``Target i

@@ -1013,3 +1013,24 @@ def test_config_dataclasses_are_frozen_and_documented():
             n.target.id for n in body if isinstance(n, ast.AnnAssign)
         }
         assert own <= documented, own - documented
+
+
+def test_right_of_way_weighs_the_robots_that_carry_a_load():
+    """Retrieve-the-flag: the carrier of a task flag; search-and-rescue: the carriers of
+    a lifted target. ``carrier_priority=1`` (or a scenario without loads) gives None."""
+    core = make_scenario("search_rescue", n_envs=2, seed=0, carrier_priority=50.0)
+    np.testing.assert_array_equal(core.right_of_way(), np.ones((2, 4)))
+    assert core.stage_events([0], [[["Target 1 found", "Target 1 lifted"]] * 4]).tolist() == [0]
+    lifting = core.attached[0, :, 0]
+    assert lifting.sum() == core.config.carriers_to_lift
+    np.testing.assert_array_equal(core.right_of_way()[0], np.where(lifting, 50.0, 1.0))
+    np.testing.assert_array_equal(core.right_of_way()[1], np.ones(4))
+    flag = make_scenario("retrieve_flag", n_envs=1, seed=0, n_robots=3, task_flags=("Red",))
+    F = len(flag.config.flags)
+    flag.stage_flags([0], np.array([[FLAG_CARRIED, 0, 0, 0]]), np.full((1, F), 2))
+    np.testing.assert_array_equal(flag.right_of_way(), [[1.0, 1.0, 100.0]])
+    for name in ("retrieve_flag", "search_rescue"):
+        assert make_scenario(name, n_envs=1, carrier_priority=1.0).right_of_way() is None
+        with pytest.raises(EnvConfigError, match="carrier_priority"):
+            make_scenario(name, n_envs=1, carrier_priority=-1.0)
+    assert make_scenario("multi_room", n_envs=1).right_of_way() is None
