@@ -317,7 +317,7 @@ def _eval(args: argparse.Namespace) -> int:
     if args.episodes is not None:
         kwargs["episodes"] = args.episodes
     reports, markdowns = {}, []
-    for label, item in zip(labels, loaded, strict=True):
+    for label, item, checkpoint in zip(labels, loaded, checkpoints, strict=True):
         folder = output if len(loaded) == 1 else output / label
         bars = []
 
@@ -332,7 +332,14 @@ def _eval(args: argparse.Namespace) -> int:
         finally:
             for bar in bars:
                 bar.close()
-        markdowns.append(write_report(reports[label], folder, scenario))
+        run = {
+            "checkpoint": str(checkpoint),
+            "seed": args.seed,
+            "aggregate": item.config.aggregate,
+            "shield": bool(args.shield),
+            "scenario settings": dict(item.config.env_overrides),
+        }
+        markdowns.append(write_report(reports[label], folder, scenario, run))
     runs = {
         label: c
         for label, c in zip(labels, checkpoints, strict=True)

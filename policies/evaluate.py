@@ -539,8 +539,18 @@ def markdown_table(rows: Sequence[EvalRow], columns: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
-def write_report(report: dict[str, list[EvalRow]], directory: str | Path, name: str) -> Path:
-    """Write ``<name>.md`` and ``<name>.json`` into ``directory``; returns the Markdown path."""
+def write_report(
+    report: dict[str, list[EvalRow]],
+    directory: str | Path,
+    name: str,
+    run: dict | None = None,
+) -> Path:
+    """Write ``<name>.md`` and ``<name>.json`` into ``directory``; returns the Markdown path.
+
+    ``run``: what the rows were measured with (checkpoint, seed, aggregation, the scenario
+    settings over the defaults, ...), JSON-serialisable: a line under the Markdown title
+    and the JSON's ``"run"`` entry (beside one list of rows per section).
+    """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     columns = [
@@ -562,13 +572,24 @@ def write_report(report: dict[str, list[EvalRow]], directory: str | Path, name: 
         "event_trigger",
     ]
     parts = [f"# {name}\n"]
+    if run:
+        parts += ["; ".join(f"{key}: {_setting_text(value)}" for key, value in run.items()), ""]
     for section, rows in report.items():
         parts += [f"## {section}\n", markdown_table(rows, columns), ""]
     markdown = directory / f"{name}.md"
     markdown.write_text("\n".join(parts))
-    data = {k: [dataclasses.asdict(r) for r in rows] for k, rows in report.items()}
+    data: dict = {k: [dataclasses.asdict(r) for r in rows] for k, rows in report.items()}
+    if run:
+        data["run"] = run
     (directory / f"{name}.json").write_text(json.dumps(data, indent=2))
     return markdown
+
+
+def _setting_text(value: object) -> str:
+    """``{"a": 1}`` -> ``a=1``, other values as they print."""
+    if isinstance(value, dict):
+        return " ".join(f"{k}={v}" for k, v in value.items()) or "(none)"
+    return str(value)
 
 
 def _comparison_rows(reports: dict[str, dict[str, list[EvalRow]]]):

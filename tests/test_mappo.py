@@ -256,8 +256,14 @@ def test_cli_eval_compares_methods_side_by_side(tmp_path, capsys):
     assert {r["event_trigger"] for r in rows} == {"edge"}
     argv = ["eval", runs[0], "--episodes", "1", "-o", str(report / "l"), "--json"]
     assert main([*argv, "--set", "event_trigger=level"]) == 0
-    rows = json.loads((report / "l" / "multi_room.json").read_text())["configurations"]
-    assert {r["event_trigger"] for r in rows} == {"level"}
+    written = json.loads((report / "l" / "multi_room.json").read_text())
+    assert {r["event_trigger"] for r in written["configurations"]} == {"level"}
+    # The report says what it was measured with: the --set over the checkpoint's own.
+    assert written["run"]["scenario settings"] == {"start": "room4", "event_trigger": "level"}
+    assert written["run"]["seed"] == 0 and written["run"]["checkpoint"] == runs[0]
+    assert "scenario settings: start=room4 event_trigger=level" in (
+        report / "l" / "multi_room.md"
+    ).read_text()
     capsys.readouterr()
     assert main([*argv, "--set", "event_trigger=pulse"]) == 2
     assert "event_trigger must be 'edge' or 'level'" in capsys.readouterr().err
