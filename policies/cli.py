@@ -101,6 +101,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="keep each robot out of the regions where it could fire an event its copy of "
         "the task automaton says is fatal (enforced by the safety filter)",
     )
+    evaluate.add_argument(
+        "--filter",
+        choices=("centralized", "decentralized"),
+        default="centralized",
+        help="solve the safety filter as one QP for the team, or one per robot with its "
+        "neighbours (default: centralized)",
+    )
     _add_set(evaluate, "scenario settings over the checkpoint's, e.g. event_trigger=level")
     evaluate.add_argument("--no-progress", action="store_true")
     evaluate.set_defaults(handler=_eval)
@@ -313,7 +320,7 @@ def _eval(args: argparse.Namespace) -> int:
     scenario = scenarios.pop()
     output = Path(args.output or Path(checkpoints[0]) / "eval")
     labels = _labels(checkpoints, loaded)
-    kwargs = {"seed": args.seed, "shield": args.shield}
+    kwargs = {"seed": args.seed, "shield": args.shield, "safety_mode": args.filter}
     if args.episodes is not None:
         kwargs["episodes"] = args.episodes
     reports, markdowns = {}, []
@@ -337,6 +344,7 @@ def _eval(args: argparse.Namespace) -> int:
             "seed": args.seed,
             "aggregate": item.config.aggregate,
             "shield": bool(args.shield),
+            "filter": args.filter,
             "scenario settings": dict(item.config.env_overrides),
         }
         markdowns.append(write_report(reports[label], folder, scenario, run))

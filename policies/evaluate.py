@@ -110,6 +110,9 @@ class EvalRow:
     event_trigger: str = "edge"
     """When the scenario's events fired (``ArenaConfig.event_trigger``): ``"edge"``, once as
     a condition begins; ``"level"``, every step it holds (a dropped event fires again)."""
+    safety_mode: str = "centralized"
+    """How the filter was solved (``SafetyConfig.mode``): one QP for the team
+    (``"centralized"``) or one per robot with its neighbours (``"decentralized"``)."""
 
 
 def evaluate_tasks(
@@ -126,6 +129,7 @@ def evaluate_tasks(
     seed: int = 0,
     setting: str = "",
     shield: bool = False,
+    safety_mode: str = "centralized",
     progress: Callable[[], None] | None = None,
 ) -> list[EvalRow]:
     """One :class:`EvalRow` per task: ``episodes`` episodes of the loaded checkpoint.
@@ -159,7 +163,7 @@ def evaluate_tasks(
                 table = vectors[per_robot[b][r]]
                 embeddings[b, r] = table[rng.integers(len(table))]
         reasoner = loaded.reasoner(env.event_names, event_drop=event_drop, seed=seed)
-        safety_config = safety_config_for(env) if safety else None
+        safety_config = safety_config_for(env, mode=safety_mode) if safety else None
         spec = team_spec(task, cfg.scenario)
         shielded = shield and safety and spec is not None
         stats = run_team(
@@ -197,6 +201,7 @@ def evaluate_tasks(
                 setting=setting,
                 aggregate=cfg.aggregate,
                 shield=shielded,
+                safety_mode=safety_mode,
             )
         )
         if progress is not None:
@@ -348,6 +353,7 @@ def oracle_rows(
     episodes: int = 20,
     max_steps: int = 800,
     seed: int = 0,
+    safety_mode: str = "centralized",
     progress: Callable[[], None] | None = None,
 ) -> list[EvalRow]:
     """:class:`OracleRescue` in the episodes :func:`evaluate_tasks` runs (same scenario
@@ -369,7 +375,7 @@ def oracle_rows(
             max_steps=max_steps,
             seed=seed,
             conditioning="none",
-            safety=safety_config_for(env),
+            safety=safety_config_for(env, mode=safety_mode),
             spec=team_spec(task, cfg.scenario),
         )
         rows.append(
@@ -386,6 +392,7 @@ def oracle_rows(
                 event_drop=0.0,
                 setting="oracle",
                 aggregate="true state",
+                safety_mode=safety_mode,
             )
         )
         if progress is not None:
@@ -450,11 +457,12 @@ def retrieve_flag_report(
     episodes: int = 20,
     seed: int = 0,
     shield: bool = False,
+    safety_mode: str = "centralized",
     progress: Progress | None = None,
 ) -> dict[str, list[EvalRow]]:
     """Retrieve-the-flag tables (see the module docstring)."""
     tasks = list(loaded.task_ids)
-    common = {"episodes": episodes, "seed": seed, "shield": shield}
+    common = {"episodes": episodes, "seed": seed, "shield": shield, "safety_mode": safety_mode}
     lost = {"env_overrides": {"flag_lost_prob": 0.02}, "setting": "flag_lost_prob=0.02"}
     sections = {
         "success": [(evaluate_tasks, tasks, common)],
@@ -477,12 +485,14 @@ def search_rescue_report(
     episodes: int = 20,
     seed: int = 0,
     shield: bool = False,
+    safety_mode: str = "centralized",
     progress: Progress | None = None,
 ) -> dict[str, list[EvalRow]]:
     """Paper Tables I and II for the search-and-rescue families."""
     families = [f"sar/{f}" for f in SAR_FAMILIES]
-    common = {"episodes": episodes, "seed": seed, "shield": shield}
+    common = {"episodes": episodes, "seed": seed, "shield": shield, "safety_mode": safety_mode}
     short = common | {"max_steps": 250}
+    oracle = {"episodes": episodes, "seed": seed, "safety_mode": safety_mode}
     sections = {
         "table1_800": [(evaluate_tasks, families, common | {"max_steps": 800})],
         "table1_250": [(evaluate_tasks, families, short)],
@@ -490,8 +500,7 @@ def search_rescue_report(
         "table2_event_drop": [(evaluate_tasks, families, short | {"event_drop": 0.2})],
         # The ceiling of each budget in this geometry: a scripted team on the true state.
         "oracle": [
-            (oracle_rows, families, {"episodes": episodes, "max_steps": budget, "seed": seed})
-            for budget in (800, 250)
+            (oracle_rows, families, {**oracle, "max_steps": budget}) for budget in (800, 250)
         ],
     }
     return _run_report(loaded, sections, progress)
@@ -503,10 +512,11 @@ def multi_room_report(
     episodes: int = 500,
     seed: int = 0,
     shield: bool = False,
+    safety_mode: str = "centralized",
     progress: Progress | None = None,
 ) -> dict[str, list[EvalRow]]:
     """Success in each of the six initial configurations of the multi-room scenario."""
-    common = {"episodes": episodes, "seed": seed, "shield": shield}
+    common = {"episodes": episodes, "seed": seed, "shield": shield, "safety_mode": safety_mode}
     parts = [
         (evaluate_tasks, ["multi-room"], common | {"env_overrides": {"start": s}, "setting": s})
         for s in MULTI_ROOM_STARTS
@@ -567,6 +577,7 @@ def write_report(
         "contacts_per_1000",
         "inference_ms_per_robot",
         "safety",
+        "safety_mode",
         "shield",
         "event_drop",
         "event_trigger",

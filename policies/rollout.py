@@ -682,11 +682,13 @@ def task_env_overrides(task: Task) -> dict:
     return {}
 
 
-def safety_config_for(env, clearance: float = 0.01):
+def safety_config_for(env, clearance: float = 0.01, mode: str = "centralized"):
     """The safety filter's settings for a scenario: robots stay ``clearance`` beyond contact
     with each other and with the (thick) walls, at the scenario's control period, with the
     commands the robots carry out (a faster command is scaled down to ``max_speed``: the
-    16-gon inscribed in that disc, never the box, whose corners a robot cannot follow)."""
+    16-gon inscribed in that disc, never the box, whose corners a robot cannot follow).
+    ``mode``: ``"centralized"`` (one QP for the team) or ``"decentralized"`` (each robot
+    its own, with its neighbours)."""
     from .safety import SafetyConfig
 
     cfg = env.config
@@ -697,6 +699,7 @@ def safety_config_for(env, clearance: float = 0.01):
         gamma=1.0 / cfg.dt,
         v_max=cfg.max_speed,
         speed_set="polygon",
+        mode=mode,
     )
 
 

@@ -261,6 +261,12 @@ def test_cli_eval_compares_methods_side_by_side(tmp_path, capsys):
     # The report says what it was measured with: the --set over the checkpoint's own.
     assert written["run"]["scenario settings"] == {"start": "room4", "event_trigger": "level"}
     assert written["run"]["seed"] == 0 and written["run"]["checkpoint"] == runs[0]
+    assert written["run"]["filter"] == "centralized"
+    assert {r["safety_mode"] for r in written["configurations"]} == {"centralized"}
+    argv_d = ["eval", runs[0], "--episodes", "1", "-o", str(report / "d"), "--json"]
+    assert main([*argv_d, "--filter", "decentralized"]) == 0
+    rows = json.loads((report / "d" / "multi_room.json").read_text())["configurations"]
+    assert {r["safety_mode"] for r in rows} == {"decentralized"}
     assert "scenario settings: start=room4 event_trigger=level" in (
         report / "l" / "multi_room.md"
     ).read_text()
