@@ -121,6 +121,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rollout.add_argument("--seed", type=int, default=0)
     rollout.add_argument("--no-filter", action="store_true", help="disable the safety filter")
     rollout.add_argument(
+        "--filter",
+        choices=("centralized", "decentralized"),
+        default="centralized",
+        help="the safety filter as one QP for the team or one per robot (see `teamdfa eval`)",
+    )
+    rollout.add_argument(
         "--shield", action="store_true", help="add the task shield (see `teamdfa eval --shield`)"
     )
     _add_set(rollout, "scenario settings over the checkpoint's, e.g. event_trigger=level")
@@ -392,6 +398,7 @@ def _rollout(args: argparse.Namespace) -> int:
         safety=not args.no_filter,
         shield=args.shield,
         env_overrides=dict(_overrides(args.set)),
+        safety_mode=args.filter,
     )
     changes = stats.subtask_changes()
     data = {

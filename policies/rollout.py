@@ -992,6 +992,7 @@ def rollout_command(
     env_overrides: dict | None = None,
     record: bool = False,
     shield: bool = False,
+    safety_mode: str = "centralized",
 ) -> EpisodeStats:
     """Run a trained policy checkpoint on a natural-language command.
 
@@ -1003,7 +1004,8 @@ def rollout_command(
     command, else the scenario defaults. ``env_overrides`` adds scenario settings (e.g.
     ``{"flag_lost_prob": 0.005}`` for random disruptions); ``record`` keeps copy 0's
     trajectory, events and frames (see :func:`run_team`); ``shield`` adds the
-    :class:`TaskShield` of the command's library task (an error where it has none).
+    :class:`TaskShield` of the command's library task (an error where it has none);
+    ``safety_mode`` solves the filter for the team or per robot (``SafetyConfig.mode``).
     """
     extra_overrides = dict(env_overrides or {})
     from .mappo import load_policy
@@ -1026,7 +1028,7 @@ def rollout_command(
     vector = np.asarray(embedder.embed([command]), dtype=np.float32)[0]
     embeddings = np.broadcast_to(vector, (n_episodes, env.n_agents, vector.shape[-1]))
     reasoner = loaded.reasoner(env.event_names)
-    safety_config = safety_config_for(env) if safety else None
+    safety_config = safety_config_for(env, mode=safety_mode) if safety else None
     spec = team_spec(task, cfg.scenario)
     if shield and spec is None:
         raise RolloutError(f"no task automaton for the shield: {command!r} is not a library task")

@@ -188,6 +188,8 @@ def test_cli_train_rollout_and_report_files(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["subtasks_robot0"][0] == [0, "Go to goal"]
     assert main([*argv, "--set", "event_trigger=pulse"]) == 2
     assert "event_trigger" in capsys.readouterr().err
+    assert main([*argv, "--filter", "decentralized"]) == 0
+    assert json.loads(capsys.readouterr().out)["contacts_per_1000"] == 0
     assert main(["train", "--set", "oops", "-o", str(tmp_path / "x")]) == 2
     row = EvalRow(
         task="t",
