@@ -96,6 +96,7 @@ class FixedPatternQP:
             shape=(n_variables, n_variables),
         )
         self._hessian = np.ones(n_variables)
+        self._weighted = False  # whether the last solve's Hessian was given (not the identity)
         self._order = order
         self.n_variables = n_variables
         self.n_rows = n_rows
@@ -153,11 +154,13 @@ class FixedPatternQP:
         ax = values[self._order]
         self._solved_once = True
         hessian_x = None
-        if hessian is None:
-            hessian = self._identity.data
-        if not np.array_equal(hessian, self._hessian):
-            self._hessian = np.array(hessian, dtype=float)
-            hessian_x = self._hessian
+        if hessian is not None or self._weighted:  # the unweighted path compares nothing
+            if hessian is None:
+                hessian = self._identity.data
+            if not np.array_equal(hessian, self._hessian):
+                self._hessian = np.array(hessian, dtype=float)
+                hessian_x = self._hessian
+            self._weighted = hessian is not self._identity.data
         start = time.perf_counter()
         if self._pending_setup:
             self._setup(ax, q, lower, upper)

@@ -101,13 +101,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="keep each robot out of the regions where it could fire an event its copy of "
         "the task automaton says is fatal (enforced by the safety filter)",
     )
-    evaluate.add_argument(
-        "--filter",
-        choices=("centralized", "decentralized"),
-        default="centralized",
-        help="solve the safety filter as one QP for the team, or one per robot with its "
-        "neighbours (default: centralized)",
-    )
+    _add_filter(evaluate)
     _add_set(evaluate, "scenario settings over the checkpoint's, e.g. event_trigger=level")
     evaluate.add_argument("--no-progress", action="store_true")
     evaluate.set_defaults(handler=_eval)
@@ -119,18 +113,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rollout.add_argument("--episodes", type=int, default=1)
     rollout.add_argument("--steps", type=int, default=400)
     rollout.add_argument("--seed", type=int, default=0)
-    rollout.add_argument("--no-filter", action="store_true", help="disable the safety filter")
-    rollout.add_argument(
-        "--filter",
-        choices=("centralized", "decentralized"),
-        default="centralized",
-        help="the safety filter as one QP for the team or one per robot (see `teamdfa eval`)",
-    )
+    filtering = rollout.add_mutually_exclusive_group()
+    filtering.add_argument("--no-filter", action="store_true", help="disable the safety filter")
+    _add_filter(filtering)
     rollout.add_argument(
         "--shield", action="store_true", help="add the task shield (see `teamdfa eval --shield`)"
     )
     _add_set(rollout, "scenario settings over the checkpoint's, e.g. event_trigger=level")
     rollout.set_defaults(handler=_rollout)
+
+
+def _add_filter(parser) -> None:
+    """``--filter``: how the safety filter is solved (``SafetyConfig.mode``)."""
+    parser.add_argument(
+        "--filter",
+        choices=("centralized", "decentralized"),
+        default="centralized",
+        help="solve the safety filter as one QP for the team, or one per robot with its "
+        "neighbours (default: centralized)",
+    )
 
 
 def _add_set(parser: argparse.ArgumentParser, text: str) -> None:

@@ -548,6 +548,14 @@ class SafetyFilter:
             return None
         return array
 
+    def _share(self, robot: np.ndarray, partner: np.ndarray) -> np.ndarray | float:
+        """Decentralized: ``robot``'s share of each pair's budget, ``w_r / (w_r + w_p)``
+        (``0.5`` without weights; the two robots' shares add up to 1)."""
+        if self._weights is None:
+            return 0.5
+        own = self._weights[robot]
+        return own / (own + self._weights[partner])
+
     def _pair_geometry(self, positions: np.ndarray) -> _Pairs:
         cfg = self.config
         offsets = positions.take(self._upper_i, axis=0) - positions.take(self._upper_j, axis=0)
@@ -563,8 +571,7 @@ class SafetyFilter:
             if self._weights is not None and cfg.mode == "decentralized":
                 # A robot's row holds its share of the budget, each robot's velocity half of
                 # the reach: redundant when the smaller share is, i.e. budget x 2 min share.
-                first = self._weights.take(self._upper_i)
-                share = first / (first + self._weights.take(self._upper_j))
+                share = self._share(self._upper_i, self._upper_j)
                 tested = budget * (2.0 * np.minimum(share, 1.0 - share))
             bindable = ~pair_redundant(tested, gradient_l1, self._pair_reach)
         if cfg.neighbor_radius is not None:
@@ -735,11 +742,7 @@ class SafetyFilter:
         offsets = positions[:, None, :] - positions[partners]  # (n, slots, 2)
         distance2 = np.einsum("rsk,rsk->rs", offsets, offsets)
         budget = self._budget(distance2, self._distance, self.config.safe_distance)
-        if self._weights is None:
-            share = 0.5
-        else:
-            own = self._weights[:, None]
-            share = own / (own + self._weights[partners])
+        share = self._share(np.arange(n)[:, None], partners)
         pair_upper = np.where(valid, share * budget, OSQP_INFINITY)
         rows = _Rows(
             centralized=False,

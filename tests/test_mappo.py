@@ -190,6 +190,8 @@ def test_cli_train_rollout_and_report_files(tmp_path, capsys):
     assert "event_trigger" in capsys.readouterr().err
     assert main([*argv, "--filter", "decentralized"]) == 0
     assert json.loads(capsys.readouterr().out)["contacts_per_1000"] == 0
+    assert main([*argv, "--filter", "decentralized", "--no-filter"]) == 2
+    assert "not allowed with argument" in capsys.readouterr().err
     assert main(["train", "--set", "oops", "-o", str(tmp_path / "x")]) == 2
     row = EvalRow(
         task="t",
